@@ -1,0 +1,2 @@
+# Defaults of DESIGN.md; every other preset starts from here.
+name: default

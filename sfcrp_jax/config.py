@@ -1,0 +1,339 @@
+"""Typed configuration: frozen dataclasses, YAML presets and ``key.sub=value`` overrides.
+
+The plumbing is OmegaConf structured configs: the dataclasses below are the schema, a preset
+YAML (``configs/NAME.yaml``) and command-line dotlist overrides are merged onto it, and OmegaConf
+rejects unknown keys and values of the wrong type with the full key in the message. The result is
+converted back into plain frozen dataclass instances, so code never sees OmegaConf objects.
+
+Presets may inherit: a top-level ``_base_: other_preset`` key merges ``other_preset`` first.
+
+This module must not import jax: ``data_pipeline`` (numpy-only) reads its section from here.
+Every default stated in DESIGN.md lives here, never as a literal deep inside the code.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Sequence, Tuple
+
+import yaml
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+
+class ConfigError(ValueError):
+    """A preset or override that does not fit the schema (unknown key, wrong type, bad file)."""
+
+
+# ----------------------------------------------------------------------------- sections
+@dataclass(frozen=True)
+class DataConfig:
+    """Dataset location and window sampling shared by the flow and policy loaders."""
+
+    path: str = "runs/sim_demos"  # dataset store directory (zarr v3)
+    n_points: int = 4096  # scene cloud size after padding
+    horizon: int = 32  # T future frames of flow
+    frame_stride: int = 1  # frames between flow steps
+    n_queries: int = 64  # Nq training queries per sample
+    static_threshold: float = 0.01  # m; trajectory width below this = static
+    tasks: Tuple[str, ...] = ()  # empty = all tasks
+    embodiments: Tuple[str, ...] = ("robot", "human")
+    # Episodes selected by their index in (task, embodiment) order; "R10+H30" style limits:
+    max_robot_episodes: int = -1  # -1 = all
+    max_human_episodes: int = -1
+    robot_settings: Tuple[int, ...] = ()  # empty = all settings
+    human_settings: Tuple[int, ...] = ()
+    heldout_robot_episodes: int = 2  # per task, held out for ADE/FDE evaluation
+    heldout_settings: Tuple[int, ...] = ()  # 4-fold: hold out every robot episode of these settings
+    batch_size: int = 64
+    num_workers: int = 0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SFCrConfig:
+    """Scene-flow Transformer (DESIGN.md "SFCr")."""
+
+    n_groups: int = 256  # G FPS centres
+    group_size: int = 32  # K neighbours per group
+    pointnet_dims: Tuple[int, ...] = (64, 128, 256)
+    in_channels: int = 7  # xyz, rgb, seg flag
+    d_model: int = 256
+    n_heads: int = 8
+    n_layers: int = 6
+    mlp_ratio: int = 4
+    horizon: int = 32
+    n_tasks: int = 16
+    seg_recolour: bool = True  # recolour robot/hand points (1,0,1); off for "w/o SG"
+    group_drop_p: float = 0.5  # drop mostly-robot/hand group tokens in training; 0 for "w/o SG"
+    robot_group_fraction: float = 0.5  # a group is "mostly robot/hand" above this fraction
+    bf16: bool = False  # bfloat16 matmuls
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    """Execution-time flow queries: grid-sampled from the box crop around the gripper."""
+
+    box_half_extent: float = 0.12  # m
+    grid_voxel: float = 0.02  # m
+    max_queries: int = 128
+
+
+@dataclass(frozen=True)
+class FCrPConfig:
+    """Flow- and cropped-point-cloud-conditioned policy (DESIGN.md "FCrP")."""
+
+    crop_half_extent: float = 0.12  # m
+    n_crop_points: int = 512
+    horizon: int = 48  # H actions denoised from s_f
+    n_action: int = 8  # executed per re-plan
+    max_offset: int = 32  # t - f < max_offset in training
+    action_dim: int = 4
+    down_dims: Tuple[int, ...] = (256, 512, 1024)
+    kernel_size: int = 5
+    n_groups: int = 8  # GroupNorm groups
+    step_embed_dim: int = 128
+    point_dims: Tuple[int, ...] = (64, 128, 256)
+    point_out_dim: int = 64
+    proprio_dim: int = 64
+    flow_dim: int = 128
+    use_point_cloud: bool = True  # False = "w/o PC"
+    use_flow: bool = True  # False for the DP3 baseline
+    use_predicted_flow: bool = True  # PF; False = ground-truth flow ("w/o PF")
+    mask_point_cloud_p: float = 0.5  # MP; 0 = "w/o MP"
+    local_frame: bool = True  # False for the DP3 baseline (world frame, full scene)
+    bf16: bool = False
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """Noise schedule and sampler, named as diffusers' schedulers name them."""
+
+    num_train_timesteps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    beta_start: float = 1e-4
+    beta_end: float = 2e-2
+    prediction_type: str = "sample"  # "sample" or "epsilon"
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+    num_inference_steps: int = 10
+    sampler: str = "ddim"  # "ddim" or "ddpm"
+    eta: float = 0.0
+    set_alpha_to_one: bool = True
+    timestep_spacing: str = "leading"
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    b1: float = 0.95
+    b2: float = 0.999
+    warmup_steps: int = 500
+    grad_clip: float = 1.0
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: steps, logging, evaluation and checkpoint cadence."""
+
+    steps: int = 20000
+    log_every: int = 50
+    eval_every: int = 1000
+    ckpt_every: int = 1000
+    keep_checkpoints: int = 3
+    seed: int = 0
+    workdir: str = "runs/train"
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Fixed third-person pinhole camera for the MJX scenes (metres, degrees)."""
+
+    width: int = 64
+    height: int = 48
+    fovy: float = 58.0
+    pos: Tuple[float, float, float] = (1.0, 0.0, 0.8)
+    lookat: Tuple[float, float, float] = (0.45, 0.0, 0.05)
+    depth_noise: float = 0.0  # m, std of additive depth noise
+    max_depth: float = 3.0
+    workspace_min: Tuple[float, float, float] = (-0.1, -0.5, -0.02)
+    workspace_max: Tuple[float, float, float] = (1.0, 0.5, 0.6)
+    voxel_size: float = 0.005
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """MJX simulation suite: task, settings, episode length and physics."""
+
+    task: str = "pick_bowl"
+    settings: Tuple[int, ...] = (0, 1, 2, 3)
+    embodiment: str = "robot"
+    episodes: int = 10
+    episode_steps: int = 160  # control steps per episode
+    substeps: int = 10  # physics steps per control step
+    timestep: float = 0.005
+    solver_iterations: int = 6
+    friction: float = 1.0
+    n_tracks: int = 1024  # ground-truth tracks per episode
+    batch_size: int = 64  # environments per jitted rollout
+    seed: int = 0
+    camera: CameraConfig = field(default_factory=CameraConfig)
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Real-data preprocessing (data_pipeline/, numpy + OpenCV only)."""
+
+    workspace_min: Tuple[float, float, float] = (-1.0, -1.0, -0.05)
+    workspace_max: Tuple[float, float, float] = (1.0, 1.0, 1.0)
+    min_depth: float = 0.1  # m
+    max_depth: float = 2.0  # m
+    voxel_size: float = 0.005  # m
+    n_points: int = 4096
+    outlier_removal: bool = False  # needs the open3d extra
+    track_grid_stride: int = 8  # px between grid query points
+    query_frames: Tuple[int, ...] = (0,)
+    lk_window: int = 21
+    lk_levels: int = 3
+    fb_threshold: float = 1.0  # px, forward-backward consistency
+    max_gap: int = 3  # frames of invisibility filled by interpolation
+    workers: int = 1
+
+
+@dataclass(frozen=True)
+class Config:
+    """Root config: every command reads the sections it needs."""
+
+    name: str = "default"
+    data: DataConfig = field(default_factory=DataConfig)
+    sfcr: SFCrConfig = field(default_factory=SFCrConfig)
+    query: QueryConfig = field(default_factory=QueryConfig)
+    fcrp: FCrPConfig = field(default_factory=FCrPConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    flow_train: TrainConfig = field(default_factory=lambda: TrainConfig(workdir="runs/flow"))
+    policy_train: TrainConfig = field(default_factory=lambda: TrainConfig(workdir="runs/policy"))
+    sim: SimConfig = field(default_factory=SimConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+
+
+# ----------------------------------------------------------------------------- loading
+def configs_dir() -> Path:
+    """Directory of YAML presets: ``$SFCRP_CONFIGS`` or the repository's ``configs/``."""
+    env = os.environ.get("SFCRP_CONFIGS")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / "configs"
+
+
+def list_presets() -> list[str]:
+    return sorted(p.stem for p in configs_dir().glob("*.yaml"))
+
+
+def _preset_path(preset: str) -> Path:
+    p = Path(preset)
+    if p.suffix in (".yaml", ".yml") and p.exists():
+        return p
+    cand = configs_dir() / f"{preset}.yaml"
+    if not cand.exists():
+        raise ConfigError(
+            f"unknown preset {preset!r}: no file {cand} (known presets: {', '.join(list_presets())})"
+        )
+    return cand
+
+
+def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> list[dict]:
+    """The chain of YAML mappings to merge, base first."""
+    if path in seen:
+        raise ConfigError(f"preset inheritance loop: {' -> '.join(map(str, seen + (path,)))}")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: a preset must be a mapping, got {type(raw).__name__}")
+    base = raw.pop("_base_", None)
+    chain = _read_yaml(_preset_path(str(base)), seen + (path,)) if base else []
+    return chain + [raw]
+
+
+def _merge(schema: Any, layers: Sequence[Any], where: Sequence[str]) -> Config:
+    conf = OmegaConf.structured(schema)
+    for layer, origin in zip(layers, where):
+        try:
+            conf = OmegaConf.merge(conf, layer)
+        except OmegaConfBaseException as e:
+            key = getattr(e, "full_key", None)
+            msg = str(e).splitlines()[0]
+            raise ConfigError(f"{origin}: bad config key {key!r}: {msg}") from None
+    return OmegaConf.to_object(conf)
+
+
+def load_config(preset: Optional[str] = None, overrides: Sequence[str] = ()) -> Config:
+    """Resolve ``preset`` (a name in ``configs/`` or a YAML path) plus ``key.sub=value`` overrides.
+
+    Raises ConfigError naming the offending key on unknown keys or wrong types.
+    """
+    layers: list[Any] = []
+    where: list[str] = []
+    if preset:
+        path = _preset_path(preset)
+        for d in _read_yaml(path):
+            layers.append(d)
+            where.append(str(path))
+    for ov in overrides:
+        if "=" not in ov:
+            raise ConfigError(f"override {ov!r} is not of the form key.sub=value")
+        key = ov.split("=", 1)[0]
+        if not key or key.startswith(".") or key.endswith("."):
+            raise ConfigError(f"override {ov!r}: bad key {key!r}")
+        try:
+            layers.append(OmegaConf.from_dotlist([ov]))
+        except OmegaConfBaseException as e:
+            raise ConfigError(f"override {ov!r}: {str(e).splitlines()[0]}") from None
+        where.append(f"override {ov!r}")
+    return _merge(Config, layers, where)
+
+
+def to_dict(cfg: Any) -> dict:
+    """Plain nested dict (tuples as lists) of a config dataclass, for YAML/JSON output."""
+    def conv(v):
+        if isinstance(v, tuple):
+            return [conv(x) for x in v]
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        return v
+    return conv(dataclasses.asdict(cfg))
+
+
+def to_yaml(cfg: Any) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def save_config(cfg: Any, run_dir: str | os.PathLike) -> Path:
+    """Write the resolved config to ``run_dir/config.yaml`` atomically."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    out = run_dir / "config.yaml"
+    tmp = out.with_suffix(".yaml.tmp")
+    tmp.write_text(to_yaml(cfg))
+    os.replace(tmp, out)
+    return out
+
+
+def replace(cfg: Any, **changes: Any) -> Any:
+    """``dataclasses.replace`` for nested frozen configs: ``replace(cfg, **{"data.seed": 3})``."""
+    nested: dict[str, dict[str, Any]] = {}
+    flat: dict[str, Any] = {}
+    for k, v in changes.items():
+        head, _, rest = k.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = v
+        else:
+            flat[head] = v
+    for head, sub in nested.items():
+        flat[head] = replace(getattr(cfg, head), **sub)
+    return dataclasses.replace(cfg, **flat)
