@@ -1,0 +1,73 @@
+"""Typed configs: presets, overrides, errors naming the key, the CLI printing them."""
+import dataclasses
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from sfcrp_jax import config as C
+
+
+def test_defaults_follow_design():
+    cfg = C.load_config()
+    assert (cfg.sfcr.n_groups, cfg.sfcr.group_size, cfg.sfcr.d_model) == (256, 32, 256)
+    assert cfg.fcrp.horizon == 48 and cfg.diffusion.num_inference_steps == 10
+    assert dataclasses.is_dataclass(cfg) and isinstance(cfg.fcrp.down_dims, tuple)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.data.seed = 3
+
+
+def test_overrides_and_types():
+    cfg = C.load_config("default", ["sfcr.n_layers=2", "fcrp.down_dims=[8,16]", "data.static_threshold=0.02"])
+    assert cfg.sfcr.n_layers == 2 and cfg.fcrp.down_dims == (8, 16)
+    assert cfg.data.static_threshold == 0.02
+
+
+@pytest.mark.parametrize(
+    "override, needle",
+    [("sfcr.nope=1", "sfcr.nope"), ("sfcr.n_layers=six", "sfcr.n_layers"), ("nokey", "key.sub=value"),
+     ("bogus.x=1", "bogus")],
+)
+def test_bad_overrides_name_the_key(override, needle):
+    with pytest.raises(C.ConfigError, match=needle.replace(".", r"\.")):
+        C.load_config("default", [override])
+
+
+def test_preset_inheritance_and_unknown_key_in_file(tmp_path):
+    base = tmp_path / "b.yaml"
+    base.write_text("sfcr:\n  n_layers: 3\n")
+    child = tmp_path / "c.yaml"
+    child.write_text(f"_base_: {base}\nsfcr:\n  d_model: 64\n")
+    cfg = C.load_config(str(child))
+    assert (cfg.sfcr.n_layers, cfg.sfcr.d_model) == (3, 64)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("fcrp:\n  horizonn: 3\n")
+    with pytest.raises(C.ConfigError, match=r"fcrp\.horizonn"):
+        C.load_config(str(bad))
+    with pytest.raises(C.ConfigError, match="unknown preset"):
+        C.load_config("no_such_preset")
+
+
+def test_every_shipped_preset_resolves():
+    names = C.list_presets()
+    assert "default" in names
+    for name in names:
+        C.load_config(name)
+
+
+def test_save_config_round_trips(tmp_path):
+    cfg = C.load_config("default", ["sfcr.n_layers=2"])
+    path = C.save_config(cfg, tmp_path / "run")
+    again = C.load_config(str(path))
+    assert again == cfg
+    assert C.replace(cfg, **{"sfcr.n_layers": 4}).sfcr.n_layers == 4
+
+
+def test_cli_config_show():
+    out = subprocess.run([sys.executable, "-m", "sfcrp_jax.cli", "config", "show", "default", "fcrp.horizon=16"],
+                         capture_output=True, text=True, check=True).stdout
+    assert yaml.safe_load(out)["fcrp"]["horizon"] == 16
+    bad = subprocess.run([sys.executable, "-m", "sfcrp_jax.cli", "config", "show", "default", "fcrp.x=1"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "fcrp.x" in bad.stderr
