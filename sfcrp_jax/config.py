@@ -168,21 +168,47 @@ class CameraConfig:
 
 
 @dataclass(frozen=True)
+class ExpertConfig:
+    """Scripted-expert noise and speed (one section per embodiment, see ``SimConfig``)."""
+
+    speed: float = 0.25  # m/s nominal end-effector speed between waypoints
+    speed_jitter: float = 0.15  # relative; per-episode speed factor in [1-j, 1+j]
+    approach_noise: float = 0.004  # m, uniform half-range added to grasp/place waypoints
+    hover_noise: float = 0.02  # m, uniform half-range added to the hover (pre-grasp) waypoints
+    pause_max: float = 0.3  # s, random extra dwell added to each waypoint
+    close_time: float = 0.6  # s the gripper dwells while closing / opening
+    min_segment: float = 0.4  # s, shortest move between two waypoints
+    profile: str = "cosine"  # time profile of a move: "cosine" (robot) or "minjerk" (human)
+    arc_height: float = 0.0  # m, sideways bulge of the transport move (human hands curve)
+    grasp_height_offset: float = 0.0  # m added to the grasp height (tests: too high = no lift)
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """MJX simulation suite: task, settings, episode length and physics."""
 
     task: str = "pick_bowl"
     settings: Tuple[int, ...] = (0, 1, 2, 3)
     embodiment: str = "robot"
-    episodes: int = 10
-    episode_steps: int = 160  # control steps per episode
-    substeps: int = 10  # physics steps per control step
+    episodes: int = 10  # kept (successful) episodes per setting written by gen-demos
+    max_attempts: int = 4  # gen-demos gives up on a setting after episodes * max_attempts rollouts
+    episode_steps: int = 120  # control steps per rollout (a demo is cut where the expert ends)
+    end_margin: int = 5  # control steps kept after the expert's last waypoint
+    substeps: int = 20  # physics steps per control step (control/frame rate = 1/(substeps*timestep))
     timestep: float = 0.005
     solver_iterations: int = 6
+    ls_iterations: int = 6
     friction: float = 1.0
+    randomisation: float = 0.02  # m, uniform half-range of object placement per setting
+    max_speed: float = 0.6  # m/s, mocap target speed clip applied inside step
+    lift_height: float = 0.03  # m above the resting height = "lifted" (first stage)
     n_tracks: int = 1024  # ground-truth tracks per episode
     batch_size: int = 64  # environments per jitted rollout
     seed: int = 0
+    robot_expert: ExpertConfig = field(default_factory=ExpertConfig)
+    human_expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(
+        speed=0.4, speed_jitter=0.2, approach_noise=0.006, hover_noise=0.03, pause_max=0.4,
+        close_time=0.4, min_segment=0.3, profile="minjerk", arc_height=0.04))
     camera: CameraConfig = field(default_factory=CameraConfig)
 
 
