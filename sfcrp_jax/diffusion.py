@@ -1,0 +1,236 @@
+"""Noise schedules, forward noising and DDPM/DDIM samplers as pure JAX functions.
+
+Names and conventions follow Hugging Face diffusers' ``DDPMScheduler`` / ``DDIMScheduler`` (the
+schedulers Diffusion Policy and DP3 use), so the pieces read the same:
+
+- ``beta_schedule`` in {"linear", "scaled_linear", "squaredcos_cap_v2"}, ``beta_start``/``beta_end``;
+- ``alphas = 1 - betas``, ``alphas_cumprod = cumprod(alphas)`` (diffusers' ``alpha_prod_t``);
+- ``prediction_type`` in {"epsilon", "sample"}; ``clip_sample`` / ``clip_sample_range`` clip the
+  predicted clean sample (``pred_original_sample``);
+- DDIM: ``eta``, ``set_alpha_to_one`` (``final_alpha_cumprod``), ``timestep_spacing="leading"``;
+- DDPM: ``variance_type="fixed_small"`` (the posterior variance, beta-tilde).
+
+Every function is pure in its array arguments. The samplers run the reverse process as one
+``lax.scan`` over the (static) timestep list, take the denoiser as a function
+``denoise_fn(x, t, cond) -> model_output`` and draw all noise from an explicit key, so they can be
+``jit``-ed, ``vmap``-ed over a batch of conditions, and ``vmap``-ed over keys to draw several
+samples per condition.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
+PREDICTION_TYPES = ("epsilon", "sample")
+SAMPLERS = ("ddim", "ddpm")
+
+DenoiseFn = Callable[[jax.Array, jax.Array, Any], jax.Array]
+
+
+class Schedule(NamedTuple):
+    """Noise schedule arrays, each (num_train_timesteps,) float32, indexed by integer timestep."""
+
+    betas: jax.Array
+    alphas: jax.Array
+    alphas_cumprod: jax.Array
+
+    @property
+    def num_train_timesteps(self) -> int:
+        return int(self.betas.shape[0])
+
+
+def betas_for_alpha_bar(num_train_timesteps: int, max_beta: float = 0.999) -> np.ndarray:
+    """Cosine betas (Nichol & Dhariwal 2021), diffusers' ``betas_for_alpha_bar`` ("cosine").
+
+    ``alpha_bar(t) = cos((t + 0.008) / 1.008 * pi / 2) ** 2`` and
+    ``beta_i = min(1 - alpha_bar((i + 1) / T) / alpha_bar(i / T), max_beta)``. Returns (T,) float64.
+    """
+    def alpha_bar(t):
+        return np.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    i = np.arange(num_train_timesteps, dtype=np.float64)
+    ratio = alpha_bar((i + 1) / num_train_timesteps) / alpha_bar(i / num_train_timesteps)
+    return np.minimum(1.0 - ratio, max_beta)
+
+
+def make_schedule(num_train_timesteps: int, beta_schedule: str = "squaredcos_cap_v2",
+                  beta_start: float = 1e-4, beta_end: float = 2e-2) -> Schedule:
+    """Build betas, alphas and their cumulative product (diffusers' scheduler ``__init__``).
+
+    ``linear``: ``linspace(beta_start, beta_end, T)``; ``scaled_linear``:
+    ``linspace(sqrt(beta_start), sqrt(beta_end), T) ** 2``; ``squaredcos_cap_v2``: cosine schedule
+    (``beta_start``/``beta_end`` unused). Computed in float64 then cast to float32.
+    """
+    if num_train_timesteps < 1:
+        raise ValueError(f"num_train_timesteps must be >= 1, got {num_train_timesteps}")
+    if beta_schedule == "linear":
+        betas = np.linspace(beta_start, beta_end, num_train_timesteps, dtype=np.float64)
+    elif beta_schedule == "scaled_linear":
+        betas = np.linspace(beta_start ** 0.5, beta_end ** 0.5, num_train_timesteps,
+                            dtype=np.float64) ** 2
+    elif beta_schedule == "squaredcos_cap_v2":
+        betas = betas_for_alpha_bar(num_train_timesteps)
+    else:
+        raise ValueError(f"beta_schedule must be one of {BETA_SCHEDULES}, got {beta_schedule!r}")
+    alphas = 1.0 - betas
+    return Schedule(jnp.asarray(betas, jnp.float32), jnp.asarray(alphas, jnp.float32),
+                    jnp.asarray(np.cumprod(alphas), jnp.float32))
+
+
+def schedule_from_config(cfg) -> Schedule:
+    """``make_schedule`` from a ``DiffusionConfig``."""
+    return make_schedule(cfg.num_train_timesteps, cfg.beta_schedule, cfg.beta_start, cfg.beta_end)
+
+
+def ddim_timesteps(num_train_timesteps: int, num_inference_steps: int,
+                   timestep_spacing: str = "leading", steps_offset: int = 0) -> np.ndarray:
+    """Inference timesteps, descending, as diffusers' ``set_timesteps`` (int32 numpy, static).
+
+    "leading": ``arange(n) * (T // n)`` reversed (+ ``steps_offset``); "trailing":
+    ``round(arange(T, 0, -T / n)) - 1``; "linspace": ``round(linspace(0, T - 1, n))`` reversed.
+    Used by both samplers; the previous timestep of ``t`` is ``t - T // n`` (diffusers'
+    ``prev_timestep``), negative meaning "the clean sample".
+    """
+    T, n = num_train_timesteps, num_inference_steps
+    if not 1 <= n <= T:
+        raise ValueError(f"num_inference_steps must be in [1, {T}], got {n}")
+    if timestep_spacing == "leading":
+        ts = (np.arange(n) * (T // n)).round()[::-1] + steps_offset
+    elif timestep_spacing == "trailing":
+        ts = np.round(np.arange(T, 0, -T / n)) - 1
+    elif timestep_spacing == "linspace":
+        ts = np.linspace(0, T - 1, n).round()[::-1]
+    else:
+        raise ValueError(f"timestep_spacing must be leading|trailing|linspace, got {timestep_spacing!r}")
+    return ts.astype(np.int32).copy()
+
+
+def q_sample(schedule: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array) -> jax.Array:
+    """Forward noising ``sqrt(a_t) x0 + sqrt(1 - a_t) noise`` (diffusers' ``add_noise``).
+
+    x0, noise: (B, ...); t: (B,) int timesteps (or a scalar). Returns x_t like x0.
+    """
+    a = schedule.alphas_cumprod[t]
+    a = jnp.reshape(a, jnp.shape(a) + (1,) * (x0.ndim - jnp.ndim(a)))
+    return jnp.sqrt(a) * x0 + jnp.sqrt(1.0 - a) * noise
+
+
+def _alpha_prod_prev(schedule: Schedule, prev_t: jax.Array, final_alpha_cumprod) -> jax.Array:
+    return jnp.where(prev_t >= 0, schedule.alphas_cumprod[jnp.maximum(prev_t, 0)],
+                     final_alpha_cumprod)
+
+
+def _x0_and_eps(model_output, sample, alpha_prod_t, prediction_type):
+    if prediction_type == "epsilon":
+        eps = model_output
+        x0 = (sample - jnp.sqrt(1.0 - alpha_prod_t) * eps) / jnp.sqrt(alpha_prod_t)
+    elif prediction_type == "sample":
+        x0 = model_output
+        eps = (sample - jnp.sqrt(alpha_prod_t) * x0) / jnp.sqrt(1.0 - alpha_prod_t)
+    else:
+        raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
+    return x0, eps
+
+
+def ddim_step(schedule: Schedule, model_output: jax.Array, t: jax.Array, prev_t: jax.Array,
+              sample: jax.Array, noise: jax.Array | None = None, *, eta: float = 0.0,
+              prediction_type: str = "sample", clip_sample: bool = True,
+              clip_sample_range: float = 1.0, set_alpha_to_one: bool = True) -> jax.Array:
+    """One DDIM update x_t -> x_{prev_t} (diffusers' ``DDIMScheduler.step``, eq. 12 of Song et al.).
+
+    model_output, sample, noise: same shape; t, prev_t: int scalars (prev_t < 0 = final step,
+    where ``alpha_prod_t_prev`` is 1 if ``set_alpha_to_one`` else ``alphas_cumprod[0]``).
+    The noise term (``eta > 0``) needs ``noise``. As in diffusers, the epsilon used for the
+    direction comes from the unclipped prediction.
+    """
+    final = 1.0 if set_alpha_to_one else schedule.alphas_cumprod[0]
+    a_t = schedule.alphas_cumprod[t]
+    a_prev = _alpha_prod_prev(schedule, prev_t, final)
+    x0, eps = _x0_and_eps(model_output, sample, a_t, prediction_type)
+    if clip_sample:
+        x0 = jnp.clip(x0, -clip_sample_range, clip_sample_range)
+    variance = (1.0 - a_prev) / (1.0 - a_t) * (1.0 - a_t / a_prev)
+    std = eta * jnp.sqrt(variance)
+    direction = jnp.sqrt(jnp.maximum(1.0 - a_prev - std ** 2, 0.0)) * eps
+    prev = jnp.sqrt(a_prev) * x0 + direction
+    if eta > 0:
+        if noise is None:
+            raise ValueError("ddim_step with eta > 0 needs noise")
+        prev = prev + std * noise
+    return prev
+
+
+def ddpm_step(schedule: Schedule, model_output: jax.Array, t: jax.Array, prev_t: jax.Array,
+              sample: jax.Array, noise: jax.Array, *, prediction_type: str = "sample",
+              clip_sample: bool = True, clip_sample_range: float = 1.0) -> jax.Array:
+    """One ancestral DDPM update (diffusers' ``DDPMScheduler.step``, ``variance_type="fixed_small"``).
+
+    Posterior mean of q(x_{prev_t} | x_t, x0_hat) plus ``sqrt(beta_tilde) * noise``, no noise on
+    the final step (prev_t < 0, where ``alpha_prod_t_prev = 1``). Shapes as ``ddim_step``.
+    """
+    a_t = schedule.alphas_cumprod[t]
+    a_prev = _alpha_prod_prev(schedule, prev_t, 1.0)
+    beta_prod_t, beta_prod_prev = 1.0 - a_t, 1.0 - a_prev
+    current_alpha_t = a_t / a_prev
+    current_beta_t = 1.0 - current_alpha_t
+    x0, _ = _x0_and_eps(model_output, sample, a_t, prediction_type)
+    if clip_sample:
+        x0 = jnp.clip(x0, -clip_sample_range, clip_sample_range)
+    mean = (jnp.sqrt(a_prev) * current_beta_t / beta_prod_t) * x0 \
+        + (jnp.sqrt(current_alpha_t) * beta_prod_prev / beta_prod_t) * sample
+    variance = jnp.maximum(beta_prod_prev / beta_prod_t * current_beta_t, 1e-20)
+    return mean + jnp.where(t > 0, jnp.sqrt(variance), 0.0) * noise
+
+
+def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, ...],
+           schedule: Schedule, timesteps: np.ndarray, *, sampler: str = "ddim",
+           prediction_type: str = "sample", clip_sample: bool = True,
+           clip_sample_range: float = 1.0, eta: float = 0.0, set_alpha_to_one: bool = True,
+           dtype=jnp.float32) -> jax.Array:
+    """Run the reverse process from pure noise: one ``lax.scan`` over ``timesteps``.
+
+    denoise_fn(x (shape), t () int32, cond) -> model_output (shape); cond: any pytree passed
+    through unchanged; key: PRNG key for the initial noise and every step's noise;
+    timesteps: descending static int array (``ddim_timesteps``). Returns the clean sample (shape).
+    Vmap over (cond, key) for a batch, or over key alone for several samples per condition.
+    """
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+    timesteps = np.asarray(timesteps, np.int32)
+    step_ratio = schedule.num_train_timesteps // len(timesteps)
+    prev_timesteps = timesteps - step_ratio
+    key_init, key_steps = jax.random.split(key)
+    x = jax.random.normal(key_init, shape, dtype)
+    step_keys = jax.random.split(key_steps, len(timesteps))
+
+    def body(x, inputs):
+        t, prev_t, k = inputs
+        out = denoise_fn(x, t, cond).astype(dtype)
+        noise = jax.random.normal(k, shape, dtype)
+        if sampler == "ddim":
+            x = ddim_step(schedule, out, t, prev_t, x, noise, eta=eta,
+                          prediction_type=prediction_type, clip_sample=clip_sample,
+                          clip_sample_range=clip_sample_range, set_alpha_to_one=set_alpha_to_one)
+        else:
+            x = ddpm_step(schedule, out, t, prev_t, x, noise, prediction_type=prediction_type,
+                          clip_sample=clip_sample, clip_sample_range=clip_sample_range)
+        return x, None
+
+    x, _ = jax.lax.scan(body, x, (jnp.asarray(timesteps), jnp.asarray(prev_timesteps), step_keys))
+    return x
+
+
+def sample_from_config(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, ...],
+                       cfg, schedule: Schedule | None = None) -> jax.Array:
+    """``sample`` with every sampler setting read from a ``DiffusionConfig``."""
+    schedule = schedule_from_config(cfg) if schedule is None else schedule
+    ts = ddim_timesteps(cfg.num_train_timesteps, cfg.num_inference_steps, cfg.timestep_spacing)
+    return sample(denoise_fn, cond, key, shape, schedule, ts, sampler=cfg.sampler,
+                  prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample,
+                  clip_sample_range=cfg.clip_sample_range, eta=cfg.eta,
+                  set_alpha_to_one=cfg.set_alpha_to_one)
