@@ -165,6 +165,13 @@ class CameraConfig:
     workspace_min: Tuple[float, float, float] = (-0.1, -0.5, -0.02)
     workspace_max: Tuple[float, float, float] = (1.0, 0.5, 0.6)
     voxel_size: float = 0.005
+    # MuJoCo geom groups the rays see (1 = on), as mjvOption.geomgroup; helper geoms sit in 3-5.
+    geomgroup: Tuple[int, int, int, int, int, int] = (1, 1, 1, 0, 0, 0)
+    # Ground-truth tracks: a carried point is visible when the ray towards it hits its own body
+    # within this depth tolerance (m); tracks are sampled evenly at this many query frames.
+    visibility_tol: float = 0.01
+    n_query_frames: int = 4
+    render_chunk: int = 0  # environments rendered at once by render_batch (0 = whole batch)
 
 
 @dataclass(frozen=True)
