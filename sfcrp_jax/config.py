@@ -50,6 +50,9 @@ class DataConfig:
     batch_size: int = 64
     num_workers: int = 0
     seed: int = 0
+    # Store layout (sfcrp_jax/data/store.py):
+    track_chunk_frames: int = 16  # tracks are chunked in blocks of this many frames
+    compression_level: int = 3  # Blosc/zstd level of every stored array
 
 
 @dataclass(frozen=True)
@@ -146,8 +149,13 @@ class TrainConfig:
     eval_every: int = 1000
     ckpt_every: int = 1000
     keep_checkpoints: int = 3
+    async_checkpoint: bool = True  # orbax saves in a background thread
     seed: int = 0
     workdir: str = "runs/train"
+    ema: bool = False  # keep an EMA of the params (OptimConfig.ema_*); used for evaluation
+    eval_samples: int = 64  # held-out samples per evaluation
+    plot_samples: int = 4  # samples drawn in each evaluation plot
+    progress: bool = True  # tqdm bar
     optim: OptimConfig = field(default_factory=OptimConfig)
 
 
@@ -165,8 +173,9 @@ class CameraConfig:
     workspace_min: Tuple[float, float, float] = (-0.1, -0.5, -0.02)
     workspace_max: Tuple[float, float, float] = (1.0, 0.5, 0.6)
     voxel_size: float = 0.005
-    # MuJoCo geom groups the rays see (1 = on), as mjvOption.geomgroup; helper geoms sit in 3-5.
-    geomgroup: Tuple[int, int, int, int, int, int] = (1, 1, 1, 0, 0, 0)
+    # MuJoCo geom groups the rays see (1 = on), as mjvOption.geomgroup: 0-2 scene, 3 the
+    # robot/hand (scene.EFFECTOR_GROUP); invisible helper geoms go in 4-5 and cost no ray tests.
+    geomgroup: Tuple[int, int, int, int, int, int] = (1, 1, 1, 1, 0, 0)
     # Ground-truth tracks: a carried point is visible when the ray towards it hits its own body
     # within this depth tolerance (m); tracks are sampled evenly at this many query frames.
     visibility_tol: float = 0.01
@@ -236,7 +245,19 @@ class PipelineConfig:
     lk_levels: int = 3
     fb_threshold: float = 1.0  # px, forward-backward consistency
     max_gap: int = 3  # frames of invisibility filled by interpolation
-    workers: int = 1
+    workers: int = 1  # episodes preprocessed in parallel (processes)
+    seed: int = 0  # fixed-size point sampling
+    # Robot/hand segmentation: "auto" = imported masks if any, else GrabCut; "masks"; "grabcut"; "none".
+    segmenter: str = "auto"
+    tag_family: str = "DICT_APRILTAG_36h11"  # OpenCV aruco dictionary of the gripper tag
+    tag_id: int = -1  # -1 = any tag
+    tag_box_scale: float = 4.0  # GrabCut box side in tag sides
+    tag_box_offset: Tuple[float, float] = (0.0, 0.0)  # box centre - tag centre, tag sides (x, y)
+    mask_box_margin: float = 0.15  # previous-mask box grown by this fraction per side
+    grabcut_iterations: int = 5
+    grabcut_context: float = 0.5  # GrabCut crop = box grown by this fraction per side
+    outlier_neighbors: int = 20  # open3d statistical outlier removal
+    outlier_std_ratio: float = 2.0
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,183 @@
+"""Writing and reading frame-chunked zarr v3 arrays (numpy + zarr only).
+
+Every array the store writes is chunked with size 1 along one *frame axis* (or, for tracks, a
+small block of frames) and full size along the others, compressed with Blosc/zstd, with every
+chunk written (``write_empty_chunks``) so that a missing chunk file means corruption rather than
+"all fill value".
+
+Reading a handful of frames through zarr's generic (async) machinery costs ~0.5 ms per chunk, an
+order of magnitude more than decoding the chunk itself, and the loaders read several frames per
+sample. ``ChunkedArray`` therefore reads chunks of arrays whose metadata match exactly the layout
+written here straight from the chunk files laid out by the zarr v3 spec (default chunk key
+encoding ``c/i/j/k``, ``bytes`` + ``blosc`` codecs); any other layout falls back to zarr.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numcodecs
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+_BLOSC = numcodecs.Blosc()  # decoding only; blosc reads its parameters from the chunk header
+_DTYPES = {"float32", "float64", "int32", "int64", "uint8", "bool", "int8", "int16", "uint16"}
+
+
+class ChunkError(RuntimeError):
+    """A chunk file is missing or does not decode to the size the array metadata promise."""
+
+
+def write_array(group: zarr.Group, name: str, data: np.ndarray, frame_axis: int = 0,
+                frames_per_chunk: int = 1, clevel: int = 3, cname: str = "zstd") -> None:
+    """Write ``data`` as ``group[name]``, chunked ``frames_per_chunk`` along ``frame_axis``.
+
+    A 0-d array or ``frame_axis=None``-style small arrays are written as one chunk
+    (pass ``frames_per_chunk = data.shape[frame_axis]``).
+    """
+    data = np.ascontiguousarray(data)
+    chunks = list(data.shape) or [1]
+    if data.ndim:
+        chunks[frame_axis] = max(1, min(frames_per_chunk, data.shape[frame_axis]))
+    chunks = [max(1, c) for c in chunks]
+    shuffle = "bitshuffle" if data.dtype.itemsize > 1 else "noshuffle"
+    arr = group.create_array(
+        name, shape=data.shape, chunks=tuple(chunks[: max(1, data.ndim)]) if data.ndim else (),
+        dtype=data.dtype, compressors=BloscCodec(cname=cname, clevel=clevel, shuffle=shuffle),
+        fill_value=0, config={"write_empty_chunks": True},
+    )
+    if data.size:
+        arr[...] = data
+
+
+@dataclass(frozen=True)
+class _Layout:
+    shape: tuple[int, ...]
+    chunks: tuple[int, ...]
+    dtype: np.dtype
+
+
+def _fast_layout(meta: dict) -> Optional[_Layout]:
+    """The layout if ``meta`` (an array's zarr.json) is one ``ChunkedArray`` decodes itself."""
+    try:
+        if meta.get("zarr_format") != 3 or meta.get("node_type") != "array":
+            return None
+        if meta["data_type"] not in _DTYPES:
+            return None
+        grid = meta["chunk_grid"]
+        enc = meta["chunk_key_encoding"]
+        if grid["name"] != "regular" or enc["name"] != "default":
+            return None
+        if enc.get("configuration", {}).get("separator", "/") != "/":
+            return None
+        codecs = meta["codecs"]
+        if len(codecs) != 2 or codecs[0]["name"] != "bytes" or codecs[1]["name"] != "blosc":
+            return None
+        if codecs[0].get("configuration", {}).get("endian", "little") != "little":
+            return None
+        shape = tuple(int(s) for s in meta["shape"])
+        chunks = tuple(int(c) for c in grid["configuration"]["chunk_shape"])
+        if len(shape) == 0 or len(chunks) != len(shape):
+            return None
+        return _Layout(shape, chunks, np.dtype(meta["data_type"]).newbyteorder("<"))
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+class ChunkedArray:
+    """Read-only view of one zarr v3 array that gathers windows along its frame axis.
+
+    ``path`` is the array directory. Arrays chunked along a single axis use the direct chunk
+    path; others are read through zarr.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        try:
+            meta = json.loads((self.path / "zarr.json").read_text())
+        except (OSError, ValueError) as e:
+            raise ChunkError(f"{self.path}: unreadable array metadata ({e})") from None
+        if meta.get("node_type") != "array":
+            raise ChunkError(f"{self.path}: zarr.json does not describe an array")
+        self.shape = tuple(int(s) for s in meta.get("shape", ()))
+        self.dtype = np.dtype(meta.get("data_type", "float32")) if meta.get(
+            "data_type") in _DTYPES else None
+        self._layout = _fast_layout(meta)
+        split = [a for a, (s, c) in enumerate(zip(self.shape, self._layout.chunks))
+                 if c < s] if self._layout else []
+        if self._layout is not None and len(split) > 1:
+            self._layout = None
+        self.frame_axis = split[0] if split else 0
+        self._zarr: Optional[zarr.Array] = None
+
+    # zarr handles are not shared between processes (grain workers): reopen lazily.
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_zarr"] = None
+        return state
+
+    def _zarr_array(self) -> zarr.Array:
+        if self._zarr is None:
+            self._zarr = zarr.open_array(str(self.path), mode="r")
+        return self._zarr
+
+    def _chunk(self, index: int) -> np.ndarray:
+        lay = self._layout
+        key = ["0"] * len(lay.shape)
+        key[self.frame_axis] = str(index)
+        file = self.path.joinpath("c", *key)
+        try:
+            raw = file.read_bytes()
+        except FileNotFoundError:
+            raise ChunkError(f"{self.path}: chunk file {file.relative_to(self.path)} is missing") \
+                from None
+        shape = list(lay.chunks)
+        try:
+            flat = np.frombuffer(_BLOSC.decode(raw), dtype=lay.dtype)
+            return flat.reshape(shape)
+        except (RuntimeError, ValueError) as e:
+            raise ChunkError(f"{self.path}: chunk {file.relative_to(self.path)} is corrupt ({e})") \
+                from None
+
+    def frames(self, idx: Sequence[int] | np.ndarray) -> np.ndarray:
+        """Gather frames ``idx`` (ints in range) along the frame axis; a new array."""
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        n = self.shape[self.frame_axis] if self.shape else 0
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise IndexError(f"{self.path}: frames {idx.min()}..{idx.max()} outside [0, {n})")
+        if self._layout is None:
+            sel = [slice(None)] * len(self.shape)
+            sel[self.frame_axis] = idx
+            return np.asarray(self._zarr_array().oindex[tuple(sel)])
+        per = self._layout.chunks[self.frame_axis]
+        out_shape = list(self.shape)
+        out_shape[self.frame_axis] = idx.size
+        out = np.empty(out_shape, dtype=self._layout.dtype)
+        if out.size == 0:
+            return out
+        cache: dict[int, np.ndarray] = {}
+        for j, i in enumerate(idx):
+            c = int(i) // per
+            if c not in cache:
+                cache[c] = self._chunk(c)
+            src = np.take(cache[c], int(i) - c * per, axis=self.frame_axis)
+            dst = [slice(None)] * len(out_shape)
+            dst[self.frame_axis] = j
+            out[tuple(dst)] = src
+        return out
+
+    def window(self, start: Optional[int] = None, stop: Optional[int] = None) -> np.ndarray:
+        """Frames ``start:stop`` (python slice semantics, step 1) along the frame axis."""
+        if not self.shape:
+            return np.asarray(self._zarr_array()[...])
+        n = self.shape[self.frame_axis]
+        lo, hi, _ = slice(start, stop).indices(n)
+        if self._layout is None:
+            sel = [slice(None)] * len(self.shape)
+            sel[self.frame_axis] = slice(lo, hi)
+            return np.asarray(self._zarr_array()[tuple(sel)])
+        return self.frames(np.arange(lo, max(lo, hi)))
