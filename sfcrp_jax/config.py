@@ -107,6 +107,17 @@ class FCrPConfig:
     use_predicted_flow: bool = True  # PF; False = ground-truth flow ("w/o PF")
     mask_point_cloud_p: float = 0.5  # MP; 0 = "w/o MP"
     local_frame: bool = True  # False for the DP3 baseline (world frame, full scene)
+    n_obs_states: int = 3  # 3 = (s_f, s_t-1, s_t); 2 = DP3's (s_t-1, s_t)
+    use_exec_mask: bool = True  # execution-mask input channel (off for DP3)
+    fixed_offset: int = -1  # t - f; -1 = uniform in [0, max_offset); DP3 baseline: 1 (f = t-1)
+    crop_method: str = "random"  # subsampling inside the box: random | fps | first
+    flow_every: int = 16  # deploy: re-predict the flow every this many steps
+    skip_near_grasp: bool = True  # deploy: keep the old flow when the plan closes the gripper
+    skip_window: int = 8  # ... within this many next steps
+    gripper_closed_above: float = 0.5  # gripper command above this = closed
+    normalizer_range_eps: float = 1e-4  # limits normaliser: narrower ranges are not scaled
+    normalizer_samples: int = 4096  # training samples the limits are fitted on (-1 = one epoch)
+    flow_id: str = ""  # PF: id of the stored predicted flows (the SFCr checkpoint id)
     bf16: bool = False
 
 

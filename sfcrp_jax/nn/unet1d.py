@@ -1,0 +1,119 @@
+"""Conditional 1-D UNet with FiLM over an action sequence (Diffusion Policy's ConditionalUnet1D).
+
+Layout as in Chi et al.'s ``ConditionalUnet1D`` (also DP3's decision head): a sinusoidal
+diffusion-step embedding -> MLP, concatenated with a global condition vector; per resolution two
+conditional residual blocks (Conv1d-GroupNorm-Mish, FiLM scale and bias from the condition
+between the two convolutions) and a stride-2 down/up-sampling convolution; two middle blocks;
+skip connections; final Conv1d block and a 1x1 projection. Sequences are channel-last:
+(B, H, C). ``H`` must be divisible by ``2 ** (len(down_dims) - 1)``.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+def mish(x: jax.Array) -> jax.Array:
+    return x * jnp.tanh(jax.nn.softplus(x))
+
+
+def sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
+    """(B,) timesteps -> (B, dim) [sin, cos] embedding (Diffusion Policy's SinusoidalPosEmb)."""
+    half = dim // 2
+    freq = jnp.exp(-math.log(10000.0) * jnp.arange(half, dtype=jnp.float32) / (half - 1))
+    arg = jnp.asarray(t, jnp.float32)[:, None] * freq[None, :]
+    return jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], axis=-1)
+
+
+class Conv1dBlock(nn.Module):
+    """Conv1d (same padding) -> GroupNorm -> Mish on (B, L, C)."""
+
+    features: int
+    kernel_size: int
+    n_groups: int = 8
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.Conv(self.features, (self.kernel_size,), padding="SAME", dtype=self.dtype)(x)
+        x = nn.GroupNorm(num_groups=self.n_groups, dtype=jnp.float32)(x)
+        return mish(x)
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    """Two Conv1d blocks with FiLM (per-channel scale and bias from ``cond``) in between."""
+
+    features: int
+    kernel_size: int = 5
+    n_groups: int = 8
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, cond):
+        """x (B, L, Cin), cond (B, D) -> (B, L, features)."""
+        out = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype)(x)
+        film = nn.Dense(2 * self.features, dtype=self.dtype)(mish(cond))
+        scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
+        out = scale * out + bias
+        out = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype)(out)
+        if x.shape[-1] != self.features:
+            x = nn.Conv(self.features, (1,), dtype=self.dtype)(x)
+        return out + x
+
+
+class ConditionalUnet1D(nn.Module):
+    """Denoiser over (B, H, in_channels) sequences conditioned on step and a global vector.
+
+    Attributes: out_channels (the action dim); down_dims per resolution; kernel_size;
+    n_groups (GroupNorm); step_embed_dim (sinusoidal embedding size); dtype: compute dtype
+    (params stay float32).
+    """
+
+    out_channels: int
+    down_dims: Sequence[int] = (256, 512, 1024)
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 128
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, timesteps, global_cond):
+        """x (B, H, Cin) float; timesteps (B,) or () int; global_cond (B, D) -> (B, H, out_channels)."""
+        b, h = x.shape[0], x.shape[1]
+        factor = 2 ** (len(self.down_dims) - 1)
+        if h % factor:
+            raise ValueError(f"ConditionalUnet1D: horizon {h} must be divisible by {factor} "
+                             f"(down_dims={tuple(self.down_dims)})")
+        t = jnp.broadcast_to(jnp.asarray(timesteps), (b,))
+        emb = sinusoidal_embedding(t, self.step_embed_dim)
+        emb = nn.Dense(4 * self.step_embed_dim, dtype=self.dtype)(emb)
+        emb = nn.Dense(self.step_embed_dim, dtype=self.dtype)(mish(emb))
+        cond = jnp.concatenate([emb.astype(jnp.float32), global_cond.astype(jnp.float32)], -1)
+
+        block = dict(kernel_size=self.kernel_size, n_groups=self.n_groups, dtype=self.dtype)
+        x = x.astype(self.dtype)
+        skips = []
+        n = len(self.down_dims)
+        for i, dim in enumerate(self.down_dims):
+            x = ConditionalResidualBlock1D(dim, **block)(x, cond)
+            x = ConditionalResidualBlock1D(dim, **block)(x, cond)
+            skips.append(x)
+            if i < n - 1:
+                x = nn.Conv(dim, (3,), strides=(2,), padding=((1, 1),), dtype=self.dtype)(x)
+        mid = self.down_dims[-1]
+        x = ConditionalResidualBlock1D(mid, **block)(x, cond)
+        x = ConditionalResidualBlock1D(mid, **block)(x, cond)
+        # As in Diffusion Policy, the full-resolution skip is never concatenated.
+        for i in reversed(range(1, n)):
+            x = jnp.concatenate([x, skips[i]], axis=-1)
+            x = ConditionalResidualBlock1D(self.down_dims[i - 1], **block)(x, cond)
+            x = ConditionalResidualBlock1D(self.down_dims[i - 1], **block)(x, cond)
+            x = nn.ConvTranspose(self.down_dims[i - 1], (4,), strides=(2,), padding="SAME",
+                                 dtype=self.dtype)(x)
+        x = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype)(x)
+        x = nn.Conv(self.out_channels, (1,), dtype=self.dtype)(x)
+        return x.astype(jnp.float32)

@@ -1,0 +1,122 @@
+"""FCrP observation: per-state box crops centred on the gripper, s_f-centred proprio and flow,
+execution mask from the alignment offset t - f, and random point-cloud masking (MP).
+
+States are ordered (s_f, s_{t-1}, s_t). In the local frame (the default) each state's cloud is
+cropped to the box around that state's gripper and centred on it; proprio of all states and the
+flow are centred on the gripper at s_f, so no absolute position reaches the network. The DP3
+baseline (``local_frame=False``) keeps the world frame and subsamples the whole scene, and with
+``n_obs_states=2`` uses only (s_{t-1}, s_t). Everything here is jittable; batch with
+``build_batch`` (a vmap).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from sfcrp_jax import geometry, normalizer as nz
+from sfcrp_jax.config import FCrPConfig
+
+N_STATES = 3  # (s_f, s_{t-1}, s_t) as stored
+
+
+class PolicyObs(NamedTuple):
+    """Network input for one sample (add a leading batch axis for a batch).
+
+    points (S, P, 3) float32 (local: metres from each state's gripper); points_mask (S, P) bool;
+    proprio (S, 9) gripper centre + two fingertips, flattened; flow (Q, T, 3) trajectory positions
+    and flow_mask (Q,) bool; exec_mask (H,) float32, 1 for actions already executed (i < t - f).
+    Proprio, flow and points are normalised when a normaliser is given.
+    """
+
+    points: jax.Array
+    points_mask: jax.Array
+    proprio: jax.Array
+    flow: jax.Array
+    flow_mask: jax.Array
+    exec_mask: jax.Array
+
+
+def execution_mask(offset: jax.Array, horizon: int) -> jax.Array:
+    """(H,) float32: 1 where action index i < offset (= t - f) was already executed."""
+    return (jnp.arange(horizon) < offset).astype(jnp.float32)
+
+
+def reference_point(proprio: jax.Array, cfg: FCrPConfig) -> jax.Array:
+    """(3,) origin of the observation and actions: the s_f gripper centre, or 0 (world frame)."""
+    return proprio[0, 0] if cfg.local_frame else jnp.zeros(3, proprio.dtype)
+
+
+def _crop_states(clouds, masks, grippers, key, cfg: FCrPConfig):
+    keys = jax.random.split(key, clouds.shape[0])
+    if cfg.local_frame:
+        half = cfg.crop_half_extent
+        centres = grippers
+    else:  # whole scene: an unbounded box only subsamples
+        half = jnp.inf
+        centres = jnp.zeros_like(grippers)
+
+    def one(cloud, mask, centre, k):
+        crop, valid, _ = geometry.crop_box(cloud, mask, centre, half, cfg.n_crop_points,
+                                           key=k, method=cfg.crop_method)
+        xyz = crop[:, :3] - centre[None, :]
+        return jnp.where(valid[:, None], xyz, 0.0), valid
+
+    return jax.vmap(one)(clouds, masks, centres, keys)
+
+
+def build_observation(clouds: jax.Array, cloud_masks: jax.Array, proprio: jax.Array,
+                      flow: jax.Array, flow_mask: jax.Array, offset: jax.Array, key: jax.Array,
+                      cfg: FCrPConfig, norm: Optional[nz.Normalizer] = None,
+                      train: bool = False) -> PolicyObs:
+    """One observation from raw world-frame data.
+
+    clouds (3, N, C) xyz first, metres, world; cloud_masks (3, N); proprio (3, 3, 3) world
+    gripper centre + fingertips per state; flow (Q, T, 3) world trajectory positions predicted
+    at s_f, flow_mask (Q,); offset () int t - f; key: crop subsampling and MP; train: apply MP
+    (zero every cloud with probability ``cfg.mask_point_cloud_p``). ``norm``: fitted normaliser
+    with fields points/proprio/flow (None = raw, used to fit it).
+    """
+    if clouds.shape[0] != N_STATES or proprio.shape[:1] != (N_STATES,):
+        raise ValueError(f"build_observation: expected {N_STATES} states (s_f, s_t-1, s_t), got "
+                         f"clouds {clouds.shape} proprio {proprio.shape}")
+    k_crop, k_mp = jax.random.split(key)
+    ref = reference_point(proprio, cfg)
+    keep = slice(N_STATES - cfg.n_obs_states, N_STATES)
+    points, pmask = _crop_states(clouds[keep], cloud_masks[keep], proprio[keep, 0], k_crop, cfg)
+    prop = proprio[keep] - ref
+    traj = jnp.where(flow_mask[:, None, None], flow - ref, 0.0)
+    if norm is not None:
+        points = jnp.where(pmask[..., None], nz.normalize(norm, "points", points), 0.0)
+        prop = nz.normalize(norm, "proprio", prop)
+        traj = jnp.where(flow_mask[:, None, None], nz.normalize(norm, "flow", traj), 0.0)
+    if train and cfg.mask_point_cloud_p > 0:
+        # MP: the entire cloud of every state replaced by zeros (the mask is kept).
+        drop = jax.random.bernoulli(k_mp, cfg.mask_point_cloud_p)
+        points = jnp.where(drop, 0.0, points)
+    return PolicyObs(points=points, points_mask=pmask,
+                     proprio=prop.reshape(prop.shape[0], -1),
+                     flow=traj, flow_mask=flow_mask,
+                     exec_mask=execution_mask(offset, cfg.horizon))
+
+
+def build_batch(clouds, cloud_masks, proprio, flow, flow_mask, offset, key, cfg: FCrPConfig,
+                norm: Optional[nz.Normalizer] = None, train: bool = False) -> PolicyObs:
+    """``build_observation`` vmapped over a leading batch axis of every array (one key)."""
+    keys = jax.random.split(key, clouds.shape[0])
+    return jax.vmap(lambda c, m, p, f, fm, o, k: build_observation(
+        c, m, p, f, fm, o, k, cfg, norm, train))(clouds, cloud_masks, proprio, flow, flow_mask,
+                                                  offset, keys)
+
+
+def relative_actions(actions: jax.Array, proprio: jax.Array, cfg: FCrPConfig) -> jax.Array:
+    """(H, A) absolute [gripper target xyz, command...] -> xyz relative to the s_f gripper."""
+    ref = reference_point(proprio, cfg)
+    return actions.at[..., :3].add(-ref)
+
+
+def absolute_actions(actions: jax.Array, proprio: jax.Array, cfg: FCrPConfig) -> jax.Array:
+    """Inverse of ``relative_actions``: (H, A) with world gripper targets."""
+    ref = reference_point(proprio, cfg)
+    return actions.at[..., :3].add(ref)
