@@ -1,0 +1,277 @@
+"""SFCr training: L1 flow loss, held-out ADE/FDE evaluation and the ``sfcrp train-flow`` command.
+
+Batches (host-local numpy, leading axis B):
+  cloud (B,N,7) f32, cloud_mask (B,N) bool, query (B,Nq,3) f32 starts F_0 (m),
+  query_mask (B,Nq) bool, target (B,Nq,T,3) f32 absolute F_1..F_T (m), target_mask (B,Nq,T) bool,
+  task_id (B,) int32.
+Evaluation samples (held-out robot windows) carry every track instead of chosen queries:
+  cloud, cloud_mask, tracks (S,M,T+1,3) f32 from the flow-state frame, track_visible (S,M,T+1),
+  task_id (S,), gripper (S,3) gripper centre at the flow-state frame (m).
+"""
+from __future__ import annotations
+
+import sys
+from functools import partial
+from pathlib import Path
+from typing import Iterator, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sfcrp_jax import flow
+from sfcrp_jax.config import Config, ConfigError, SFCrConfig
+from sfcrp_jax.nn.sfcr import init_sfcr, sfcr_offsets
+from sfcrp_jax.train import sharding
+from sfcrp_jax.train.loop import NonFiniteLossError, run_training
+from sfcrp_jax.train.optim import lr_schedule, make_optimizer
+from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
+
+TRAIN_KEYS = ("cloud", "cloud_mask", "query", "query_mask", "target", "target_mask", "task_id")
+
+
+# ----------------------------------------------------------------------------- loss
+def batched_offsets(params, batch, config: SFCrConfig, train: bool = False, key=None):
+    """(B,Nq,T,3) predicted offsets for a batch; one group-drop key per sample when training."""
+    keys = jax.random.split(key, batch["cloud"].shape[0]) if key is not None else None
+    fn = partial(sfcr_offsets, config=config, train=train)
+    args = (batch["cloud"], batch["cloud_mask"], batch["query"], batch["query_mask"],
+            batch["task_id"])
+    if keys is None:
+        return jax.vmap(fn, in_axes=(None, 0, 0, 0, 0, 0))(params, *args)
+    return jax.vmap(lambda *a: fn(*a[:-1], key=a[-1]),
+                    in_axes=(None, 0, 0, 0, 0, 0, 0))(params, *args, keys)
+
+
+def flow_loss(params, batch, key, *, config: SFCrConfig):
+    """Mean L1 over xyz of offsets ``F_i - F_0`` at valid (query, step); metrics in cm."""
+    pred = batched_offsets(params, batch, config, train=True, key=key)
+    target = batch["target"] - batch["query"][:, :, None, :]
+    valid = batch["target_mask"] & batch["query_mask"][:, :, None]
+    l1 = jnp.sum(jnp.where(valid[..., None], jnp.abs(pred - target), 0.0))
+    loss = l1 / jnp.maximum(3 * jnp.sum(valid), 1)
+    sums = flow.displacement_sums(pred, target, valid)
+    return loss, {"ade_cm": flow.ade_fde(sums)["ade_cm"]}
+
+
+def build_flow_training(cfg: Config, mesh):
+    """(initial TrainState, jitted step) for ``cfg`` on ``mesh``."""
+    check_flow_config(cfg)
+    tc = cfg.flow_train
+    params = init_sfcr(jax.random.PRNGKey(tc.seed), cfg.sfcr, cfg.data.n_points,
+                       cfg.data.n_queries)
+    tx = make_optimizer(tc.optim, tc.steps)
+    state = create_train_state(params, tx, tc.seed + 1, use_ema=tc.ema)
+    step = make_train_step(partial(flow_loss, config=cfg.sfcr), tx, lr_schedule(tc.optim, tc.steps),
+                           ema=tc.optim if tc.ema else None)
+    return state, sharding.jit_step(step, mesh)
+
+
+def check_flow_config(cfg: Config) -> None:
+    if cfg.sfcr.horizon != cfg.data.horizon:
+        raise ConfigError(f"sfcr.horizon={cfg.sfcr.horizon} must equal data.horizon="
+                          f"{cfg.data.horizon} (the flow target length T)")
+    if cfg.sfcr.n_groups > cfg.data.n_points or cfg.sfcr.group_size > cfg.data.n_points:
+        raise ConfigError(f"sfcr.n_groups/group_size must not exceed data.n_points="
+                          f"{cfg.data.n_points}")
+
+
+# ----------------------------------------------------------------------------- evaluation
+@partial(jax.jit, static_argnames=("config", "qcfg", "n_random"))
+def eval_predictions(params, samples, key, *, config: SFCrConfig, qcfg, n_random: int):
+    """Random and in-box query predictions for a chunk of evaluation samples.
+
+    Returns {"random"|"box": (query (S,Q,3), qmask (S,Q), pred (S,Q,T,3) abs, target
+    (S,Q,T,3) abs, valid (S,Q,T))}.
+    """
+    s = samples["cloud"].shape[0]
+    k_rand, k_box = jax.random.split(key)
+    usable = samples["track_visible"][:, :, 0] & jnp.any(samples["track_visible"][:, :, 1:], -1)
+    starts = samples["tracks"][:, :, 0]
+    idx_r, qm_r = jax.vmap(partial(flow.random_queries, n_queries=n_random))(
+        jax.random.split(k_rand, s), usable)
+    idx_b, qm_b = jax.vmap(partial(flow.box_track_queries, qcfg=qcfg))(
+        jax.random.split(k_box, s), starts, usable, samples["gripper"])
+
+    def run(idx, qmask):
+        take = jax.vmap(lambda a, i: a[i])
+        tracks, vis = take(samples["tracks"], idx), take(samples["track_visible"], idx)
+        batch = {"cloud": samples["cloud"], "cloud_mask": samples["cloud_mask"],
+                 "query": tracks[:, :, 0], "query_mask": qmask, "task_id": samples["task_id"]}
+        off = batched_offsets(params, batch, config)
+        pred = tracks[:, :, :1] + off
+        return batch["query"], qmask, pred, tracks[:, :, 1:], vis[:, :, 1:] & qmask[..., None]
+
+    return {"random": run(idx_r, qm_r), "box": run(idx_b, qm_b)}
+
+
+def make_flow_eval(cfg: Config, samples: dict, workdir: Path | str, chunk: int = 16):
+    """``eval_fn(state, step)``: ADE/FDE (m, cm) for random and in-box queries on ``samples``
+    (evaluation format, see module doc) and a PNG of the first ``plot_samples`` predictions."""
+    n = len(samples["task_id"])
+    tc = cfg.flow_train
+
+    def eval_fn(state: TrainState, step: int) -> dict:
+        params = state.ema_params if tc.ema else state.params
+        key = jax.random.PRNGKey(tc.seed + 7)
+        totals: dict = {}
+        first = None
+        for lo in range(0, n, chunk):
+            part = {k: v[lo:lo + chunk] for k, v in samples.items()}
+            out = eval_predictions(params, part, jax.random.fold_in(key, lo), config=cfg.sfcr,
+                                   qcfg=cfg.query, n_random=cfg.data.n_queries)
+            out = jax.device_get(out)
+            first = out if first is None else first
+            for kind, (_, _, pred, target, valid) in out.items():
+                sums = jax.device_get(flow.displacement_sums(pred, target, valid))
+                acc = totals.setdefault(kind, {k: 0.0 for k in sums})
+                for k, v in sums.items():
+                    acc[k] += float(v)
+        metrics = {}
+        for kind, sums in totals.items():
+            for k, v in flow.ade_fde({k: jnp.asarray(v) for k, v in sums.items()}).items():
+                metrics[f"{kind}_{k}"] = float(v)
+        if tc.plot_samples > 0 and jax.process_index() == 0:
+            from sfcrp_jax.viz import plot_flows
+
+            m = min(tc.plot_samples, n)
+            q, qm, pred, target, _ = first["random"]
+            plot_flows(Path(workdir) / "plots" / f"flow_step{step:07d}.png",
+                       samples["cloud"][:m], samples["cloud_mask"][:m], q[:m], pred[:m],
+                       target[:m], qm[:m], titles=[f"step {step} sample {i}" for i in range(m)])
+        return metrics
+
+    return eval_fn
+
+
+# ----------------------------------------------------------------------------- synthetic data
+def synthetic_flow_scenes(n_scenes: int, n_points: int, horizon: int, n_tasks: int,
+                          seed: int = 0, pad_fraction: float = 0.1) -> dict:
+    """Scenes whose points move with known rigid motions, in evaluation format (numpy).
+
+    Each scene: a static table (grey, z = 0), a cube (random colour) and a gripper above it
+    (flag 1) at a random place; the cube and gripper move together rigidly, by a rotation about
+    the vertical axis through the cube centre plus a translation, both set by the task id.
+    Every point is a track; the last ``pad_fraction`` of the points are padding.
+    """
+    rng = np.random.default_rng(seed)
+    n_valid = int(round(n_points * (1 - pad_fraction)))
+    n_table, n_cube = int(0.55 * n_valid), int(0.3 * n_valid)
+    n_grip = n_valid - n_table - n_cube
+    task_rate = rng.uniform(-0.25, 0.25, n_tasks)  # rad per step
+    task_vel = rng.uniform(-0.03, 0.03, (n_tasks, 3)) + np.array([0.0, 0.0, 0.02])  # m per step
+    out = {k: [] for k in ("cloud", "cloud_mask", "tracks", "track_visible", "task_id", "gripper")}
+    for _ in range(n_scenes):
+        task = rng.integers(n_tasks)
+        centre = np.array([*rng.uniform(-0.15, 0.15, 2), 0.05])
+        table = np.c_[rng.uniform(-0.3, 0.3, (n_table, 2)), np.zeros(n_table)]
+        cube = centre + rng.uniform(-0.05, 0.05, (n_cube, 3))
+        grip = centre + np.array([0, 0, 0.09]) + rng.uniform(-0.03, 0.03, (n_grip, 3))
+        xyz = np.concatenate([table, cube, grip])
+        rgb = np.concatenate([np.full((n_table, 3), 0.5), np.tile(rng.uniform(0, 1, 3), (n_cube, 1)),
+                              np.tile([0.2, 0.2, 0.8], (n_grip, 1))])
+        flag = np.r_[np.zeros(n_table + n_cube), np.ones(n_grip)]
+        moving = np.r_[np.zeros(n_table, bool), np.ones(n_cube + n_grip, bool)]
+        steps = np.arange(horizon + 1)
+        ang = task_rate[task] * steps
+        c, s = np.cos(ang), np.sin(ang)
+        rel = xyz - centre
+        rot = np.stack([c[:, None] * rel[:, 0] - s[:, None] * rel[:, 1],
+                        s[:, None] * rel[:, 0] + c[:, None] * rel[:, 1],
+                        np.broadcast_to(rel[:, 2], (horizon + 1, n_valid))], -1)
+        moved = centre + rot + steps[:, None, None] * task_vel[task]
+        tracks = np.where(moving[None, :, None], moved, xyz[None]).transpose(1, 0, 2)
+        cloud = np.zeros((n_points, 7), np.float32)
+        cloud[:n_valid] = np.c_[xyz, rgb, flag]
+        full_tracks = np.zeros((n_points, horizon + 1, 3), np.float32)
+        full_tracks[:n_valid] = tracks
+        mask = np.arange(n_points) < n_valid
+        out["cloud"].append(cloud)
+        out["cloud_mask"].append(mask)
+        out["tracks"].append(full_tracks)
+        out["track_visible"].append(np.repeat(mask[:, None], horizon + 1, 1))
+        out["task_id"].append(np.int32(task))
+        out["gripper"].append(centre + np.array([0, 0, 0.09]))
+    dtypes = {"cloud_mask": bool, "track_visible": bool, "task_id": np.int32}
+    return {k: np.stack(v).astype(dtypes.get(k, np.float32)) for k, v in out.items()}
+
+
+def training_samples(scenes: dict, n_queries: int, threshold: float, seed: int = 0) -> list[dict]:
+    """Training samples (one per scene) with the paper's moving/static query split (jax)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(scenes["task_id"]))
+    usable = jnp.asarray(scenes["track_visible"][:, :, 0])
+    idx, qmask, _ = jax.vmap(partial(flow.select_queries, n_queries=n_queries,
+                                     threshold=threshold))(
+        keys, jnp.asarray(scenes["tracks"]), jnp.asarray(scenes["track_visible"]), usable)
+    idx, qmask = np.asarray(idx), np.asarray(qmask)
+    take = lambda a: np.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), 1)
+    tracks, vis = take(scenes["tracks"]), take(scenes["track_visible"])
+    batch = {"cloud": scenes["cloud"], "cloud_mask": scenes["cloud_mask"],
+             "query": tracks[:, :, 0], "query_mask": qmask, "target": tracks[:, :, 1:],
+             "target_mask": vis[:, :, 1:] & qmask[..., None], "task_id": scenes["task_id"]}
+    return [{k: v[i] for k, v in batch.items()} for i in range(len(qmask))]
+
+
+def grain_batches(samples: list[dict], batch_size: int, seed: int) -> Iterator:
+    """Shuffled, repeated grain iterator over in-memory samples (has get_state/set_state)."""
+    import grain
+
+    ds = grain.MapDataset.source(samples).shuffle(seed=seed).repeat().batch(
+        batch_size, drop_remainder=True)
+    return iter(ds.to_iter_dataset())
+
+
+# ----------------------------------------------------------------------------- run + CLI
+def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = None,
+               workdir: Optional[str] = None, resume: bool = False, mesh=None) -> TrainState:
+    """Train SFCr on ``batches`` (host-local numpy batches of ``data.batch_size / processes``)."""
+    sharding.maybe_initialize_distributed()
+    mesh = mesh if mesh is not None else sharding.make_mesh()
+    sharding.check_batch_size(cfg.data.batch_size, mesh)
+    workdir = Path(workdir or cfg.flow_train.workdir)
+    state, step = build_flow_training(cfg, mesh)
+    eval_fn = make_flow_eval(cfg, eval_samples, workdir) if eval_samples is not None else None
+    return run_training(cfg=cfg.flow_train, workdir=workdir, state=state, step_fn=step,
+                        batches=batches, mesh=mesh, resume=resume, eval_fn=eval_fn, config=cfg,
+                        desc="train-flow")
+
+
+def _run(args) -> int:
+    from sfcrp_jax.config import load_config, replace
+
+    cfg = load_config(args.preset, args.overrides)
+    if args.workdir:
+        cfg = replace(cfg, **{"flow_train.workdir": args.workdir})
+    local_batch = cfg.data.batch_size // jax.process_count()
+    if args.synthetic:
+        scenes = synthetic_flow_scenes(args.synthetic, cfg.data.n_points, cfg.data.horizon,
+                                       cfg.sfcr.n_tasks, seed=cfg.data.seed)
+        batches = grain_batches(training_samples(scenes, cfg.data.n_queries,
+                                                 cfg.data.static_threshold, cfg.data.seed),
+                                local_batch, cfg.data.seed)
+        held = synthetic_flow_scenes(max(cfg.flow_train.eval_samples, 1), cfg.data.n_points,
+                                     cfg.data.horizon, cfg.sfcr.n_tasks, seed=cfg.data.seed + 1)
+    else:
+        from sfcrp_jax.flow_data import flow_eval_samples, flow_train_batches
+
+        batches = flow_train_batches(cfg, local_batch)
+        held = flow_eval_samples(cfg)
+    try:
+        train_flow(cfg, batches, held, resume=args.resume)
+    except NonFiniteLossError as e:
+        print(f"sfcrp train-flow: {e}", file=sys.stderr)
+        return 3
+    return 0
+
+
+def register(sub) -> None:
+    from sfcrp_jax.config_cli import add_config_args
+
+    p = sub.add_parser("train-flow", help="train the SFCr scene-flow model")
+    add_config_args(p)
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the latest checkpoint in the run directory")
+    p.add_argument("--workdir", default=None, help="run directory (default flow_train.workdir)")
+    p.add_argument("--synthetic", type=int, default=0, metavar="N",
+                   help="train on N synthetic rigid-motion scenes instead of the dataset")
+    p.set_defaults(func=_run)
