@@ -53,6 +53,12 @@ class DataConfig:
     # Store layout (sfcrp_jax/data/store.py):
     track_chunk_frames: int = 16  # tracks are chunked in blocks of this many frames
     compression_level: int = 3  # Blosc/zstd level of every stored array
+    # Loaders (sfcrp_jax/data/loader.py):
+    target_visible_only: bool = False  # flow targets valid only where the track is visible
+    predicted_flow_key: str = ""  # derived-array key of precomputed SFCr flows; "" = ground truth
+    read_threads: int = 4  # threads gathering samples in each process
+    prefetch_batches: int = 2  # batches buffered per process
+    drop_remainder: bool = True
 
 
 @dataclass(frozen=True)

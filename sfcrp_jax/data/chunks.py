@@ -156,18 +156,20 @@ class ChunkedArray:
         per = self._layout.chunks[self.frame_axis]
         out_shape = list(self.shape)
         out_shape[self.frame_axis] = idx.size
+        if idx.size == 0 or 0 in self.shape:
+            return np.empty(out_shape, dtype=self._layout.dtype)
+        chunk_of = idx // per
+        parts = []
+        for c in np.unique(chunk_of):
+            take = np.flatnonzero(chunk_of == c)
+            parts.append((take, np.take(self._chunk(int(c)), idx[take] - c * per,
+                                        axis=self.frame_axis)))
+        if len(parts) == 1:
+            return parts[0][1]
         out = np.empty(out_shape, dtype=self._layout.dtype)
-        if out.size == 0:
-            return out
-        cache: dict[int, np.ndarray] = {}
-        for j, i in enumerate(idx):
-            c = int(i) // per
-            if c not in cache:
-                cache[c] = self._chunk(c)
-            src = np.take(cache[c], int(i) - c * per, axis=self.frame_axis)
-            dst = [slice(None)] * len(out_shape)
-            dst[self.frame_axis] = j
-            out[tuple(dst)] = src
+        moved = np.moveaxis(out, self.frame_axis, 0)
+        for take, data in parts:
+            moved[take] = np.moveaxis(data, self.frame_axis, 0)
         return out
 
     def window(self, start: Optional[int] = None, stop: Optional[int] = None) -> np.ndarray:

@@ -1,0 +1,148 @@
+"""grain loaders of flow samples (SFCr) and policy samples (FCrP) from the dataset store.
+
+Pipeline (one per JAX process)::
+
+    MapDataset.source(rows (K,2) = (episode index, flow-state frame))
+      .shuffle(seed).repeat(num_epochs)          global shuffle, reshuffled every epoch
+      .random_map(sample, seed)                  rng from (seed, global position): deterministic
+      [process_index::process_count]             sharding by JAX process
+      .to_iter_dataset(ReadOptions(threads))     threaded gathering (I/O + blosc release the GIL)
+      .batch(batch_size // process_count)
+      .mp_prefetch(num_workers)                  worker processes (0 = in-process)
+
+Iterate with ``it = iter(loader)``; ``it.get_state()`` is a JSON-able dict for the training
+checkpoint and ``it.set_state(state)`` on a fresh iterator of the same pipeline (same config,
+seed, workers and processes) continues with exactly the batches that would have come next.
+
+Batches are dicts of numpy arrays with a leading batch axis; layouts are in ``samples``.
+"""
+from __future__ import annotations
+
+import os
+from typing import Optional, Sequence
+
+import grain
+import numpy as np
+
+from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
+from sfcrp_jax.data.samples import (flow_index, flow_sample, policy_index, policy_sample,
+                                    sample_nbytes)
+from sfcrp_jax.data.selection import select_episodes
+from sfcrp_jax.data.store import DatasetReader, EpisodeInfo
+
+__all__ = ["flow_loader", "policy_loader", "process_shard", "batch_nbytes"]
+
+
+class _FlowTransform(grain.transforms.RandomMap):
+    def __init__(self, reader: DatasetReader, cfg: DataConfig):
+        self.reader, self.cfg = reader, cfg
+
+    def random_map(self, row: np.ndarray, rng: np.random.Generator) -> dict:
+        return flow_sample(self.reader, self.reader.episodes[int(row[0])], int(row[1]), rng,
+                           self.cfg)
+
+
+class _PolicyTransform(grain.transforms.RandomMap):
+    def __init__(self, reader: DatasetReader, dcfg: DataConfig, fcfg: FCrPConfig,
+                 qcfg: QueryConfig, flow_key: Optional[str]):
+        self.reader, self.dcfg, self.fcfg, self.qcfg = reader, dcfg, fcfg, qcfg
+        self.flow_key = flow_key
+
+    def random_map(self, row: np.ndarray, rng: np.random.Generator) -> dict:
+        return policy_sample(self.reader, self.reader.episodes[int(row[0])], int(row[1]), rng,
+                             self.dcfg, self.fcfg, self.qcfg, self.flow_key)
+
+
+def process_shard() -> tuple[int, int]:
+    """(jax.process_index(), jax.process_count()); jax is imported only here."""
+    import jax
+
+    return jax.process_index(), jax.process_count()
+
+
+def batch_nbytes(batch: dict) -> int:
+    """Host-to-device bytes of one batch (sum of its arrays)."""
+    return sample_nbytes(batch)
+
+
+def _reader(store: str | os.PathLike | DatasetReader) -> DatasetReader:
+    return store if isinstance(store, DatasetReader) else DatasetReader(store)
+
+
+def _episodes(reader: DatasetReader, cfg: DataConfig,
+              episodes: str | Sequence[EpisodeInfo]) -> list[EpisodeInfo]:
+    if isinstance(episodes, str):
+        split = select_episodes(reader, cfg)
+        if episodes not in ("train", "heldout"):
+            raise ValueError(f"episodes must be 'train', 'heldout' or a list, got {episodes!r}")
+        return list(getattr(split, episodes))
+    return list(episodes)
+
+
+def _pipeline(rows: np.ndarray, transform, cfg: DataConfig, *, what: str,
+              batch_size: Optional[int], seed: Optional[int], num_workers: Optional[int],
+              shard: Optional[tuple[int, int]], shuffle: bool,
+              num_epochs: Optional[int]) -> grain.IterDataset:
+    if len(rows) == 0:
+        raise ValueError(f"{what}: the selected episodes give no samples (check data.tasks, "
+                         "data.embodiments and the episode limits)")
+    index, count = shard if shard is not None else process_shard()
+    batch = cfg.batch_size if batch_size is None else batch_size
+    if batch % count:
+        raise ValueError(f"{what}: global batch size {batch} is not divisible by the "
+                         f"{count} processes")
+    seed = cfg.seed if seed is None else seed
+    workers = cfg.num_workers if num_workers is None else num_workers
+    ds = grain.MapDataset.source(rows)
+    if shuffle:
+        ds = ds.shuffle(seed=seed)
+    ds = ds.repeat(num_epochs).random_map(transform, seed=seed)
+    ds = ds[index::count]
+    local = batch // count
+    it = ds.to_iter_dataset(grain.ReadOptions(
+        num_threads=cfg.read_threads, prefetch_buffer_size=local * cfg.prefetch_batches))
+    it = it.batch(local, drop_remainder=cfg.drop_remainder)
+    if workers > 0:
+        it = it.mp_prefetch(grain.MultiprocessingOptions(
+            num_workers=workers, per_worker_buffer_size=cfg.prefetch_batches))
+    return it
+
+
+def flow_loader(store: str | os.PathLike | DatasetReader, cfg: DataConfig, *,
+                episodes: str | Sequence[EpisodeInfo] = "train",
+                batch_size: Optional[int] = None, seed: Optional[int] = None,
+                num_workers: Optional[int] = None, shard: Optional[tuple[int, int]] = None,
+                shuffle: bool = True, num_epochs: Optional[int] = None) -> grain.IterDataset:
+    """Batches of flow samples; ``batch_size`` (default cfg.batch_size) is the global batch.
+
+    ``episodes``: "train" / "heldout" (``selection.select_episodes``) or explicit infos.
+    ``shard`` = (index, count), default the JAX process. ``num_epochs=None`` repeats forever;
+    evaluation passes ``shuffle=False, num_epochs=1``.
+    """
+    reader = _reader(store)
+    rows = flow_index(_episodes(reader, cfg, episodes), cfg)
+    return _pipeline(rows, _FlowTransform(reader, cfg), cfg, what="flow loader",
+                     batch_size=batch_size, seed=seed, num_workers=num_workers, shard=shard,
+                     shuffle=shuffle, num_epochs=num_epochs)
+
+
+def policy_loader(store: str | os.PathLike | DatasetReader, cfg: DataConfig,
+                  fcfg: FCrPConfig, qcfg: QueryConfig, *,
+                  flow_key: Optional[str] = None,
+                  episodes: str | Sequence[EpisodeInfo] = "train",
+                  batch_size: Optional[int] = None, seed: Optional[int] = None,
+                  num_workers: Optional[int] = None, shard: Optional[tuple[int, int]] = None,
+                  shuffle: bool = True, num_epochs: Optional[int] = None) -> grain.IterDataset:
+    """Batches of policy samples from robot episodes (others are skipped).
+
+    ``flow_key``: derived-array key of predicted flows (PF); None = cfg.predicted_flow_key,
+    "" = ground-truth in-box tracks. With a key, only frames that have a predicted flow are
+    flow states. Other arguments as ``flow_loader``.
+    """
+    reader = _reader(store)
+    key = cfg.predicted_flow_key if flow_key is None else flow_key
+    rows = policy_index(reader, _episodes(reader, cfg, episodes), key or None)
+    return _pipeline(rows, _PolicyTransform(reader, cfg, fcfg, qcfg, key or None), cfg,
+                     what="policy loader", batch_size=batch_size, seed=seed,
+                     num_workers=num_workers, shard=shard, shuffle=shuffle,
+                     num_epochs=num_epochs)

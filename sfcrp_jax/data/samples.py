@@ -1,0 +1,246 @@
+"""Training samples gathered from the store (numpy only): flow samples (SFCr), policy samples (FCrP).
+
+Per-sample CPU work is gathering and padding only; cropping, FPS and kNN run on the accelerator.
+Every sample is a dict of fixed-shape arrays (pad + boolean mask), so a batch is ``np.stack``.
+
+Flow sample at flow-state frame f (N = DataConfig.n_points, Nq = n_queries, T = horizon,
+s = frame_stride):
+  points (N,7) f32, points_mask (N,) bool            the scene cloud of frame f
+  query_points (Nq,3) f32                            F_0: track positions at f (world, m)
+  targets (Nq,T,3) f32                               F_i - F_0 at frames f + i*s, i = 1..T
+  target_mask (Nq,T) bool                            query valid and frame inside the episode
+                                                     (and, with target_visible_only, visible)
+  query_mask (Nq,) bool, query_moving (Nq,) bool     padding / moving (width >= threshold)
+  task_id, embodiment (0 robot, 1 human), episode, frame: () int32
+  gripper (3,) f32, has_gripper () bool              proprio[f, 0] (robot); zeros for human
+
+Policy sample at flow state f and current state t, 0 <= t - f < FCrPConfig.max_offset, t >= 1
+(H = FCrPConfig.horizon, Q = QueryConfig.max_queries):
+  points (3,N,7) f32, points_mask (3,N) bool         raw clouds of (s_f, s_{t-1}, s_t)
+  proprio (3,3,3) f32                                gripper centre + 2 fingertips per state
+  flow_start (Q,3) f32, flow (Q,T,3) f32,            the flow at s_f as start points and
+  flow_mask (Q,) bool                                  displacements F_i - F_0 (SFCr's output)
+  action (H,A) f32, action_mask (H,) bool            stored actions f..f+H-1, the last repeated
+  offset, task_id, episode: () int32; frames (3,) int32 = (f, t-1, t)
+The ground-truth flow takes the tracks visible at f that start inside the box of half extent
+QueryConfig.box_half_extent around the s_f gripper (a random subset of at most Q), frames past
+the episode end repeating the last frame (the scene is at rest after the demonstration). A
+predicted flow is read from derived arrays (store.PREDICTED_FLOW_LAYOUT) under ``flow_key``.
+Every position stays in the world frame: centring on the gripper happens on the accelerator.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
+from sfcrp_jax.data.errors import StoreError
+from sfcrp_jax.data.store import DatasetReader, EpisodeInfo
+
+EMBODIMENT_IDS = {"robot": 0, "human": 1}
+
+
+# ----------------------------------------------------------------------------- indices
+def flow_frames(info: EpisodeInfo, cfg: DataConfig) -> np.ndarray:
+    """Flow-state frames of an episode: those with at least one future target frame."""
+    return np.arange(max(0, info.n_frames - cfg.frame_stride), dtype=np.int32)
+
+
+def policy_frames(reader: DatasetReader, info: EpisodeInfo,
+                  flow_key: Optional[str] = None) -> np.ndarray:
+    """Flow-state frames usable for policy samples (robot episodes with >= 2 frames)."""
+    if info.action_dim == 0 or not info.has_proprio or info.n_frames < 2:
+        return np.zeros(0, np.int32)
+    if flow_key:
+        return reader.read_derived(info, flow_key, "frames").astype(np.int32)
+    return np.arange(info.n_frames, dtype=np.int32)
+
+
+def _index(pairs: list[np.ndarray]) -> np.ndarray:
+    if not pairs:
+        return np.zeros((0, 2), np.int32)
+    return np.concatenate(pairs).astype(np.int32)
+
+
+def flow_index(episodes: list[EpisodeInfo], cfg: DataConfig) -> np.ndarray:
+    """(K, 2) int32 rows (episode index, flow-state frame) of every flow sample."""
+    return _index([np.stack([np.full(len(fr), e.index), fr], 1)
+                   for e in episodes if len(fr := flow_frames(e, cfg))])
+
+
+def policy_index(reader: DatasetReader, episodes: list[EpisodeInfo],
+                 flow_key: Optional[str] = None) -> np.ndarray:
+    """(K, 2) int32 rows (episode index, flow-state frame) of every policy sample."""
+    return _index([np.stack([np.full(len(fr), e.index), fr], 1)
+                   for e in episodes if len(fr := policy_frames(reader, e, flow_key))])
+
+
+# ----------------------------------------------------------------------------- helpers
+def fit_points(points: np.ndarray, mask: np.ndarray, n: int,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(..., N0, C), (..., N0) -> (..., n, C), (..., n): zero padding, or a random subset
+    preferring valid points when N0 > n."""
+    n0 = points.shape[-2]
+    if n0 == n:
+        return points, mask
+    if n0 < n:
+        pad = [(0, 0)] * points.ndim
+        pad[-2] = (0, n - n0)
+        return np.pad(points, pad), np.pad(mask, pad[:-1])
+    order = np.argsort(-(mask + rng.random(mask.shape)), axis=-1)[..., :n]
+    return (np.take_along_axis(points, order[..., None], axis=-2),
+            np.take_along_axis(mask, order, axis=-1))
+
+
+def static_tracks(tracks: np.ndarray, threshold: float) -> np.ndarray:
+    """(M, W, 3) -> (M,) bool: trajectory width (max pairwise distance) below ``threshold``.
+
+    Exact; the bounding box settles most tracks (width >= its largest side and <= its
+    diagonal), pairwise distances are computed only for the rest.
+    """
+    ext = tracks.max(1) - tracks.min(1)
+    static = np.linalg.norm(ext, axis=-1) < threshold
+    unsure = np.flatnonzero(~static & (ext.max(-1) < threshold))
+    if unsure.size:
+        tr = tracks[unsure]
+        d2 = np.sum((tr[:, :, None] - tr[:, None]) ** 2, -1).max((1, 2))
+        static[unsure] = d2 < threshold ** 2
+    return static
+
+
+def select_moving_static(moving: np.ndarray, n_queries: int,
+                         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's query mix over candidates with ``moving`` (M,) flags.
+
+    p_m ~ U(0,1); round(p_m * Nq) moving and the rest static; a short kind is filled with the
+    other, and with fewer than Nq candidates the tail is padding. Returns idx (Nq,) int into
+    the candidates (random order, then padding 0) and the query mask (Nq,).
+    """
+    mov, sta = np.flatnonzero(moving), np.flatnonzero(~moving)
+    n_mov = int(np.round(rng.random() * n_queries))
+    n_mov = min(max(n_mov, n_queries - sta.size), mov.size)
+    n_sta = min(n_queries - n_mov, sta.size)
+    chosen = np.concatenate([rng.choice(mov, n_mov, replace=False),
+                             rng.choice(sta, n_sta, replace=False)])
+    rng.shuffle(chosen)
+    return np.pad(chosen, (0, n_queries - chosen.size)), np.arange(n_queries) < chosen.size
+
+
+def _future_frames(f: int, n_frames: int, horizon: int, stride: int):
+    frames = f + stride * np.arange(horizon + 1)
+    return np.minimum(frames, n_frames - 1), frames <= n_frames - 1
+
+
+def _frames_of(reader: DatasetReader, info: EpisodeInfo, name: str,
+               frames: np.ndarray) -> np.ndarray:
+    """Field ``name`` at ``frames`` (repeats allowed), reading each distinct frame once."""
+    uniq, inv = np.unique(frames, return_inverse=True)
+    axis = 1 if name in ("tracks", "track_visible") else 0
+    return np.take(reader.read_frames(info, name, uniq), inv, axis=axis)
+
+
+def _rows(arr: np.ndarray, idx: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``arr[idx]`` where ``mask``, zeros elsewhere (idx may be anything where not mask)."""
+    out = np.zeros((idx.size,) + arr.shape[1:], arr.dtype)
+    out[mask] = arr[idx[mask]]
+    return out
+
+
+# ----------------------------------------------------------------------------- samples
+def flow_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random.Generator,
+                cfg: DataConfig) -> dict[str, np.ndarray]:
+    """The SFCr training sample at flow-state frame ``f`` (layout in the module docstring)."""
+    nq, horizon = cfg.n_queries, cfg.horizon
+    pts = reader.read_frames(info, "points", [f])[0]
+    pmask = reader.read_frames(info, "points_mask", [f])[0]
+    pts, pmask = fit_points(pts, pmask, cfg.n_points, rng)
+    frames, in_range = _future_frames(f, info.n_frames, horizon, cfg.frame_stride)
+    cand = np.flatnonzero(reader.read_frames(info, "track_visible", [f])[:, 0])
+    window = _frames_of(reader, info, "tracks", frames)[cand]  # (C, T+1, 3)
+    moving = ~static_tracks(window[:, :int(in_range.sum())], cfg.static_threshold)
+    idx, qmask = select_moving_static(moving, nq, rng)
+    traj = _rows(window, idx, qmask)
+    tmask = qmask[:, None] & in_range[None, 1:]
+    if cfg.target_visible_only:
+        vis = _frames_of(reader, info, "track_visible", frames)[cand]
+        tmask &= _rows(vis, idx, qmask)[:, 1:]
+    start = traj[:, 0]
+    targets = np.where(tmask[..., None], traj[:, 1:] - traj[:, :1], 0.0).astype(np.float32)
+    robot = info.has_proprio
+    gripper = (reader.read_frames(info, "proprio", [f])[0, 0] if robot
+               else np.zeros(3, np.float32))
+    return {
+        "points": pts, "points_mask": pmask,
+        "query_points": start, "targets": targets, "target_mask": tmask,
+        "query_mask": qmask, "query_moving": _rows(moving, idx, qmask),
+        "task_id": np.int32(info.task_id), "embodiment": np.int32(EMBODIMENT_IDS[info.embodiment]),
+        "gripper": gripper.astype(np.float32), "has_gripper": np.bool_(robot),
+        "episode": np.int32(info.index), "frame": np.int32(f),
+    }
+
+
+def _predicted_flow(reader: DatasetReader, info: EpisodeInfo, f: int, key: str, q: int,
+                    horizon: int):
+    rows = reader.read_derived(info, key, "frames")
+    r = int(np.searchsorted(rows, f))
+    if r >= rows.size or rows[r] != f:
+        raise StoreError(f"episode {info.name}: derived flow {key!r} has no row for frame {f}")
+    start = reader.read_derived_rows(info, key, "flow_start", [r])[0]
+    flow = reader.read_derived_rows(info, key, "flow", [r])[0]
+    mask = reader.read_derived_rows(info, key, "flow_mask", [r])[0]
+    qp = start.shape[0]
+    if flow.shape != (qp, horizon, 3) or qp > q:
+        raise StoreError(f"episode {info.name}: derived flow {key!r} row has shape {flow.shape}; "
+                         f"expected (Q <= {q}, {horizon}, 3)")
+    pad = q - qp
+    return (np.pad(start, ((0, pad), (0, 0))), np.pad(flow, ((0, pad), (0, 0), (0, 0))),
+            np.pad(mask, (0, pad)))
+
+
+def _truth_flow(reader: DatasetReader, info: EpisodeInfo, f: int, gripper: np.ndarray,
+                rng: np.random.Generator, dcfg: DataConfig, qcfg: QueryConfig):
+    q = qcfg.max_queries
+    frames, _ = _future_frames(f, info.n_frames, dcfg.horizon, dcfg.frame_stride)
+    window = _frames_of(reader, info, "tracks", frames)
+    visible = reader.read_frames(info, "track_visible", [f])[:, 0]
+    inside = np.all(np.abs(window[:, 0] - gripper) <= qcfg.box_half_extent, axis=-1)
+    cand = np.flatnonzero(visible & inside)
+    chosen = rng.permutation(cand)[:q]
+    mask = np.arange(q) < chosen.size
+    traj = _rows(window, np.pad(chosen, (0, q - chosen.size)), mask)
+    return traj[:, 0], traj[:, 1:] - traj[:, :1], mask
+
+
+def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random.Generator,
+                  dcfg: DataConfig, fcfg: FCrPConfig, qcfg: QueryConfig,
+                  flow_key: Optional[str] = None) -> dict[str, np.ndarray]:
+    """The FCrP training sample for flow state ``f`` and a random current state t."""
+    n = info.n_frames
+    lo, hi = max(f, 1), min(f + fcfg.max_offset - 1, n - 1)
+    t = int(rng.integers(lo, hi + 1))
+    states = np.array([f, t - 1, t], np.int32)
+    pts = reader.read_frames(info, "points", states)
+    pmask = reader.read_frames(info, "points_mask", states)
+    pts, pmask = fit_points(pts, pmask, dcfg.n_points, rng)
+    proprio = reader.read_frames(info, "proprio", states)
+    if flow_key:
+        start, flow, fmask = _predicted_flow(reader, info, f, flow_key, qcfg.max_queries,
+                                             dcfg.horizon)
+    else:
+        start, flow, fmask = _truth_flow(reader, info, f, proprio[0, 0], rng, dcfg, qcfg)
+    act_frames = f + np.arange(fcfg.horizon)
+    action = reader.read_frames(info, "action", np.minimum(act_frames, n - 1))
+    return {
+        "points": pts, "points_mask": pmask, "proprio": proprio,
+        "flow_start": start.astype(np.float32), "flow": flow.astype(np.float32),
+        "flow_mask": fmask,
+        "action": action, "action_mask": act_frames <= n - 1,
+        "offset": np.int32(t - f), "frames": states,
+        "task_id": np.int32(info.task_id), "episode": np.int32(info.index),
+    }
+
+
+def sample_nbytes(sample: dict[str, np.ndarray]) -> int:
+    """Bytes of one sample (or batch) as it crosses to the device."""
+    return int(sum(np.asarray(v).nbytes for v in sample.values()))
