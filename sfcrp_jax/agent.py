@@ -1,0 +1,195 @@
+"""Deploy-time SFCrP runner: flow cadence, skip-near-grasp, flow-state-action alignment.
+
+The core is a pure, jittable ``agent_step(state, obs, key) -> (state, action, info)`` built by
+``make_agent_step(flow_fn, plan_fn, cfg)`` over two model functions:
+
+- ``flow_fn(cloud (N, C), mask (N,), proprio (3, 3), task_id, key) -> (flow (Q, T, 3), mask (Q,))``
+  world trajectories predicted at the current state (SFCr with in-box grid queries);
+- ``plan_fn(raw, key) -> (H, A)`` absolute actions from one raw policy sample (the dict of
+  ``sfcrp_jax.policy`` without the batch axis: clouds/cloud_masks/proprio of (s_f, s_{t-1}, s_t),
+  flow, flow_mask, offset = t - f).
+
+Per control step t: the flow is re-predicted every ``flow_every`` steps (and at t = 0) unless the
+current plan closes the gripper within the next ``skip_window`` steps (skip-near-grasp, allowed only
+while the offset t - f stays inside the trained range until the next check); the policy re-plans
+every ``n_action`` steps with the newest flow and the offset t - f, the plan being the H actions
+from s_f; the action returned is the plan's entry for step t (absolute gripper target + command).
+Without flow (DP3 baseline) the "flow state" is s_{t - fixed_offset}.
+``SFCrPAgent`` wraps it with trained SFCr / FCrP parameters; vmap ``agent_step`` for many envs.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from sfcrp_jax.config import Config, FCrPConfig
+
+FlowFn = Callable[..., tuple[jax.Array, jax.Array]]
+PlanFn = Callable[[dict, jax.Array], jax.Array]
+
+
+class AgentObs(NamedTuple):
+    """What the agent sees each step: cloud (N, C) world, mask (N,), proprio (3, 3) world."""
+
+    cloud: jax.Array
+    mask: jax.Array
+    proprio: jax.Array
+
+
+class AgentState(NamedTuple):
+    """t: () steps taken; flow_step: () f; state_f / prev: AgentObs at s_f and s_{t-1};
+    flow (Q, T, 3) + flow_mask (Q,); plan (H, A) absolute from plan_step; task_id ()."""
+
+    t: jax.Array
+    flow_step: jax.Array
+    state_f: AgentObs
+    prev: AgentObs
+    flow: jax.Array
+    flow_mask: jax.Array
+    plan: jax.Array
+    plan_step: jax.Array
+    task_id: jax.Array
+
+
+def init_state(obs: AgentObs, task_id, n_queries: int, flow_horizon: int,
+               cfg: FCrPConfig) -> AgentState:
+    """Empty state before step 0 (no flow, no plan; the gripper held open)."""
+    zero = jnp.zeros((), jnp.int32)
+    return AgentState(t=zero, flow_step=zero, state_f=obs, prev=obs,
+                      flow=jnp.zeros((n_queries, flow_horizon, 3), jnp.float32),
+                      flow_mask=jnp.zeros((n_queries,), bool),
+                      plan=jnp.zeros((cfg.horizon, cfg.action_dim), jnp.float32),
+                      plan_step=zero, task_id=jnp.asarray(task_id, jnp.int32))
+
+
+def plan_closes_gripper(plan: jax.Array, index: jax.Array, window: int, threshold: float) -> jax.Array:
+    """() bool: the gripper is open at plan[index - 1] and closed somewhere in plan[index:index+window]
+    (indices clipped to the plan)."""
+    h = plan.shape[0]
+    cmds = plan[jnp.clip(index + jnp.arange(window), 0, h - 1), 3]
+    now = plan[jnp.clip(index - 1, 0, h - 1), 3]
+    return (now <= threshold) & jnp.any(cmds > threshold)
+
+
+def flow_due(state: AgentState, cfg: FCrPConfig) -> tuple[jax.Array, jax.Array]:
+    """(predict, skipped) () bools for step ``state.t``: cadence, skip-near-grasp, offset bound."""
+    t = state.t
+    due = (t % cfg.flow_every) == 0
+    near = plan_closes_gripper(state.plan, t - state.plan_step, cfg.skip_window,
+                               cfg.gripper_closed_above)
+    # after a skip, re-plans until the next check use offsets up to t - f + flow_every - n_action
+    in_range = (t - state.flow_step) + cfg.flow_every - cfg.n_action < cfg.max_offset
+    skip = due & (t > 0) & cfg.skip_near_grasp & near & in_range
+    return due & ~skip, skip
+
+
+def make_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -> Callable:
+    """Pure ``agent_step(state, obs, key) -> (state, action (A,), info)``; jit or vmap it.
+
+    info: dict of () arrays predicted_flow, skipped_flow, replanned, offset (t - f at this step).
+    """
+    use_flow = cfg.use_flow
+
+    def agent_step(state: AgentState, obs: AgentObs, key: jax.Array):
+        k_flow, k_plan = jax.random.split(key)
+        prev = jax.tree.map(lambda p, o: jnp.where(state.t == 0, o, p), state.prev, obs)
+        if use_flow:
+            predict, skipped = flow_due(state, cfg)
+
+            def new_flow(s):
+                flow, fmask = flow_fn(obs.cloud, obs.mask, obs.proprio, s.task_id, k_flow)
+                return s._replace(flow=flow.astype(s.flow.dtype), flow_mask=fmask,
+                                  flow_step=s.t, state_f=obs)
+
+            state = jax.lax.cond(predict, new_flow, lambda s: s, state)
+        else:
+            predict = skipped = jnp.zeros((), bool)
+            back = jnp.minimum(state.t, max(cfg.fixed_offset, 0))
+            state = state._replace(flow_step=(state.t - back).astype(jnp.int32),
+                                   state_f=prev if cfg.fixed_offset > 0 else obs)
+        replan = (state.t % cfg.n_action) == 0
+        offset = state.t - state.flow_step
+
+        def new_plan(s):
+            f = s.state_f
+            raw = dict(clouds=jnp.stack([f.cloud, prev.cloud, obs.cloud]),
+                       cloud_masks=jnp.stack([f.mask, prev.mask, obs.mask]),
+                       proprio=jnp.stack([f.proprio, prev.proprio, obs.proprio]),
+                       flow=s.flow, flow_mask=s.flow_mask, offset=offset)
+            plan = plan_fn(raw, k_plan)
+            return s._replace(plan=plan.astype(s.plan.dtype), plan_step=s.flow_step)
+
+        state = jax.lax.cond(replan, new_plan, lambda s: s, state)
+        index = jnp.clip(state.t - state.plan_step, 0, cfg.horizon - 1)
+        action = state.plan[index]
+        info = dict(predicted_flow=predict, skipped_flow=skipped, replanned=replan, offset=offset)
+        return state._replace(t=state.t + 1, prev=obs), action, info
+
+    return agent_step
+
+
+def make_flow_fn(sfcr_params, config: Config, n_crop: Optional[int] = None) -> FlowFn:
+    """SFCr as a ``FlowFn``: grid queries from the box crop around the gripper (``config.query``),
+    one forward pass, absolute trajectories (Q, T, 3) and the query mask."""
+    from sfcrp_jax.flow import box_queries
+    from sfcrp_jax.nn.sfcr import sfcr_apply
+
+    n_crop = n_crop or config.fcrp.n_crop_points
+
+    def flow_fn(cloud, mask, proprio, task_id, key):
+        del key  # SFCr is deterministic at execution
+        queries, qmask = box_queries(cloud, mask, proprio[0], config.query, n_crop)
+        traj = sfcr_apply(sfcr_params, cloud, mask, queries, qmask, task_id, config=config.sfcr)
+        return traj, qmask
+
+    return flow_fn
+
+
+def make_plan_fn(policy_params, norm, config: Config) -> PlanFn:
+    """FCrP as a ``PlanFn`` (one sample, absolute actions)."""
+    from sfcrp_jax.nn.fcrp import FCrPNet
+    from sfcrp_jax.policy import make_act_fn
+
+    act = make_act_fn(FCrPNet(config.fcrp), config.diffusion)
+
+    def plan_fn(raw, key):
+        batch = jax.tree.map(lambda x: jnp.asarray(x)[None], raw)
+        return act(policy_params, norm, batch, key)[0]
+
+    return plan_fn
+
+
+class SFCrPAgent:
+    """Stateful convenience wrapper for one environment (or a vmapped batch via ``step_fn``).
+
+    ``agent = SFCrPAgent(flow_fn, plan_fn, cfg)``; ``agent.reset(obs, task_id)``;
+    ``action = agent.act(obs)`` each control step. ``from_params`` builds it from trained SFCr
+    and FCrP parameters. The jitted pure core is ``agent.step_fn``.
+    """
+
+    def __init__(self, flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig, n_queries: int,
+                 flow_horizon: int, seed: int = 0):
+        self.cfg = cfg
+        self.n_queries, self.flow_horizon = n_queries, flow_horizon
+        self.step_fn = jax.jit(make_agent_step(flow_fn, plan_fn, cfg))
+        self.key = jax.random.PRNGKey(seed)
+        self.state: Optional[AgentState] = None
+        self.last_info: dict[str, Any] = {}
+
+    @classmethod
+    def from_params(cls, sfcr_params, policy_params, norm, config: Config, seed: int = 0):
+        return cls(make_flow_fn(sfcr_params, config), make_plan_fn(policy_params, norm, config),
+                   config.fcrp, config.query.max_queries, config.sfcr.horizon, seed)
+
+    def reset(self, obs: AgentObs, task_id: int = 0) -> None:
+        self.state = init_state(obs, task_id, self.n_queries, self.flow_horizon, self.cfg)
+
+    def act(self, obs: AgentObs) -> jax.Array:
+        """(A,) absolute action for the current step."""
+        if self.state is None:
+            raise RuntimeError("SFCrPAgent.act called before reset(obs, task_id)")
+        self.key, k = jax.random.split(self.key)
+        self.state, action, self.last_info = self.step_fn(self.state, obs, k)
+        return action

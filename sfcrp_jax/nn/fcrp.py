@@ -1,0 +1,58 @@
+"""FCrP network: DP3 point encoder per state + proprio MLP + flow encoder -> FiLM condition of a
+conditional UNet1D that denoises the action sequence (DESIGN.md "FCrP").
+
+``encode(obs) -> cond`` runs once per observation; ``denoise(x, t, cond, exec_mask)`` runs once
+per diffusion step; ``__call__`` chains both (used for init and training).
+"""
+from __future__ import annotations
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from sfcrp_jax.config import FCrPConfig
+from sfcrp_jax.nn.dp3 import MLP, DP3PointEncoder, FlowEncoder
+from sfcrp_jax.nn.unet1d import ConditionalUnet1D
+
+
+class FCrPNet(nn.Module):
+    """Flow- and cropped-point-cloud-conditioned denoiser; switches from ``FCrPConfig``:
+    ``use_point_cloud`` (w/o PC drops the point encoder), ``use_flow`` (DP3 baseline drops the
+    flow encoder), ``use_exec_mask`` (extra input channel), ``bf16`` (bfloat16 compute).
+    """
+
+    cfg: FCrPConfig
+
+    def setup(self):
+        c = self.cfg
+        dtype = jnp.bfloat16 if c.bf16 else jnp.float32
+        if c.use_point_cloud:
+            self.point_encoder = DP3PointEncoder(c.point_dims, c.point_out_dim, dtype)
+        self.proprio_encoder = MLP((c.proprio_dim, c.proprio_dim), dtype)
+        if c.use_flow:
+            self.flow_encoder = FlowEncoder(c.flow_dim, dtype)
+        self.unet = ConditionalUnet1D(c.action_dim, c.down_dims, c.kernel_size, c.n_groups,
+                                      c.step_embed_dim, dtype)
+
+    def encode(self, obs):
+        """PolicyObs with a batch axis -> (B, D) FiLM condition (float32).
+
+        D = S * (point_out_dim * use_point_cloud + proprio_dim) + flow_dim * use_flow.
+        """
+        b = obs.proprio.shape[0]
+        parts = [self.proprio_encoder(obs.proprio)]  # (B, S, proprio_dim)
+        if self.cfg.use_point_cloud:
+            parts.insert(0, self.point_encoder(obs.points, obs.points_mask))
+        cond = jnp.concatenate(parts, axis=-1).reshape(b, -1)
+        if self.cfg.use_flow:
+            cond = jnp.concatenate([cond, self.flow_encoder(obs.flow, obs.flow_mask)], axis=-1)
+        return cond.astype(jnp.float32)
+
+    def denoise(self, x, timesteps, cond, exec_mask):
+        """x (B, H, A) noisy normalised actions, timesteps (B,) or (), cond (B, D),
+        exec_mask (B, H) -> model output (B, H, A) (the clean sample or the noise)."""
+        if self.cfg.use_exec_mask:
+            x = jnp.concatenate([x, exec_mask[..., None].astype(x.dtype)], axis=-1)
+        return self.unet(x, timesteps, cond)
+
+    def __call__(self, x, timesteps, obs):
+        return self.denoise(x, timesteps, self.encode(obs), obs.exec_mask)

@@ -1,0 +1,113 @@
+"""FCrP as pure functions: parameter init, the denoising loss, action sampling and the one-call
+raw-observation -> absolute-action function used by the agent, the evaluator and the benchmark.
+
+A raw policy batch is a dict of arrays with a leading batch axis B:
+  clouds (B, 3, N, C) world clouds of (s_f, s_{t-1}, s_t), cloud_masks (B, 3, N) bool,
+  proprio (B, 3, 3, 3) world gripper centre + fingertips per state,
+  flow (B, Q, T, 3) world trajectories predicted at s_f, flow_mask (B, Q) bool,
+  offset (B,) int32 t - f; for training also actions (B, H, A) absolute (gripper target xyz,
+  command) from f and action_mask (B, H) bool.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from sfcrp_jax import diffusion, normalizer as nz
+from sfcrp_jax.config import DiffusionConfig, FCrPConfig
+from sfcrp_jax.nn.fcrp import FCrPNet
+from sfcrp_jax.policy_obs import PolicyObs, absolute_actions, build_batch, relative_actions
+
+OBS_KEYS = ("clouds", "cloud_masks", "proprio", "flow", "flow_mask", "offset")
+
+
+def observe(batch: dict, key: jax.Array, cfg: FCrPConfig, norm, train: bool) -> PolicyObs:
+    """Batched ``PolicyObs`` from a raw batch (see module docstring)."""
+    return build_batch(*(batch[k] for k in OBS_KEYS), key, cfg, norm, train)
+
+
+def normalized_actions(batch: dict, cfg: FCrPConfig, norm) -> jax.Array:
+    """(B, H, A) demonstration actions, s_f-relative and normalised to [-1, 1]."""
+    rel = jax.vmap(lambda a, p: relative_actions(a, p, cfg))(batch["actions"], batch["proprio"])
+    return nz.normalize(norm, "action", rel)
+
+
+def init_params(model: FCrPNet, batch: dict, key: jax.Array, norm=None):
+    """Initialise parameters from one raw batch (shapes only matter)."""
+    k_obs, k_init = jax.random.split(key)
+    obs = observe(batch, k_obs, model.cfg, norm, train=False)
+    b = obs.proprio.shape[0]
+    x = jnp.zeros((b, model.cfg.horizon, model.cfg.action_dim), jnp.float32)
+    return model.init(k_init, x, jnp.zeros((b,), jnp.int32), obs)["params"]
+
+
+def denoising_loss(params, model: FCrPNet, obs: PolicyObs, actions: jax.Array,
+                   action_mask: jax.Array, key: jax.Array, schedule: diffusion.Schedule,
+                   dcfg: DiffusionConfig) -> tuple[jax.Array, dict]:
+    """Diffusion Policy's loss: MSE between the network output and the clean actions
+    (``prediction_type="sample"``) or the noise (``"epsilon"``), at a uniform random timestep,
+    averaged over valid (unpadded) actions. actions (B, H, A) normalised; action_mask (B, H)."""
+    b = actions.shape[0]
+    k_t, k_n = jax.random.split(key)
+    t = jax.random.randint(k_t, (b,), 0, schedule.num_train_timesteps)
+    noise = jax.random.normal(k_n, actions.shape, actions.dtype)
+    noisy = diffusion.q_sample(schedule, actions, t, noise)
+    pred = model.apply({"params": params}, noisy, t, obs)
+    target = actions if dcfg.prediction_type == "sample" else noise
+    w = action_mask.astype(jnp.float32)[..., None]
+    loss = jnp.sum(w * (pred - target) ** 2) / jnp.maximum(jnp.sum(w) * actions.shape[-1], 1.0)
+    return loss, {"denoise_mse": loss}
+
+
+def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
+                   schedule: diffusion.Schedule, dcfg: DiffusionConfig) -> jax.Array:
+    """(B, H, A) normalised actions: the condition is encoded once, then the sampler of
+    ``dcfg`` runs per observation (vmapped, one key each, so a sample does not depend on what
+    else is in the batch)."""
+    variables = {"params": params}
+    cond = model.apply(variables, obs, method=FCrPNet.encode)
+    shape = (model.cfg.horizon, model.cfg.action_dim)
+
+    def one(c, exec_mask, k):
+        def denoise(x, t, c_):
+            return model.apply(variables, x[None], t[None], c_[None], exec_mask[None],
+                               method=FCrPNet.denoise)[0]
+        return diffusion.sample_from_config(denoise, c, k, shape, dcfg, schedule)
+
+    keys = jax.random.split(key, cond.shape[0])
+    return jax.vmap(one)(cond, obs.exec_mask, keys)
+
+
+def make_act_fn(model: FCrPNet, dcfg: DiffusionConfig) -> Callable[..., jax.Array]:
+    """``act(params, norm, batch, key) -> (B, H, A)`` absolute actions (world gripper targets +
+    command) from a raw batch: crop, centre, encode, sample, unnormalise, un-centre. Not jitted
+    (jit it once; ``norm`` is a pytree argument)."""
+    schedule = diffusion.schedule_from_config(dcfg)
+    cfg = model.cfg
+
+    def act(params, norm, batch: dict, key: jax.Array) -> jax.Array:
+        k_obs, k_sample = jax.random.split(key)
+        obs = observe(batch, k_obs, cfg, norm, train=False)
+        rel = nz.unnormalize(norm, "action", sample_actions(params, model, obs, k_sample,
+                                                            schedule, dcfg))
+        return jax.vmap(lambda a, p: absolute_actions(a, p, cfg))(rel, batch["proprio"])
+
+    return act
+
+
+def make_loss_fn(model: FCrPNet, dcfg: DiffusionConfig, norm) -> Callable[..., Any]:
+    """``loss_fn(params, batch, key) -> (loss, metrics)`` for ``sfcrp_jax.train.make_train_step``:
+    builds the training observation (crop keys, MP) inside the step."""
+    schedule = diffusion.schedule_from_config(dcfg)
+    cfg = model.cfg
+
+    def loss_fn(params, batch, key):
+        k_obs, k_loss = jax.random.split(key)
+        obs = observe(batch, k_obs, cfg, norm, train=True)
+        actions = normalized_actions(batch, cfg, norm)
+        return denoising_loss(params, model, obs, actions, batch["action_mask"], k_loss,
+                              schedule, dcfg)
+
+    return loss_fn

@@ -1,0 +1,114 @@
+"""Agent scheduling: flow cadence, skip-near-grasp, re-plan cadence and action alignment.
+
+The models are stand-in pure functions that write what they were given into their outputs, so
+the test reads back which state each flow came from and which plan entry each action is."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfcrp_jax.agent import AgentObs, init_state, make_agent_step, plan_closes_gripper
+from sfcrp_jax.config import FCrPConfig
+
+Q, T, H, N = 4, 6, 48, 16
+
+
+def _obs(t):
+    """The step index is written into the proprio x of every point, so models can read it."""
+    return AgentObs(cloud=jnp.full((N, 7), float(t)), mask=jnp.ones((N,), bool),
+                    proprio=jnp.full((3, 3), float(t)))
+
+
+def fake_flow(cloud, mask, proprio, task_id, key):
+    return jnp.full((Q, T, 3), proprio[0, 0]), jnp.ones((Q,), bool)
+
+
+def make_fake_plan(grasp_step, h=H):
+    def plan(raw, key):
+        t = raw["proprio"][2, 0, 0]
+        f = t - raw["offset"]
+        steps = f + jnp.arange(h, dtype=jnp.float32)
+        closed = (steps >= grasp_step).astype(jnp.float32)
+        return jnp.stack([steps, jnp.full((h,), raw["flow"][0, 0, 0]),
+                          jnp.full((h,), raw["offset"], jnp.float32), closed], axis=-1)
+    return plan
+
+
+def _run(cfg, grasp_step, n_steps=64):
+    step = jax.jit(make_agent_step(fake_flow, make_fake_plan(grasp_step, cfg.horizon), cfg))
+    state = init_state(_obs(0), 0, Q, T, cfg)
+    rows = []
+    for t in range(n_steps):
+        state, action, info = step(state, _obs(t), jax.random.key(t))
+        rows.append((np.asarray(action), {k: int(v) for k, v in info.items()}))
+    return rows
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return FCrPConfig(horizon=H)
+
+
+def test_cadence_and_alignment_without_grasp(cfg):
+    rows = _run(cfg, grasp_step=10_000)
+    flows = [t for t, (_, i) in enumerate(rows) if i["predicted_flow"]]
+    plans = [t for t, (_, i) in enumerate(rows) if i["replanned"]]
+    assert flows == [0, 16, 32, 48]
+    assert plans == list(range(0, 64, 8))
+    for t, (a, info) in enumerate(rows):
+        assert a[0] == t  # the plan entry for this very step (alignment offset)
+        assert a[1] == 16 * (t // 16)  # planned with the newest flow, predicted at s_f
+        assert info["offset"] == t % 16
+        assert a[2] == 8 * (t // 8) % 16  # the plan was made with offset t - f at re-plan time
+
+
+def test_skip_near_grasp_keeps_the_old_flow_within_the_trained_range(cfg):
+    rows = _run(cfg, grasp_step=20)
+    flows = [t for t, (_, i) in enumerate(rows) if i["predicted_flow"]]
+    skips = [t for t, (_, i) in enumerate(rows) if i["skipped_flow"]]
+    # t=16: the plan closes at 20 (< 16 + 8) -> skip; t=32 must predict (offset would leave
+    # [0, 32)); t=48: gripper already closed, nothing closes -> predict.
+    assert skips == [16]
+    assert flows == [0, 32, 48]
+    assert max(i["offset"] for _, i in rows) == 31
+    assert all(a[0] == t for t, (a, _) in enumerate(rows))
+    assert rows[25][0][1] == 0  # still following the flow of s_0
+
+
+def test_skip_can_be_switched_off_and_grasp_far_away_does_not_skip(cfg):
+    off = FCrPConfig(horizon=H, skip_near_grasp=False)
+    assert [t for t, (_, i) in enumerate(_run(off, 20)) if i["predicted_flow"]] == [0, 16, 32, 48]
+    # grasp at step 30: not within the 8 steps after t=16 -> no skip there; skip at 32? it is
+    # closed since 30, so nothing is closing any more.
+    assert [t for t, (_, i) in enumerate(_run(cfg, 30)) if i["skipped_flow"]] == []
+    assert [t for t, (_, i) in enumerate(_run(cfg, 22)) if i["skipped_flow"]] == [16]
+    assert [t for t, (_, i) in enumerate(_run(cfg, 24)) if i["skipped_flow"]] == []
+
+
+def test_plan_closes_gripper():
+    plan = jnp.zeros((H, 4)).at[10:, 3].set(1.0)
+    assert bool(plan_closes_gripper(plan, 3, 8, 0.5))
+    assert not bool(plan_closes_gripper(plan, 1, 8, 0.5))
+    assert not bool(plan_closes_gripper(plan, 12, 8, 0.5))  # already closed
+
+
+def test_dp3_mode_plans_from_the_previous_state_without_flow():
+    cfg = FCrPConfig(horizon=16, use_flow=False, fixed_offset=1, n_obs_states=2)
+    rows = _run(cfg, grasp_step=10_000, n_steps=20)
+    assert not any(i["predicted_flow"] for _, i in rows)
+    assert [i["offset"] for _, i in rows] == [0] + [1] * 19
+    assert all(a[0] == t for t, (a, _) in enumerate(rows))
+
+
+def test_vmapped_agents_follow_their_own_schedules(cfg):
+    step = jax.jit(jax.vmap(make_agent_step(fake_flow, make_fake_plan(jnp.inf), cfg)))
+    n = 2
+    stack = lambda x: jax.tree.map(lambda *a: jnp.stack(a), *x)
+    state = stack([init_state(_obs(0), 0, Q, T, cfg)] * n)
+    skips = []
+    for t in range(20):
+        obs = stack([_obs(t), _obs(t + 100)])  # env 1 sees later "steps" written in its obs
+        state, action, info = step(state, obs, jax.random.split(jax.random.key(t), n))
+        skips.append(np.asarray(info["predicted_flow"]))
+        np.testing.assert_array_equal(action[:, 0], [t, t + 100])
+    np.testing.assert_array_equal(np.stack(skips)[:, 0], np.stack(skips)[:, 1])
