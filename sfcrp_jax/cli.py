@@ -15,6 +15,7 @@ from typing import Sequence
 # (command name, module defining register()). Add a line here for a new command.
 COMMAND_MODULES: list[tuple[str, str]] = [
     ("config", "sfcrp_jax.config_cli"),
+    ("data", "sfcrp_jax.data.commands"),
     ("preprocess", "data_pipeline.commands"),
 ]
 

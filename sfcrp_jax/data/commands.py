@@ -1,0 +1,109 @@
+"""``sfcrp data info PATH`` and ``sfcrp data import-dp3 ZARR OUT`` (no jax import)."""
+from __future__ import annotations
+
+import sys
+from collections import defaultdict
+
+from sfcrp_jax.data.errors import StoreError
+from sfcrp_jax.data.store import FORMAT, VERSION, DatasetReader
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024
+    return f"{n:.1f} TiB"
+
+
+def _table(rows: list[list[str]]) -> str:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in
+                       enumerate(zip(r, widths))).rstrip() for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def info_text(reader: DatasetReader) -> str:
+    """The summary ``sfcrp data info`` prints: one row per (task, embodiment) and a total."""
+    groups: dict[tuple[str, str], list] = defaultdict(list)
+    for e in reader.episodes:
+        groups[(e.task_name, e.embodiment)].append(e)
+    head = (f"{reader.root}: {FORMAT} v{VERSION}, {len(reader)} episodes, "
+            f"{_size(reader.disk_bytes())} on disk")
+    if not groups:
+        return head + "\n(empty)"
+    rows = [["task", "embodiment", "episodes", "frames", "points/frame", "tracks/episode",
+             "settings", "splits", "derived"]]
+
+    def row(name: str, emb: str, eps: list) -> list[str]:
+        pts = sorted({e.n_points for e in eps})
+        splits = defaultdict(int)
+        for e in eps:
+            splits[e.split] += 1
+        derived = sorted({k for e in eps for k in e.derived})
+        return [name, emb, str(len(eps)), str(sum(e.n_frames for e in eps)),
+                str(pts[0]) if len(pts) == 1 else f"{pts[0]}-{pts[-1]}",
+                f"{sum(e.n_tracks for e in eps) / len(eps):.0f}",
+                ",".join(str(s) for s in sorted({e.setting for e in eps})),
+                ",".join(f"{k}:{v}" for k, v in sorted(splits.items())),
+                ",".join(derived) or "-"]
+
+    for (task, emb), eps in sorted(groups.items()):
+        rows.append(row(task, emb, eps))
+    rows.append(row("total", "", reader.episodes))
+    return head + "\n" + _table(rows)
+
+
+def _info(args) -> int:
+    try:
+        print(info_text(DatasetReader(args.path)))
+    except StoreError as e:
+        print(f"sfcrp data info: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _import_dp3(args) -> int:
+    from tqdm import tqdm
+
+    from sfcrp_jax.data.dp3_import import import_dp3
+
+    cols = None
+    if args.gripper_columns:
+        try:
+            cols = [int(c) for c in args.gripper_columns.split(",")]
+        except ValueError:
+            print(f"sfcrp data import-dp3: --gripper-columns {args.gripper_columns!r} is not "
+                  "three comma-separated integers", file=sys.stderr)
+            return 2
+    try:
+        names = import_dp3(args.zarr, args.out, args.task, args.task_id, args.setting,
+                           args.fps, cols,
+                           progress=lambda it, n: tqdm(it, total=n, desc="import", unit="ep"))
+    except StoreError as e:
+        print(f"sfcrp data import-dp3: {e}", file=sys.stderr)
+        return 1
+    note = "" if cols else " (proprio unknown: zeros, extras['proprio_known'] = False)"
+    print(f"imported {len(names)} episodes into {args.out}{note}")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("data", help="inspect and import datasets (the episode store)")
+    dsub = p.add_subparsers(dest="data_command", metavar="ACTION")
+    dsub.required = True
+    s = dsub.add_parser("info", help="summary table of a dataset store")
+    s.add_argument("path", help="dataset store directory")
+    s.set_defaults(func=_info)
+    d = dsub.add_parser("import-dp3", help="convert a DP3-style zarr into a dataset store")
+    d.add_argument("zarr", help="DP3 zarr directory (data/point_cloud, data/state, "
+                   "data/action, meta/episode_ends)")
+    d.add_argument("out", help="dataset store directory (created or appended to)")
+    d.add_argument("--task", default="dp3_task", help="task name of the episodes")
+    d.add_argument("--task-id", type=int, default=0)
+    d.add_argument("--setting", type=int, default=0)
+    d.add_argument("--fps", type=float, default=10.0)
+    d.add_argument("--gripper-columns", default="",
+                   help="three state columns i,j,k holding the gripper centre xyz")
+    d.set_defaults(func=_import_dp3)
