@@ -234,7 +234,10 @@ class SimConfig:
     friction: float = 1.0
     randomisation: float = 0.02  # m, uniform half-range of object placement per setting
     max_speed: float = 0.6  # m/s, mocap target speed clip applied inside step
-    lift_height: float = 0.03  # m above the resting height = "lifted" (first stage)
+    effector_min: Tuple[float, float, float] = (0.1, -0.45, 0.005)  # m, action target clip
+    effector_max: Tuple[float, float, float] = (0.85, 0.45, 0.4)
+    home_noise: float = 0.02  # m, uniform half-range of the effector start position
+    lift_height: float = 0.05  # m above the resting height = "lifted" (first stage)
     n_tracks: int = 1024  # ground-truth tracks per episode
     batch_size: int = 64  # environments per jitted rollout
     seed: int = 0
