@@ -145,6 +145,9 @@ class _Files:
         try:
             meta = json.loads((where / "zarr.json").read_text())
         except FileNotFoundError:
+            if (where / ".zgroup").exists():
+                raise StoreError(f"{where}: a zarr v2 group, not an sfcrp dataset store (for a "
+                                 "DP3 dataset use `sfcrp data import-dp3`)") from None
             raise StoreError(f"{where}: not a dataset store (no zarr.json)") from None
         except (OSError, ValueError) as e:
             raise StoreError(f"{where}: corrupt dataset store: zarr.json unreadable ({e})") \
