@@ -238,6 +238,14 @@ class SimConfig:
     effector_max: Tuple[float, float, float] = (0.85, 0.45, 0.4)
     home_noise: float = 0.02  # m, uniform half-range of the effector start position
     lift_height: float = 0.05  # m above the resting height = "lifted" (first stage)
+    # Open Drawer (tasks/open_drawer.py)
+    drawer_open_threshold: float = 0.08  # m the drawer must be open for success
+    drawer_move_threshold: float = 0.005  # m open = "started to move" (first stage: hooked)
+    drawer_travel: float = 0.16  # m, slide joint range
+    drawer_damping: float = 2.0  # N s/m, slide joint damping
+    drawer_armature: float = 0.05  # kg, slide joint armature (stabilises the light drawer)
+    drawer_pull: float = 0.12  # m the expert pulls along the slide axis (x [1, 1.15] per episode)
+    drawer_hook_offset: float = 0.0  # m added to the hook point along the slide axis (tests: miss)
     n_tracks: int = 1024  # ground-truth tracks per episode
     batch_size: int = 64  # environments per jitted rollout
     seed: int = 0
