@@ -91,11 +91,11 @@ def _fast_layout(meta: dict) -> Optional[_Layout]:
 class ChunkedArray:
     """Read-only view of one zarr v3 array that gathers windows along its frame axis.
 
-    ``path`` is the array directory. Arrays chunked along a single axis use the direct chunk
-    path; others are read through zarr.
+    ``path`` is the array directory. Arrays chunked only along ``frame_axis`` use the direct
+    chunk path; others are read through zarr.
     """
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, frame_axis: int = 0):
         self.path = Path(path)
         try:
             meta = json.loads((self.path / "zarr.json").read_text())
@@ -107,11 +107,11 @@ class ChunkedArray:
         self.dtype = np.dtype(meta.get("data_type", "float32")) if meta.get(
             "data_type") in _DTYPES else None
         self._layout = _fast_layout(meta)
-        split = [a for a, (s, c) in enumerate(zip(self.shape, self._layout.chunks))
-                 if c < s] if self._layout else []
-        if self._layout is not None and len(split) > 1:
-            self._layout = None
-        self.frame_axis = split[0] if split else 0
+        self.frame_axis = frame_axis if self.shape else 0
+        if self._layout is not None and any(
+                c < n for a, (n, c) in enumerate(zip(self.shape, self._layout.chunks))
+                if a != self.frame_axis):
+            self._layout = None  # chunked along another axis: let zarr gather
         self._zarr: Optional[zarr.Array] = None
 
     # zarr handles are not shared between processes (grain workers): reopen lazily.

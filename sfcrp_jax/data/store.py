@@ -446,7 +446,7 @@ class DatasetReader:
             if not (path / "zarr.json").is_file():
                 raise StoreError(f"{self.root}: episode {info.name} has no {what}")
             try:
-                arr = ChunkedArray(path)
+                arr = ChunkedArray(path, 1 if rel in _TRACK_FIELDS else 0)
             except ChunkError as e:
                 raise StoreError(f"episode {info.name}: {what}: {e}") from None
             self._arrays[key] = arr
