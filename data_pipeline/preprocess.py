@@ -257,7 +257,7 @@ def preprocess_directory(root: str | Path, store: str | Path, cfg: PipelineConfi
     done = stored_recordings(store)
     summary = PreprocessSummary(skipped=[r.name for r in recordings if r.name in done])
     todo = [r for r in recordings if r.name not in done]
-    bar = tqdm(total=len(todo), desc="preprocess", unit="episode", disable=not progress)
+    bar = tqdm(total=len(todo), desc="preprocess", unit="episode", disable=not (progress and todo))
 
     def record(result):
         name, msg, ok = result

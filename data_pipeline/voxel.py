@@ -29,20 +29,39 @@ def voxel_downsample(xyz: np.ndarray, features: np.ndarray, voxel_size: float,
     labels = np.zeros(len(xyz), np.int64) if labels is None else np.asarray(labels, np.int64)
     if len(xyz) == 0:
         return xyz.reshape(0, 3), features.reshape(0, features.shape[1]), labels
-    cell = np.floor(xyz / np.float32(voxel_size)).astype(np.int64)
-    cell -= cell.min(axis=0)
-    dims = cell.max(axis=0) + 1
+    # Axis-major (3, N) so every pass below reads contiguous memory.
+    cell = np.floor(xyz.T / np.float32(voxel_size))
+    cell -= cell.min(axis=1, keepdims=True)
+    dims = cell.max(axis=1).astype(np.int64) + 1
     n_labels = int(labels.max()) + 1
     if float(np.prod(dims.astype(np.float64))) * n_labels >= _MAX_CELLS:
         raise ValueError(f"voxel grid too large ({dims.tolist()} cells at voxel_size {voxel_size})")
-    key = ((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]) * n_labels + labels
-    uniq, inverse = np.unique(key, return_inverse=True)
-    counts = np.bincount(inverse, minlength=len(uniq)).astype(np.float64)
-    stacked = np.concatenate([xyz, features], axis=1).astype(np.float64)
-    sums = np.stack([np.bincount(inverse, weights=stacked[:, c], minlength=len(uniq))
-                     for c in range(stacked.shape[1])], axis=1)
-    means = (sums / counts[:, None]).astype(np.float32)
-    return means[:, :3], means[:, 3:], uniq % n_labels
+    cell = cell.astype(np.int64)
+    key = ((cell[0] * dims[1] + cell[1]) * dims[2] + cell[2]) * n_labels + labels
+    sorted_key, order = _sort_keys(key)
+    new_cell = np.r_[True, sorted_key[1:] != sorted_key[:-1]]
+    inverse = np.empty(len(key), np.int64)
+    inverse[order] = np.cumsum(new_cell) - 1  # voxel id of every input point
+    n_vox = int(inverse.max()) + 1 if len(key) else 0
+    counts = np.bincount(inverse, minlength=n_vox)
+    cols = np.concatenate([xyz.T, features.T])  # bincount wants one column at a time
+    means = np.stack([np.bincount(inverse, weights=c, minlength=n_vox) for c in cols], axis=1)
+    means = (means / counts[:, None]).astype(np.float32)
+    return means[:, :3], means[:, 3:], sorted_key[new_cell] % n_labels
+
+
+def _sort_keys(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted keys, stable argsort) of non-negative int64 keys.
+
+    When key and row index fit together in 63 bits, one plain integer sort of the packed values
+    gives both, several times faster than an argsort.
+    """
+    index_bits = max(int(len(key) - 1).bit_length(), 1)
+    if int(key.max()).bit_length() + index_bits <= 63:
+        packed = np.sort((key << index_bits) | np.arange(len(key), dtype=np.int64))
+        return packed >> index_bits, packed & ((1 << index_bits) - 1)
+    order = np.argsort(key, kind="stable")
+    return key[order], order
 
 
 def sample_fixed(points: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

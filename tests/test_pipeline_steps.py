@@ -254,3 +254,15 @@ def test_segment_video_prompts_from_tag_and_previous_mask():
     assert min(_iou(m, g) for m, g in zip(masks, truths)) > 0.8
     masks, prompted = segment_video(rgb, "human", None, **kw)  # no prompt at all
     assert not prompted.any() and not masks.any()
+
+
+def test_voxel_key_sort_matches_a_stable_argsort_on_both_paths():
+    from data_pipeline.voxel import _sort_keys
+
+    rng = np.random.default_rng(8)
+    for high in (50, 2 ** 60):  # packed sort, then the argsort fallback (keys too wide to pack)
+        key = rng.integers(0, high, 1000, dtype=np.int64)
+        sorted_key, order = _sort_keys(key)
+        ref = np.argsort(key, kind="stable")
+        np.testing.assert_array_equal(order, ref)
+        np.testing.assert_array_equal(sorted_key, key[ref])
