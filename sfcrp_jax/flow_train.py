@@ -200,8 +200,8 @@ def training_samples(scenes: dict, n_queries: int, threshold: float, seed: int =
     """Training samples (one per scene) with the paper's moving/static query split (jax)."""
     keys = jax.random.split(jax.random.PRNGKey(seed), len(scenes["task_id"]))
     usable = jnp.asarray(scenes["track_visible"][:, :, 0])
-    idx, qmask, _ = jax.vmap(partial(flow.select_queries, n_queries=n_queries,
-                                     threshold=threshold))(
+    idx, qmask, _ = jax.jit(jax.vmap(partial(flow.select_queries, n_queries=n_queries,
+                                             threshold=threshold)))(
         keys, jnp.asarray(scenes["tracks"]), jnp.asarray(scenes["track_visible"]), usable)
     idx, qmask = np.asarray(idx), np.asarray(qmask)
     take = lambda a: np.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), 1)

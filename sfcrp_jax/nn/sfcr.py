@@ -145,10 +145,11 @@ class SFCr(nn.Module):
 
 def init_sfcr(key: jax.Array, config: SFCrConfig, n_points: int, n_queries: int):
     """Float32 parameter pytree of an SFCr for clouds of ``n_points`` and ``n_queries`` queries."""
-    model = SFCr(config)
     cloud = jnp.zeros((n_points, config.in_channels), jnp.float32)
-    return model.init(key, cloud, jnp.ones((n_points,), bool), jnp.zeros((n_queries, 3)),
-                      jnp.ones((n_queries,), bool), jnp.zeros((), jnp.int32))["params"]
+    init = jax.jit(lambda k: SFCr(config).init(
+        k, cloud, jnp.ones((n_points,), bool), jnp.zeros((n_queries, 3)),
+        jnp.ones((n_queries,), bool), jnp.zeros((), jnp.int32))["params"])
+    return init(key)
 
 
 def sfcr_offsets(params, cloud, mask, queries, qmask, task_id, *, config: SFCrConfig,

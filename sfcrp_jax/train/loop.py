@@ -65,7 +65,7 @@ def run_training(*, cfg: TrainConfig, workdir: str | Path, state: TrainState, st
         state, data_state = ckpt.restore(state)
         batches.set_state(data_state)
     start = int(jax.device_get(state.step))
-    writer = MetricsWriter(workdir)
+    writer = MetricsWriter(workdir, resume_step=start if resume else None)
     pending: list[dict] = []
     pending_from = start
     t_log = time.perf_counter()

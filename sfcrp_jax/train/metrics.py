@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Mapping
 
@@ -25,7 +26,10 @@ class MetricsWriter:
     """``write(step, metrics, prefix)`` appends ``{"step", "split", ...}`` to
     ``workdir/metrics.jsonl`` and adds ``prefix/key`` scalars to ``workdir/tb``."""
 
-    def __init__(self, workdir: str | Path, enabled: bool | None = None):
+    def __init__(self, workdir: str | Path, enabled: bool | None = None,
+                 resume_step: int | None = None):
+        """``resume_step``: drop earlier records past this step (work lost since the restored
+        checkpoint), so a resumed run's JSONL has each step once."""
         self.enabled = jax.process_index() == 0 if enabled is None else enabled
         self.path = Path(workdir) / "metrics.jsonl"
         self._tb = None
@@ -33,8 +37,17 @@ class MetricsWriter:
             from tensorboardX import SummaryWriter
 
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            if resume_step is not None and self.path.exists():
+                self._truncate(resume_step)
             self._file = open(self.path, "a", encoding="utf-8")
             self._tb = SummaryWriter(logdir=str(Path(workdir) / "tb"))
+
+    def _truncate(self, step: int) -> None:
+        keep = [line for line in self.path.read_text().splitlines()
+                if line.strip() and json.loads(line)["step"] <= step]
+        tmp = self.path.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(line + "\n" for line in keep))
+        os.replace(tmp, self.path)
 
     def write(self, step: int, metrics: Mapping[str, float], prefix: str = "train") -> None:
         if not self.enabled:
