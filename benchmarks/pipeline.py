@@ -79,7 +79,8 @@ def main(argv=None) -> int:
     cfg = PipelineConfig()
     n = args.frames or (6 if args.small else 30)
     rgb, depth, k, e = synthetic_video(n)
-    common = dict(device=cpu_name(), cores=1, width=W, height=H, frames=n)
+    common = dict(device=cpu_name(), cores=1, width=W, height=H, frames=n,
+                  load_average=round(os.getloadavg()[0], 2))  # a busy shared CPU slows every case
     rays = pixel_rays(H, W, k)
     ws_lo, ws_hi = cfg.workspace_min, cfg.workspace_max
 
@@ -128,14 +129,14 @@ def main(argv=None) -> int:
     # Voxel step on one frame's cloud against open3d's voxel_down_sample (points + colours).
     xyz, ok = backproject(depth[0], k, e, cfg.min_depth, cfg.max_depth, rays)
     pts, col = xyz[ok], rgb[0].reshape(-1, 3)[ok] / np.float32(255)
-    reps = max(args.repeats, 5)
+    reps = max(args.repeats, 10)
     t_ours, (vx, _, _) = timed(lambda: voxel_downsample(pts, col, cfg.voxel_size), reps)
     base = dict(common, case="voxel_vs_open3d", frames=1, points=len(pts), voxel_size=cfg.voxel_size,
-                ours_ms=1e3 * t_ours, ours_voxels=len(vx))
+                ours_voxels=len(vx))
     try:
         import open3d as o3d
     except ImportError as err:
-        print(json.dumps(dict(base, open3d="unavailable", reason=str(err))))
+        print(json.dumps(dict(base, ours_ms=1e3 * t_ours, open3d="unavailable", reason=str(err))))
         return 0
 
     def o3d_full():
@@ -145,9 +146,14 @@ def main(argv=None) -> int:
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
     pcd.colors = o3d.utility.Vector3dVector(col.astype(np.float64))
-    t_o3d, down = timed(lambda: pcd.voxel_down_sample(cfg.voxel_size), reps)
-    t_o3d_conv, _ = timed(o3d_full, reps)
-    print(json.dumps(dict(base, open3d=o3d.__version__, open3d_ms=1e3 * t_o3d,
+    # Interleaved, best of each: a shared CPU's load then hits both sides alike.
+    t_ours = t_o3d = t_o3d_conv = np.inf
+    for _ in range(reps):
+        t_ours = min(t_ours, timed(lambda: voxel_downsample(pts, col, cfg.voxel_size), 1)[0])
+        t, down = timed(lambda: pcd.voxel_down_sample(cfg.voxel_size), 1)
+        t_o3d = min(t_o3d, t)
+        t_o3d_conv = min(t_o3d_conv, timed(o3d_full, 1)[0])
+    print(json.dumps(dict(base, ours_ms=1e3 * t_ours, open3d=o3d.__version__, open3d_ms=1e3 * t_o3d,
                           open3d_with_conversion_ms=1e3 * t_o3d_conv, open3d_voxels=len(down.points),
                           ratio_ours_over_open3d=t_ours / t_o3d,
                           ratio_ours_over_open3d_with_conversion=t_ours / t_o3d_conv)))

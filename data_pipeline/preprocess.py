@@ -129,12 +129,18 @@ def check_config(cfg: PipelineConfig) -> None:
     """Raise ValueError naming the ``pipeline.*`` key of an unusable value."""
     if cfg.segmenter not in SEGMENTERS:
         raise ValueError(f"pipeline.segmenter: expected one of {SEGMENTERS}, got {cfg.segmenter!r}")
-    for key in ("voxel_size", "max_depth"):
-        if getattr(cfg, key) <= 0:
-            raise ValueError(f"pipeline.{key}: must be > 0, got {getattr(cfg, key)}")
+    if cfg.voxel_size <= 0:
+        raise ValueError(f"pipeline.voxel_size: must be > 0, got {cfg.voxel_size}")
     for key in ("n_points", "track_grid_stride", "lk_window", "workers", "grabcut_iterations"):
         if getattr(cfg, key) < 1:
             raise ValueError(f"pipeline.{key}: must be >= 1, got {getattr(cfg, key)}")
+    if not 0 <= cfg.min_depth < cfg.max_depth:
+        raise ValueError(f"pipeline.min_depth: must lie in [0, max_depth={cfg.max_depth}), got {cfg.min_depth}")
+    for key in ("lk_levels", "max_gap"):
+        if getattr(cfg, key) < 0:
+            raise ValueError(f"pipeline.{key}: must be >= 0, got {getattr(cfg, key)}")
+    if cfg.fb_threshold <= 0:
+        raise ValueError(f"pipeline.fb_threshold: must be > 0 px, got {cfg.fb_threshold}")
     if not np.all(np.asarray(cfg.workspace_min) < np.asarray(cfg.workspace_max)):
         raise ValueError("pipeline.workspace_min must be below pipeline.workspace_max on every axis")
 

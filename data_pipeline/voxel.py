@@ -30,14 +30,13 @@ def voxel_downsample(xyz: np.ndarray, features: np.ndarray, voxel_size: float,
     if len(xyz) == 0:
         return xyz.reshape(0, 3), features.reshape(0, features.shape[1]), labels
     # Axis-major (3, N) so every pass below reads contiguous memory.
-    cell = np.floor(xyz.T / np.float32(voxel_size))
+    cell = xyz.T / np.float32(voxel_size)
+    np.floor(cell, out=cell)
     cell -= cell.min(axis=1, keepdims=True)
-    dims = cell.max(axis=1).astype(np.int64) + 1
-    n_labels = int(labels.max()) + 1
-    if float(np.prod(dims.astype(np.float64))) * n_labels >= _MAX_CELLS:
-        raise ValueError(f"voxel grid too large ({dims.tolist()} cells at voxel_size {voxel_size})")
-    cell = cell.astype(np.int64)
-    key = ((cell[0] * dims[1] + cell[1]) * dims[2] + cell[2]) * n_labels + labels
+    dims = tuple(int(d) + 1 for d in cell.max(axis=1)) + (int(labels.max()) + 1,)
+    if float(np.prod(np.asarray(dims, np.float64))) >= _MAX_CELLS:
+        raise ValueError(f"voxel grid too large ({list(dims[:3])} cells at voxel_size {voxel_size})")
+    key = np.ravel_multi_index((*cell.astype(np.intp), labels), dims).astype(np.int64, copy=False)
     sorted_key, order = _sort_keys(key)
     new_cell = np.r_[True, sorted_key[1:] != sorted_key[:-1]]
     inverse = np.empty(len(key), np.int64)
@@ -47,7 +46,7 @@ def voxel_downsample(xyz: np.ndarray, features: np.ndarray, voxel_size: float,
     cols = np.concatenate([xyz.T, features.T])  # bincount wants one column at a time
     means = np.stack([np.bincount(inverse, weights=c, minlength=n_vox) for c in cols], axis=1)
     means = (means / counts[:, None]).astype(np.float32)
-    return means[:, :3], means[:, 3:], sorted_key[new_cell] % n_labels
+    return means[:, :3], means[:, 3:], sorted_key[new_cell] % dims[3]
 
 
 def _sort_keys(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

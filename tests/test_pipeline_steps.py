@@ -266,3 +266,14 @@ def test_voxel_key_sort_matches_a_stable_argsort_on_both_paths():
         ref = np.argsort(key, kind="stable")
         np.testing.assert_array_equal(order, ref)
         np.testing.assert_array_equal(sorted_key, key[ref])
+
+
+@pytest.mark.parametrize("key,value", [("segmenter", "sam"), ("voxel_size", 0.0), ("min_depth", 3.0),
+                                       ("n_points", 0), ("fb_threshold", 0.0), ("workspace_max", (0, 0, -1))])
+def test_unusable_pipeline_config_names_its_key(key, value):
+    import dataclasses
+
+    from data_pipeline.preprocess import check_config
+
+    with pytest.raises(ValueError, match=rf"pipeline\.{key}"):
+        check_config(dataclasses.replace(CFG, **{key: value}))
