@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 import pytest
 
-from data_pipeline.preprocess import preprocess_directory, preprocess_episode, stored_recordings
-from data_pipeline.recording import RecordingError
+from data_pipeline.preprocess import episode_tracks, preprocess_directory, preprocess_episode, stored_recordings
+from data_pipeline.recording import RecordingError, load_recording
 from data_pipeline.track import trajectory_width
 from sfcrp_jax import cli
 from sfcrp_jax.config import DataConfig, PipelineConfig
@@ -187,6 +187,30 @@ def test_tracks_match_the_rendered_motion(scene, stored):
     assert far.sum() > 800
     np.testing.assert_array_equal(moving[far], on[far])
     assert ep.extras["track_interpolated"].shape == ep.track_visible.shape
+
+
+def test_imported_2d_tracks_are_lifted_and_short_gaps_filled(scene, tmp_path):
+    """CoTracker-style input: the true pixel tracks of box points, hidden for a 2-frame gap."""
+    k, cam = scene["k"], scene["cam"]
+    ys, xs = np.nonzero(scene["on_box"][0])
+    pick = np.linspace(0, len(xs) - 1, 40).astype(int)
+    local = scene["surface"][0][ys[pick], xs[pick]]
+    truth = np.stack([local @ r.T + t for r, t in scene["poses"]], axis=1)  # (40, T, 3)
+    uv, _ = _project(cam, k, truth)
+    vis = np.ones((T, 40), bool)
+    vis[4:6, :20] = False  # short gap: filled
+    vis[1:1 + _cfg().max_gap + 1, 20:25] = False  # one frame too long: stays invisible
+    np.savez(tmp_path / "push_0.npz", pred_tracks=uv.transpose(1, 0, 2)[None].astype(np.float32),
+             pred_visibility=vis[None])
+    rec = load_recording(scene["root"] / "push_0")
+    depth = scene["depth"].astype(np.float32)
+    xyz, visible, qf, interp = episode_tracks(rec, scene["rgb"], depth, _cfg(), tmp_path / "push_0.npz")
+    assert xyz.shape == (40, T, 3) and (qf == 0).all()
+    np.testing.assert_array_equal(interp[:20, 4:6], True)
+    assert not interp[20:].any() and not visible[20:25, 1:1 + _cfg().max_gap + 1].any()
+    err = np.linalg.norm(xyz - truth, axis=-1)
+    assert np.median(err[visible & ~interp]) < 0.003  # nearest-pixel depth on a flat face
+    assert np.median(err[interp]) < 0.005  # linear in between: the box moves almost linearly
 
 
 def test_stored_episode_fields(stored):
