@@ -162,13 +162,13 @@ def make_camera(cfg: CameraConfig, model: mujoco.MjModel,
     k = intrinsics(cfg.width, cfg.height, cfg.fovy)
     ext = look_at(cfg.pos, cfg.lookat)
     return Camera(
-        origin=np.asarray(cfg.pos, np.float32),
-        dirs=pixel_rays(k, ext, cfg.width, cfg.height).astype(np.float32),
-        intrinsics=k.astype(np.float32),
-        extrinsics=ext.astype(np.float32),
-        geom_rgb=geom_colours(model),
-        geom_seg=seg,
-        geom_body=np.asarray(model.geom_bodyid, np.int32),
+        origin=jnp.asarray(cfg.pos, jnp.float32),
+        dirs=jnp.asarray(pixel_rays(k, ext, cfg.width, cfg.height), jnp.float32),
+        intrinsics=jnp.asarray(k, jnp.float32),
+        extrinsics=jnp.asarray(ext, jnp.float32),
+        geom_rgb=jnp.asarray(geom_colours(model)),
+        geom_seg=jnp.asarray(seg),
+        geom_body=jnp.asarray(model.geom_bodyid, jnp.int32),
         width=cfg.width,
         height=cfg.height,
         max_depth=float(cfg.max_depth),
@@ -178,6 +178,25 @@ def make_camera(cfg: CameraConfig, model: mujoco.MjModel,
         workspace_max=tuple(float(x) for x in cfg.workspace_max),
         voxel_size=float(cfg.voxel_size),
     )
+
+
+def quat_to_mat(q: jax.Array) -> jax.Array:
+    """(..., 4) unit quaternions (w, x, y, z), MuJoCo's order -> (..., 3, 3) rotation matrices."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
+
+
+def posed(d: mjx.Data, geom_xpos: jax.Array, geom_xmat: jax.Array, xpos: jax.Array,
+          xquat: jax.Array) -> mjx.Data:
+    """``d`` carrying recorded poses of one frame (what ``render`` reads), to render after a
+    rollout: geom_xpos (ngeom, 3), geom_xmat (ngeom, 3, 3), xpos (nbody, 3), xquat (nbody, 4)."""
+    return d.replace(geom_xpos=geom_xpos, geom_xmat=geom_xmat, xpos=xpos, xquat=xquat,
+                     xmat=quat_to_mat(xquat))
 
 
 def cast(cam: Camera, m: mjx.Model, d: mjx.Data, dirs: jax.Array) -> Tuple[jax.Array, jax.Array]:

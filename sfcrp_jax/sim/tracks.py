@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from sfcrp_jax.sim.camera import Camera, cast
+from sfcrp_jax.sim.camera import Camera, cast, quat_to_mat
 from sfcrp_jax.sim.cloud import Cloud
 
 
@@ -65,8 +65,8 @@ def _sample_frame(key: jax.Array, mask: jax.Array, n: int) -> jax.Array:
 def sample_tracks(key: jax.Array, clouds: Cloud, n_tracks: int, n_query: int):
     """Sample ``n_tracks`` points of an episode's clouds (leading axis T) at ``n_query`` frames.
 
-    The tracks are split evenly over the query frames (earlier frames get the remainder) and
-    drawn uniformly among that frame's valid points. Returns body (M,) int32, local (M, 3),
+    The tracks are split evenly over the query frames (the last gets fewer when M is not a
+    multiple of their number) and drawn uniformly among that frame's valid points. Returns body (M,) int32, local (M, 3),
     query_frame (M,) int32.
     """
     n_frames = clouds.mask.shape[0]
@@ -82,43 +82,20 @@ def sample_tracks(key: jax.Array, clouds: Cloud, n_tracks: int, n_query: int):
     return body, local, rows.astype(jnp.int32)
 
 
-def _quat_to_mat(q: jax.Array) -> jax.Array:
-    """(..., 4) unit quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
-
-
-def geom_poses(m: mjx.Model, xpos: jax.Array, xmat: jax.Array):
-    """World geom poses from body poses, as MuJoCo's kinematics computes them.
-
-    xpos (nbody, 3), xmat (nbody, 3, 3) -> geom_xpos (ngeom, 3), geom_xmat (ngeom, 3, 3).
-    """
-    b = np.asarray(m.geom_bodyid)
-    gpos = xpos[b] + jnp.einsum("gij,gj->gi", xmat[b], jnp.asarray(m.geom_pos))
-    gmat = xmat[b] @ _quat_to_mat(jnp.asarray(m.geom_quat))
-    return gpos, gmat
-
-
-def visibility(cam: Camera, m: mjx.Model, d: mjx.Data, xpos: jax.Array, xmat: jax.Array,
-               body: jax.Array, points: jax.Array, tol: float) -> jax.Array:
+def visibility(cam: Camera, m: mjx.Model, d: mjx.Data, geom_xpos: jax.Array,
+               geom_xmat: jax.Array, body: jax.Array, points: jax.Array, tol: float) -> jax.Array:
     """(M, T) bool: track m seen by the camera at frame t.
 
-    d: any MJX data of the model (only its geom poses are replaced, frame by frame);
-    xpos (T, nbody, 3), xmat (T, nbody, 3, 3) body poses; body (M,) int32; points (M, T, 3)
-    carried positions (m); tol: depth tolerance (m). Frames are processed one at a time
-    (lax.map), M rays each.
+    d: any MJX data of the model (its geom poses are replaced frame by frame);
+    geom_xpos (T, ngeom, 3), geom_xmat (T, ngeom, 3, 3) geom poses; body (M,) int32;
+    points (M, T, 3) carried positions (m); tol: depth tolerance (m). Frames are processed one
+    at a time (lax.map), M rays each.
     """
     rot = cam.extrinsics[:3, :3]
     fx, fy, cx, cy = cam.intrinsics[0, 0], cam.intrinsics[1, 1], cam.intrinsics[0, 2], cam.intrinsics[1, 2]
 
     def frame(args):
-        xp, xm, pts = args
-        gpos, gmat = geom_poses(m, xp, xm)
+        gpos, gmat, pts = args
         dt = d.replace(geom_xpos=gpos, geom_xmat=gmat)
         pc = (pts - cam.origin) @ rot  # camera coordinates
         z = pc[:, 2]
@@ -131,19 +108,20 @@ def visibility(cam: Camera, m: mjx.Model, d: mjx.Data, xpos: jax.Array, xmat: ja
         same = (geom >= 0) & (cam.geom_body[jnp.maximum(geom, 0)] == body)
         return in_view & same & (jnp.abs(dist - z) <= tol)
 
-    vis = jax.lax.map(frame, (xpos, xmat, jnp.swapaxes(points, 0, 1)))
+    vis = jax.lax.map(frame, (geom_xpos, geom_xmat, jnp.swapaxes(points, 0, 1)))
     return vis.T
 
 
 def episode_tracks(key: jax.Array, cam: Camera, m: mjx.Model, d: mjx.Data, clouds: Cloud,
-                   xpos: jax.Array, xmat: jax.Array, n_tracks: int, n_query: int,
-                   tol: float) -> Tracks:
+                   xpos: jax.Array, xquat: jax.Array, geom_xpos: jax.Array, geom_xmat: jax.Array,
+                   n_tracks: int, n_query: int, tol: float) -> Tracks:
     """Ground-truth tracks of one episode: sample at query frames, carry, check visibility.
 
-    clouds: the episode's clouds (leading axis T); xpos (T, nbody, 3), xmat (T, nbody, 3, 3)
-    body poses at the same frames. Batch episodes with ``jax.vmap``.
+    clouds: the episode's clouds (leading axis T); xpos (T, nbody, 3), xquat (T, nbody, 4) body
+    poses and geom_xpos (T, ngeom, 3), geom_xmat (T, ngeom, 3, 3) geom poses at the same frames
+    (what ``env.Frame`` records). Batch episodes with ``jax.vmap``.
     """
     body, local, qf = sample_tracks(key, clouds, n_tracks, n_query)
-    pts = carry(body, local, xpos, xmat)
-    vis = visibility(cam, m, d, xpos, xmat, body, pts, tol)
+    pts = carry(body, local, xpos, quat_to_mat(xquat))
+    vis = visibility(cam, m, d, geom_xpos, geom_xmat, body, pts, tol)
     return Tracks(tracks=pts, visible=vis, query_frame=qf, body=body, local=local)
