@@ -31,18 +31,18 @@ SEGMENTERS = ("auto", "masks", "grabcut", "none")
 
 # ----------------------------------------------------------------------------- per-frame cloud
 def frame_cloud(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, rays: np.ndarray,
-                recording: Recording, cfg: PipelineConfig,
+                intrinsics: np.ndarray, extrinsics: np.ndarray, cfg: PipelineConfig,
                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """One frame's scene cloud.
 
     Back-projects every pixel, drops invalid depth and points outside the workspace box, recolours
     masked (robot/hand) points (1, 0, 1) with seg flag 1, voxel-downsamples (robot and scene points
     never merged), optionally removes statistical outliers, and samples/pads to ``cfg.n_points``.
-    Args: rgb (H, W, 3) uint8, depth (H, W) m, mask (H, W) bool, rays from ``pixel_rays``.
+    Args: rgb (H, W, 3) uint8, depth (H, W) m, mask (H, W) bool, rays from ``pixel_rays``,
+      intrinsics (3, 3), extrinsics (4, 4) camera -> world.
     Returns points (n_points, 7) float32 [xyz world m, rgb in [0, 1], seg], mask (n_points,) bool.
     """
-    xyz, valid = backproject(depth, recording.intrinsics, recording.extrinsics, cfg.min_depth,
-                             cfg.max_depth, rays)
+    xyz, valid = backproject(depth, intrinsics, extrinsics, cfg.min_depth, cfg.max_depth, rays)
     valid &= in_box(xyz, cfg.workspace_min, cfg.workspace_max)
     colour = rgb.reshape(-1, 3)[valid].astype(np.float32) / np.float32(255.0)
     seg = mask.reshape(-1)[valid]
@@ -165,7 +165,8 @@ def preprocess_episode(recording_dir: str | Path, cfg: PipelineConfig, masks_dir
     points = np.empty((t_len, cfg.n_points, 7), np.float32)
     points_mask = np.empty((t_len, cfg.n_points), bool)
     for t in range(t_len):
-        points[t], points_mask[t] = frame_cloud(rgb[t], depth[t], masks[t], rays, rec, cfg, rng)
+        points[t], points_mask[t] = frame_cloud(rgb[t], depth[t], masks[t], rays, rec.intrinsics,
+                                                rec.extrinsics, cfg, rng)
     tracks, visible, query_frame, interpolated = episode_tracks(rec, rgb, depth, cfg, tracks_path)
     return Episode(
         points=points, points_mask=points_mask, tracks=tracks, track_visible=visible,

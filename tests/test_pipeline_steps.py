@@ -1,6 +1,7 @@
 """The pure steps of data_pipeline against small numpy references (no store involved)."""
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 
@@ -97,17 +98,43 @@ def test_sample_fixed_subsets_and_pads():
     assert not out[10:].any()
 
 
-def test_statistical_outliers_through_the_open3d_extra():
+def test_statistical_outliers_through_the_open3d_extra(monkeypatch):
     rng = np.random.default_rng(2)
     xyz = np.concatenate([rng.normal(0, 0.01, (300, 3)), [[0.5, 0.5, 0.5], [-0.4, 0.3, 0.6]]])
+    with monkeypatch.context() as m:
+        m.setitem(sys.modules, "open3d", None)  # as on an install without the extra
+        with pytest.raises(RuntimeError, match=r"sfcrp_jax\[open3d\]"):
+            statistical_outliers(xyz, 20, 2.0)
     try:
         import open3d  # noqa: F401
     except ImportError:
-        with pytest.raises(RuntimeError, match=r"sfcrp_jax\[open3d\]"):
-            statistical_outliers(xyz, 20, 2.0)
-        return
+        return  # the default install: only the error above applies
     keep = statistical_outliers(xyz, 20, 2.0)
     assert not keep[-2:].any() and keep[:300].mean() > 0.9
+
+
+def test_frame_cloud_outlier_removal_is_the_optional_open3d_extra(monkeypatch):
+    from data_pipeline.preprocess import frame_cloud
+
+    k = np.array([[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]])
+    depth = np.full((24, 32), 0.5, np.float32)
+    depth[3, 4] = depth[20, 30] = 1.5  # two flying pixels far behind the wall
+    rgb = np.full((24, 32, 3), 100, np.uint8)
+    cfg = dataclasses.replace(CFG, outlier_removal=True, voxel_size=1e-4, n_points=24 * 32,
+                              workspace_min=(-5, -5, -5), workspace_max=(5, 5, 5))
+    args = (rgb, depth, np.zeros((24, 32), bool), pixel_rays(24, 32, k), k, np.eye(4), cfg,
+            np.random.default_rng(0))
+    with monkeypatch.context() as m:
+        m.setitem(sys.modules, "open3d", None)  # as on an install without the extra
+        with pytest.raises(RuntimeError, match=r"pipeline\.outlier_removal=true needs open3d"):
+            frame_cloud(*args)
+    try:
+        import open3d  # noqa: F401
+    except ImportError:
+        return  # the default install: only the error above applies
+    pts, mask = frame_cloud(*args)
+    z = pts[mask, 2]
+    assert mask.sum() >= 24 * 32 - 2 - 10 and z.max() < 1.0
 
 
 def test_fill_gaps_interpolates_short_gaps_only():
@@ -271,8 +298,6 @@ def test_voxel_key_sort_matches_a_stable_argsort_on_both_paths():
 @pytest.mark.parametrize("key,value", [("segmenter", "sam"), ("voxel_size", 0.0), ("min_depth", 3.0),
                                        ("n_points", 0), ("fb_threshold", 0.0), ("workspace_max", (0, 0, -1))])
 def test_unusable_pipeline_config_names_its_key(key, value):
-    import dataclasses
-
     from data_pipeline.preprocess import check_config
 
     with pytest.raises(ValueError, match=rf"pipeline\.{key}"):
