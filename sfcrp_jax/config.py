@@ -51,12 +51,14 @@ class DataConfig:
     num_workers: int = 0
     seed: int = 0
     # Store layout (sfcrp_jax/data/store.py):
-    track_chunk_frames: int = 16  # tracks are chunked in blocks of this many frames
-    compression_level: int = 3  # Blosc/zstd level of every stored array
+    chunk_block_frames: int = 16  # frames per chunk of tracks, proprio, action (small per frame)
+    compressor: str = "zstd"  # Blosc codec of every stored array: zstd (smaller) or lz4 (faster)
+    compression_level: int = 3
     # Loaders (sfcrp_jax/data/loader.py):
     target_visible_only: bool = False  # flow targets valid only where the track is visible
     predicted_flow_key: str = ""  # derived-array key of precomputed SFCr flows; "" = ground truth
     read_threads: int = 4  # threads gathering samples in each process
+    cache_mib: int = 1024  # per process: decoded tracks/proprio/actions of recent episodes
     prefetch_batches: int = 2  # batches buffered per process
     drop_remainder: bool = True
 

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
+from sfcrp_jax.data.episode_cache import EpisodeTables
 from sfcrp_jax.data.loader import flow_loader, policy_loader
-from sfcrp_jax.data.samples import (flow_index, flow_sample, policy_sample, select_moving_static,
-                                    static_tracks)
+from sfcrp_jax.data.samples import flow_index, flow_sample, policy_sample, select_moving_static
+from sfcrp_jax.data.track_motion import MOVING, STATIC, static_tracks, window_motion
 from sfcrp_jax.data.selection import select_episodes
 from sfcrp_jax.data.store import DatasetReader, DatasetWriter
 from sfcrp_jax.data.synthetic import synthetic_episode
@@ -43,6 +44,30 @@ def test_static_tracks_is_exact():
     rng = np.random.default_rng(1)
     tracks = rng.normal(0, 1, (400, 9, 3)) * rng.uniform(0.001, 0.012, (400, 1, 1))
     np.testing.assert_array_equal(static_tracks(tracks, 0.01), _width(tracks) < 0.01)
+
+
+@pytest.mark.parametrize("stride", [1, 3])
+def test_window_motion_matches_widths(stride):
+    rng = np.random.default_rng(stride)
+    steps = rng.normal(0, 1, (60, 25, 3)) * rng.uniform(0.0002, 0.004, (60, 1, 1))
+    tracks = np.cumsum(steps, 1)
+    cls = window_motion(tracks, 4, stride, 0.01)
+    for f in range(25):
+        frames = np.minimum(f + stride * np.arange(5), 24)
+        width = _width(tracks[:, frames])
+        assert (width[cls[:, f] == STATIC] < 0.01).all()
+        assert (width[cls[:, f] == MOVING] >= 0.01).all()
+    assert (cls == STATIC).any() and (cls == MOVING).any()
+
+
+def test_episode_cache_evicts_least_recent(store):
+    tables = EpisodeTables(store, budget_mib=1)
+    first = tables.get(store.info(0))
+    tables.budget = first.nbytes + 1  # room for this one only
+    assert tables.get(store.info(0)) is first
+    tables.get(store.info(1))
+    assert tables.get(store.info(0)) is not first  # evicted, re-read
+    np.testing.assert_array_equal(tables.get(store.info(0)).tracks, store.read(0, "tracks"))
 
 
 def test_moving_ratio_statistics(store):

@@ -1,7 +1,7 @@
 """Writing and reading frame-chunked zarr v3 arrays (numpy + zarr only).
 
-Every array the store writes is chunked with size 1 along one *frame axis* (or, for tracks, a
-small block of frames) and full size along the others, compressed with Blosc/zstd, with every
+Every array the store writes is chunked along one *frame axis* only (one frame per chunk for
+clouds, a block of frames for the small per-frame arrays) and full size along the others, compressed with Blosc/zstd, with every
 chunk written (``write_empty_chunks``) so that a missing chunk file means corruption rather than
 "all fill value".
 
@@ -32,22 +32,17 @@ class ChunkError(RuntimeError):
     """A chunk file is missing or does not decode to the size the array metadata promise."""
 
 
-def write_array(group: zarr.Group, name: str, data: np.ndarray, frame_axis: int = 0,
-                frames_per_chunk: int = 1, clevel: int = 3, cname: str = "zstd") -> None:
-    """Write ``data`` as ``group[name]``, chunked ``frames_per_chunk`` along ``frame_axis``.
-
-    A 0-d array or ``frame_axis=None``-style small arrays are written as one chunk
-    (pass ``frames_per_chunk = data.shape[frame_axis]``).
-    """
+def write_array(group: zarr.Group, name: str, data: np.ndarray, frame_axis: int,
+                frames_per_chunk: int, cname: str, clevel: int) -> None:
+    """Write ``data`` (>= 1-d) as ``group[name]``, ``frames_per_chunk`` along ``frame_axis``,
+    whole along the other axes, Blosc(``cname``, ``clevel``) with bit-shuffle."""
     data = np.ascontiguousarray(data)
-    chunks = list(data.shape) or [1]
-    if data.ndim:
-        chunks[frame_axis] = max(1, min(frames_per_chunk, data.shape[frame_axis]))
-    chunks = [max(1, c) for c in chunks]
+    chunks = list(data.shape)
+    chunks[frame_axis] = min(frames_per_chunk, data.shape[frame_axis])
+    chunks = tuple(max(1, c) for c in chunks)  # zero-size axes still need a chunk size
     shuffle = "bitshuffle" if data.dtype.itemsize > 1 else "noshuffle"
     arr = group.create_array(
-        name, shape=data.shape, chunks=tuple(chunks[: max(1, data.ndim)]) if data.ndim else (),
-        dtype=data.dtype, compressors=BloscCodec(cname=cname, clevel=clevel, shuffle=shuffle),
+        name, shape=data.shape, chunks=chunks, dtype=data.dtype, compressors=BloscCodec(cname=cname, clevel=clevel, shuffle=shuffle),
         fill_value=0, config={"write_empty_chunks": True},
     )
     if data.size:

@@ -25,6 +25,7 @@ import grain
 import numpy as np
 
 from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
+from sfcrp_jax.data.episode_cache import EpisodeTables
 from sfcrp_jax.data.samples import (flow_index, flow_sample, policy_index, policy_sample,
                                     sample_nbytes)
 from sfcrp_jax.data.selection import select_episodes
@@ -36,10 +37,11 @@ __all__ = ["flow_loader", "policy_loader", "process_shard", "batch_nbytes"]
 class _FlowTransform(grain.transforms.RandomMap):
     def __init__(self, reader: DatasetReader, cfg: DataConfig):
         self.reader, self.cfg = reader, cfg
+        self.tables = EpisodeTables(reader, cfg.cache_mib)
 
     def random_map(self, row: np.ndarray, rng: np.random.Generator) -> dict:
         return flow_sample(self.reader, self.reader.episodes[int(row[0])], int(row[1]), rng,
-                           self.cfg)
+                           self.cfg, self.tables)
 
 
 class _PolicyTransform(grain.transforms.RandomMap):
@@ -47,10 +49,11 @@ class _PolicyTransform(grain.transforms.RandomMap):
                  qcfg: QueryConfig, flow_key: Optional[str]):
         self.reader, self.dcfg, self.fcfg, self.qcfg = reader, dcfg, fcfg, qcfg
         self.flow_key = flow_key
+        self.tables = EpisodeTables(reader, dcfg.cache_mib)
 
     def random_map(self, row: np.ndarray, rng: np.random.Generator) -> dict:
         return policy_sample(self.reader, self.reader.episodes[int(row[0])], int(row[1]), rng,
-                             self.dcfg, self.fcfg, self.qcfg, self.flow_key)
+                             self.dcfg, self.fcfg, self.qcfg, self.flow_key, self.tables)
 
 
 def process_shard() -> tuple[int, int]:

@@ -35,8 +35,10 @@ from typing import Optional
 import numpy as np
 
 from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
+from sfcrp_jax.data.episode_cache import EpisodeTable, EpisodeTables
 from sfcrp_jax.data.errors import StoreError
 from sfcrp_jax.data.store import DatasetReader, EpisodeInfo
+from sfcrp_jax.data.track_motion import MOVING, UNSURE, static_tracks
 
 EMBODIMENT_IDS = {"robot": 0, "human": 1}
 
@@ -93,22 +95,6 @@ def fit_points(points: np.ndarray, mask: np.ndarray, n: int,
             np.take_along_axis(mask, order, axis=-1))
 
 
-def static_tracks(tracks: np.ndarray, threshold: float) -> np.ndarray:
-    """(M, W, 3) -> (M,) bool: trajectory width (max pairwise distance) below ``threshold``.
-
-    Exact; the bounding box settles most tracks (width >= its largest side and <= its
-    diagonal), pairwise distances are computed only for the rest.
-    """
-    ext = tracks.max(1) - tracks.min(1)
-    static = np.linalg.norm(ext, axis=-1) < threshold
-    unsure = np.flatnonzero(~static & (ext.max(-1) < threshold))
-    if unsure.size:
-        tr = tracks[unsure]
-        d2 = np.sum((tr[:, :, None] - tr[:, None]) ** 2, -1).max((1, 2))
-        static[unsure] = d2 < threshold ** 2
-    return static
-
-
 def select_moving_static(moving: np.ndarray, n_queries: int,
                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """The paper's query mix over candidates with ``moving`` (M,) flags.
@@ -132,14 +118,6 @@ def _future_frames(f: int, n_frames: int, horizon: int, stride: int):
     return np.minimum(frames, n_frames - 1), frames <= n_frames - 1
 
 
-def _frames_of(reader: DatasetReader, info: EpisodeInfo, name: str,
-               frames: np.ndarray) -> np.ndarray:
-    """Field ``name`` at ``frames`` (repeats allowed), reading each distinct frame once."""
-    uniq, inv = np.unique(frames, return_inverse=True)
-    axis = 1 if name in ("tracks", "track_visible") else 0
-    return np.take(reader.read_frames(info, name, uniq), inv, axis=axis)
-
-
 def _rows(arr: np.ndarray, idx: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """``arr[idx]`` where ``mask``, zeros elsewhere (idx may be anything where not mask)."""
     out = np.zeros((idx.size,) + arr.shape[1:], arr.dtype)
@@ -149,34 +127,39 @@ def _rows(arr: np.ndarray, idx: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- samples
 def flow_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random.Generator,
-                cfg: DataConfig) -> dict[str, np.ndarray]:
-    """The SFCr training sample at flow-state frame ``f`` (layout in the module docstring)."""
-    nq, horizon = cfg.n_queries, cfg.horizon
+                cfg: DataConfig, tables: Optional[EpisodeTables] = None) -> dict[str, np.ndarray]:
+    """The SFCr training sample at flow-state frame ``f`` (layout in the module docstring).
+
+    ``tables``: the process's episode cache (a throw-away one when None).
+    """
+    tab = (tables or EpisodeTables(reader, 0)).get(info)
+    nq, horizon, thr = cfg.n_queries, cfg.horizon, cfg.static_threshold
     pts = reader.read_frames(info, "points", [f])[0]
     pmask = reader.read_frames(info, "points_mask", [f])[0]
     pts, pmask = fit_points(pts, pmask, cfg.n_points, rng)
     frames, in_range = _future_frames(f, info.n_frames, horizon, cfg.frame_stride)
-    cand = np.flatnonzero(reader.read_frames(info, "track_visible", [f])[:, 0])
-    window = _frames_of(reader, info, "tracks", frames)[cand]  # (C, T+1, 3)
-    moving = ~static_tracks(window[:, :int(in_range.sum())], cfg.static_threshold)
+    cand = np.flatnonzero(tab.visible[:, f])
+    motion = tab.motion_class(horizon, cfg.frame_stride, thr)[cand, f]
+    moving = motion == MOVING
+    unsure = np.flatnonzero(motion == UNSURE)
+    if unsure.size:
+        window = tab.tracks[cand[unsure]][:, frames[in_range]]
+        moving[unsure] = ~static_tracks(window, thr)
     idx, qmask = select_moving_static(moving, nq, rng)
-    traj = _rows(window, idx, qmask)
+    rows = cand[idx] if cand.size else idx
+    traj = _rows(tab.tracks, rows, qmask)[:, frames]  # (Nq, T+1, 3)
     tmask = qmask[:, None] & in_range[None, 1:]
     if cfg.target_visible_only:
-        vis = _frames_of(reader, info, "track_visible", frames)[cand]
-        tmask &= _rows(vis, idx, qmask)[:, 1:]
-    start = traj[:, 0]
+        tmask &= _rows(tab.visible, rows, qmask)[:, frames[1:]]
     targets = np.where(tmask[..., None], traj[:, 1:] - traj[:, :1], 0.0).astype(np.float32)
-    robot = info.has_proprio
-    gripper = (reader.read_frames(info, "proprio", [f])[0, 0] if robot
-               else np.zeros(3, np.float32))
+    robot = tab.proprio is not None
     return {
         "points": pts, "points_mask": pmask,
-        "query_points": start, "targets": targets, "target_mask": tmask,
+        "query_points": traj[:, 0], "targets": targets, "target_mask": tmask,
         "query_mask": qmask, "query_moving": _rows(moving, idx, qmask),
         "task_id": np.int32(info.task_id), "embodiment": np.int32(EMBODIMENT_IDS[info.embodiment]),
-        "gripper": gripper.astype(np.float32), "has_gripper": np.bool_(robot),
-        "episode": np.int32(info.index), "frame": np.int32(f),
+        "gripper": tab.proprio[f, 0] if robot else np.zeros(3, np.float32),
+        "has_gripper": np.bool_(robot), "episode": np.int32(info.index), "frame": np.int32(f),
     }
 
 
@@ -198,24 +181,24 @@ def _predicted_flow(reader: DatasetReader, info: EpisodeInfo, f: int, key: str, 
             np.pad(mask, (0, pad)))
 
 
-def _truth_flow(reader: DatasetReader, info: EpisodeInfo, f: int, gripper: np.ndarray,
-                rng: np.random.Generator, dcfg: DataConfig, qcfg: QueryConfig):
+def _truth_flow(tab: EpisodeTable, f: int, n_frames: int, rng: np.random.Generator,
+                dcfg: DataConfig, qcfg: QueryConfig):
     q = qcfg.max_queries
-    frames, _ = _future_frames(f, info.n_frames, dcfg.horizon, dcfg.frame_stride)
-    window = _frames_of(reader, info, "tracks", frames)
-    visible = reader.read_frames(info, "track_visible", [f])[:, 0]
-    inside = np.all(np.abs(window[:, 0] - gripper) <= qcfg.box_half_extent, axis=-1)
-    cand = np.flatnonzero(visible & inside)
-    chosen = rng.permutation(cand)[:q]
+    frames, _ = _future_frames(f, n_frames, dcfg.horizon, dcfg.frame_stride)
+    gripper = tab.proprio[f, 0]
+    inside = np.all(np.abs(tab.tracks[:, f] - gripper) <= qcfg.box_half_extent, axis=-1)
+    chosen = rng.permutation(np.flatnonzero(tab.visible[:, f] & inside))[:q]
     mask = np.arange(q) < chosen.size
-    traj = _rows(window, np.pad(chosen, (0, q - chosen.size)), mask)
+    traj = _rows(tab.tracks, np.pad(chosen, (0, q - chosen.size)), mask)[:, frames]
     return traj[:, 0], traj[:, 1:] - traj[:, :1], mask
 
 
 def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random.Generator,
                   dcfg: DataConfig, fcfg: FCrPConfig, qcfg: QueryConfig,
-                  flow_key: Optional[str] = None) -> dict[str, np.ndarray]:
+                  flow_key: Optional[str] = None,
+                  tables: Optional[EpisodeTables] = None) -> dict[str, np.ndarray]:
     """The FCrP training sample for flow state ``f`` and a random current state t."""
+    tab = (tables or EpisodeTables(reader, 0)).get(info)
     n = info.n_frames
     lo, hi = max(f, 1), min(f + fcfg.max_offset - 1, n - 1)
     t = int(rng.integers(lo, hi + 1))
@@ -223,19 +206,17 @@ def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
     pts = reader.read_frames(info, "points", states)
     pmask = reader.read_frames(info, "points_mask", states)
     pts, pmask = fit_points(pts, pmask, dcfg.n_points, rng)
-    proprio = reader.read_frames(info, "proprio", states)
     if flow_key:
         start, flow, fmask = _predicted_flow(reader, info, f, flow_key, qcfg.max_queries,
                                              dcfg.horizon)
     else:
-        start, flow, fmask = _truth_flow(reader, info, f, proprio[0, 0], rng, dcfg, qcfg)
+        start, flow, fmask = _truth_flow(tab, f, n, rng, dcfg, qcfg)
     act_frames = f + np.arange(fcfg.horizon)
-    action = reader.read_frames(info, "action", np.minimum(act_frames, n - 1))
     return {
-        "points": pts, "points_mask": pmask, "proprio": proprio,
+        "points": pts, "points_mask": pmask, "proprio": tab.proprio[states],
         "flow_start": start.astype(np.float32), "flow": flow.astype(np.float32),
         "flow_mask": fmask,
-        "action": action, "action_mask": act_frames <= n - 1,
+        "action": tab.action[np.minimum(act_frames, n - 1)], "action_mask": act_frames <= n - 1,
         "offset": np.int32(t - f), "frames": states,
         "task_id": np.int32(info.task_id), "episode": np.int32(info.index),
     }

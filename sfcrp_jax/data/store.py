@@ -7,8 +7,8 @@ Layout of a store ``ROOT``::
     ROOT/episodes/ep_000000/       one zarr group per episode (attrs: metadata)
         points (T,N,7) points_mask (T,N)               chunked per frame
         tracks (M,T,3) track_visible (M,T)             chunked in blocks of frames (axis 1)
+        proprio (T,3,3) action (T,A)                   robot only, blocks of frames
         track_query_frame (M,) intrinsics (3,3) extrinsics (4,4)
-        proprio (T,3,3) action (T,A)                   robot only, chunked per frame
         extras/<name>                                  chunked per frame when axis 0 is T
         derived/<key>.<uid>/<name>                     derived arrays (e.g. predicted flows)
     ROOT/.staging/<uid>/           work directories of live writers (flock-ed)
@@ -52,6 +52,7 @@ MARKER = "sfcrp_store"
 _TRACK_FIELDS = ("tracks", "track_visible")
 _FRAME_FIELDS = ("points", "points_mask", "proprio", "action")
 _STATIC_FIELDS = ("track_query_frame", "intrinsics", "extrinsics")
+_CODECS = ("zstd", "lz4", "lz4hc", "blosclz", "zlib")
 _ATTR_FIELDS = ("embodiment", "task_id", "task_name", "setting", "fps", "split", "success")
 
 # The layout of derived arrays holding the flows a flow model predicted for an episode, so the
@@ -271,17 +272,21 @@ def _create_store(root: Path) -> None:
 class DatasetWriter:
     """Appends episodes to a store, creating it when ``create`` (default) and it does not exist.
 
-    ``track_chunk_frames`` and ``compression_level`` default to DataConfig. Use as a context
+    ``block_frames`` (frames per chunk of tracks, proprio and action; points are chunked per
+    frame), ``compressor`` (Blosc codec name) and ``compression_level`` default to DataConfig. Use as a context
     manager or call ``close()``; several writers (processes) may append to one store at once.
     """
 
     def __init__(self, path: str | os.PathLike, create: bool = True,
-                 track_chunk_frames: Optional[int] = None,
-                 compression_level: Optional[int] = None):
+                 block_frames: Optional[int] = None,
+                 compressor: Optional[str] = None, compression_level: Optional[int] = None):
         defaults = DataConfig()
-        self.track_chunk_frames = track_chunk_frames or defaults.track_chunk_frames
+        self.block_frames = block_frames or defaults.chunk_block_frames
         self.compression_level = (defaults.compression_level if compression_level is None
                                   else compression_level)
+        self.compressor = compressor or defaults.compressor
+        if self.compressor not in _CODECS:
+            raise StoreError(f"compressor {self.compressor!r}: expected one of {_CODECS}")
         self.root = Path(path)
         self._files = _Files(self.root)
         if not self.root.exists() or (self.root.is_dir() and not any(self.root.iterdir())):
@@ -327,26 +332,27 @@ class DatasetWriter:
             shutil.rmtree(work, ignore_errors=True)
 
     def _write_episode(self, work: Path, ep: Episode) -> None:
-        lvl = self.compression_level
+        codec = {"cname": self.compressor, "clevel": self.compression_level}
         attrs = {k: getattr(ep, k) for k in _ATTR_FIELDS}
         attrs.update(task_id=int(ep.task_id), setting=int(ep.setting), fps=float(ep.fps),
                      success=bool(ep.success), sfcrp_episode=VERSION)
         g = _write_group(work, attrs)
-        write_array(g, "points", ep.points, 0, 1, lvl)
-        write_array(g, "points_mask", ep.points_mask, 0, 1, lvl)
-        write_array(g, "tracks", ep.tracks, 1, self.track_chunk_frames, lvl)
-        write_array(g, "track_visible", ep.track_visible, 1, self.track_chunk_frames, lvl)
+        write_array(g, "points", ep.points, 0, 1, **codec)
+        write_array(g, "points_mask", ep.points_mask, 0, 1, **codec)
+        write_array(g, "tracks", ep.tracks, 1, self.block_frames, **codec)
+        write_array(g, "track_visible", ep.track_visible, 1, self.block_frames, **codec)
         write_array(g, "track_query_frame", ep.track_query_frame.astype(np.int32), 0,
-                    max(1, len(ep.track_query_frame)), lvl)
-        write_array(g, "intrinsics", np.asarray(ep.intrinsics, np.float64), 0, 3, lvl)
-        write_array(g, "extrinsics", np.asarray(ep.extrinsics, np.float64), 0, 4, lvl)
+                    max(1, len(ep.track_query_frame)), **codec)
+        write_array(g, "intrinsics", np.asarray(ep.intrinsics, np.float64), 0, 3, **codec)
+        write_array(g, "extrinsics", np.asarray(ep.extrinsics, np.float64), 0, 4, **codec)
         for name in ("proprio", "action"):
             if getattr(ep, name) is not None:
-                write_array(g, name, getattr(ep, name), 0, 1, lvl)
+                write_array(g, name, getattr(ep, name), 0, self.block_frames, **codec)
         t = ep.points.shape[0]
         ex = g.create_group("extras")
         for name, value in ep.extras.items():
-            write_array(ex, name, value, 0, 1 if value.shape[0] == t else value.shape[0], lvl)
+            write_array(ex, name, value, 0, 1 if value.shape[0] == t else value.shape[0],
+                        **codec)
         g.create_group("derived")
 
     def _commit(self, work: Path, ep: Episode) -> str:
@@ -569,9 +575,9 @@ class DatasetReader:
         try:
             work = staging.dir / dirname
             g = _write_group(work, {"key": key})
-            lvl = DataConfig().compression_level
+            d = DataConfig()
             for name, value in arrays.items():
-                write_array(g, name, value, 0, 1, lvl)
+                write_array(g, name, value, 0, 1, cname=d.compressor, clevel=d.compression_level)
             with self._files.locked():
                 entries = self._files.read_index()
                 if info.index >= len(entries) or entries[info.index]["name"] != info.name:

@@ -1,0 +1,112 @@
+"""Loader throughput: samples/s of flow and policy batches with 0, 1, 2 grain worker processes.
+
+Builds a synthetic store (``sfcrp_jax.data.synthetic``: T frames, N points, M tracks per episode)
+in a temporary directory, or reuses ``--store``, then times ``--batches`` batches per case after
+one warm-up batch (worker start-up and first reads are reported separately as ``first_batch_s``).
+Prints one JSON line per case. A CPU benchmark: run it on the host that feeds the GPU.
+
+    python benchmarks/loader.py                 # 50 episodes, T=100, N=4096, M=1024, batch 256
+    python benchmarks/loader.py --small         # quick check
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+import time
+
+import numpy as np
+
+from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
+from sfcrp_jax.data.loader import batch_nbytes, flow_loader, policy_loader
+from sfcrp_jax.data.store import DatasetReader, DatasetWriter
+from sfcrp_jax.data.synthetic import synthetic_episode
+
+
+def build_store(path: str, episodes: int, frames: int, points: int, tracks: int) -> float:
+    """Write the synthetic store; returns seconds taken."""
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    with DatasetWriter(path) as w:
+        for i in range(episodes):
+            w.append(synthetic_episode(rng, frames, points, tracks,
+                                       "robot" if i % 2 == 0 else "human", setting=i % 4))
+    return time.perf_counter() - t0
+
+
+def time_case(make, batches: int) -> dict:
+    t0 = time.perf_counter()
+    it = iter(make())
+    try:
+        first = next(it)
+        t1 = time.perf_counter()
+        for _ in range(batches):
+            next(it)
+        t2 = time.perf_counter()
+    finally:
+        if hasattr(it, "close"):
+            it.close()
+    bsz = len(first["episode"])
+    return {"first_batch_s": round(t1 - t0, 3), "batches_per_s": round(batches / (t2 - t1), 3),
+            "samples_per_s": round(batches * bsz / (t2 - t1), 1),
+            "bytes_per_batch": batch_nbytes(first), "batch": bsz}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--small", action="store_true", help="tiny store and batches (smoke test)")
+    p.add_argument("--store", default="", help="existing store to read (else a temp one)")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--frames", type=int, default=100)
+    p.add_argument("--points", type=int, default=4096)
+    p.add_argument("--tracks", type=int, default=1024)
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--batches", type=int, default=4, help="timed batches per case")
+    p.add_argument("--workers", default="0,1,2")
+    p.add_argument("--kinds", default="flow,policy")
+    p.add_argument("--threads", type=int, default=DataConfig().read_threads)
+    args = p.parse_args()
+    if args.small:
+        args.episodes, args.frames, args.points, args.tracks = 6, 30, 512, 128
+        args.batch, args.batches = 32, 2
+
+    import jax
+
+    device = jax.devices()[0].device_kind
+    tmp = None
+    path = args.store
+    build_s = 0.0
+    if not path:
+        tmp = tempfile.mkdtemp(prefix="sfcrp_loader_bench_")
+        path = os.path.join(tmp, "store")
+        build_s = build_store(path, args.episodes, args.frames, args.points, args.tracks)
+    try:
+        reader = DatasetReader(path)
+        cfg = DataConfig(n_points=args.points, batch_size=args.batch, read_threads=args.threads,
+                         heldout_robot_episodes=0)
+        fcfg, qcfg = FCrPConfig(), QueryConfig()
+        common = {"bench": "loader", "device_kind": device, "cpu_count": os.cpu_count(),
+                  "episodes": len(reader), "frames": args.frames, "points": args.points,
+                  "tracks": args.tracks, "read_threads": args.threads,
+                  "store_mib": round(reader.disk_bytes() / 2**20, 1),
+                  "store_build_s": round(build_s, 1)}
+        for kind in args.kinds.split(","):
+            for workers in (int(w) for w in args.workers.split(",")):
+                if kind == "flow":
+                    make = lambda: flow_loader(reader, cfg, num_workers=workers,  # noqa: E731
+                                               shard=(0, 1))
+                else:
+                    make = lambda: policy_loader(reader, cfg, fcfg, qcfg,  # noqa: E731
+                                                 num_workers=workers, shard=(0, 1))
+                row = dict(common, kind=kind, workers=workers, **time_case(make, args.batches),
+                           load_avg_1m=round(os.getloadavg()[0], 2))
+                print(json.dumps(row), flush=True)
+    finally:
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
