@@ -98,7 +98,9 @@ class Env:
         qpos = qpos.at[self.finger_qpos].set(self.embodiment.open_q).at[self.effector_qpos].set(home)
         ctrl = jnp.full((self.mj_model.nu,), self.embodiment.open_q)
         d = self._data0.replace(qpos=qpos, mocap_pos=home[None], ctrl=ctrl)
-        d = mjx.forward(self.model, d)
+        # positions only: step() recomputes contacts and forces from qpos/qvel anyway, and
+        # kinematics compiles far faster than a full forward pass
+        d = mjx.kinematics(self.model, d)
         return self._observe(State(data=d, setting=setting, t=jnp.zeros((), jnp.int32),
                                    proprio=jnp.zeros((3, 3)), lifted=jnp.zeros((), bool),
                                    success=jnp.zeros((), bool), key=k_env))
