@@ -50,3 +50,35 @@ def register(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_config_args(p, preset_required=False)
     p.set_defaults(func=_run)
+    _options_anywhere(p)
+
+
+def _options_anywhere(parser) -> None:
+    """Let options follow the positionals (``RECORDINGS OUT --masks DIR key=value``).
+
+    argparse fills the optional PRESET and the override list with nothing as soon as it meets
+    the first option, so later words would be "unrecognized"; moving the options (with their
+    values) to the front before parsing keeps every order working.
+    """
+    takes_value = {s for a in parser._actions if a.option_strings and a.nargs != 0 for s in a.option_strings}
+    parse = parser.parse_known_args
+
+    def options_first(args=None, namespace=None):
+        args = list(sys.argv[1:] if args is None else args)
+        opts, rest = [], []
+        i = 0
+        while i < len(args):
+            a = args[i]
+            if a in takes_value and i + 1 == len(args):
+                rest.append(a)  # value missing: left last, argparse then says so
+            elif a.startswith("-") and a != "-":
+                opts.append(a)
+                if a in takes_value:
+                    opts.append(args[i + 1])
+                    i += 1
+            else:
+                rest.append(a)
+            i += 1
+        return parse(opts + rest, namespace)
+
+    parser.parse_known_args = options_first

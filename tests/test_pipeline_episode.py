@@ -340,7 +340,7 @@ def test_directory_is_processed_in_parallel_and_resumes(small, tmp_path, capsys)
     before = _snapshot(store)
     # Second run through the CLI: everything is already there.
     overrides = ["pipeline.n_points=64", "pipeline.track_grid_stride=8", "pipeline.segmenter=none"]
-    assert cli.main(["preprocess", "--quiet", str(root), str(store), *overrides]) == 0
+    assert cli.main(["preprocess", str(root), str(store), "--quiet", *overrides, "--workers", "1"]) == 0
     assert "skipped 3 recording(s)" in capsys.readouterr().out
     assert _snapshot(store) == before
     reader = DatasetReader(store)
