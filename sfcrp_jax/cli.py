@@ -17,6 +17,8 @@ COMMAND_MODULES: list[tuple[str, str]] = [
     ("config", "sfcrp_jax.config_cli"),
     ("data", "sfcrp_jax.data.commands"),
     ("preprocess", "data_pipeline.commands"),
+    ("train-policy", "sfcrp_jax.policy_cli"),
+    ("predict-flows", "sfcrp_jax.predict_flows"),
 ]
 
 
