@@ -301,7 +301,8 @@ class Config:
     fcrp: FCrPConfig = field(default_factory=FCrPConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     flow_train: TrainConfig = field(default_factory=lambda: TrainConfig(workdir="runs/flow"))
-    policy_train: TrainConfig = field(default_factory=lambda: TrainConfig(workdir="runs/policy"))
+    policy_train: TrainConfig = field(  # the policy is evaluated with its EMA params
+        default_factory=lambda: TrainConfig(workdir="runs/policy", ema=True))
     sim: SimConfig = field(default_factory=SimConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
 
