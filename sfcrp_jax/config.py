@@ -184,9 +184,9 @@ class CameraConfig:
 
     width: int = 64
     height: int = 48
-    fovy: float = 58.0
-    pos: Tuple[float, float, float] = (1.0, 0.0, 0.8)
-    lookat: Tuple[float, float, float] = (0.45, 0.0, 0.05)
+    fovy: float = 45.0
+    pos: Tuple[float, float, float] = (1.0, 0.0, 0.65)  # frames the Pick Bowl table area
+    lookat: Tuple[float, float, float] = (0.45, 0.0, 0.08)
     depth_noise: float = 0.0  # m, std of additive depth noise
     max_depth: float = 3.0
     workspace_min: Tuple[float, float, float] = (-0.1, -0.5, -0.02)
