@@ -11,6 +11,7 @@ from sfcrp_jax.config_cli import add_config_args
 def _run(args) -> int:
     from data_pipeline.preprocess import preprocess_directory
     from data_pipeline.recording import RecordingError
+    from sfcrp_jax.data.errors import StoreError
 
     overrides = list(args.overrides)
     preset = args.preset
@@ -23,7 +24,7 @@ def _run(args) -> int:
     try:
         summary = preprocess_directory(args.recordings, args.out, cfg, masks_dir=args.masks,
                                        tracks_dir=args.tracks, progress=not args.quiet)
-    except (RecordingError, ValueError) as e:
+    except (RecordingError, StoreError, ValueError) as e:
         print(f"sfcrp preprocess: {e}", file=sys.stderr)
         return 1
     for name, ep in sorted(summary.written.items()):

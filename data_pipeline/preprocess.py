@@ -2,16 +2,20 @@
 
 ``preprocess_episode`` composes the pure steps of ``backproject``, ``voxel``, ``segment`` and
 ``track``; ``preprocess_directory`` runs it over a folder of recordings in a process pool and
-appends each episode to the store, skipping recordings already there (resumable).
+appends the episodes to the store in recording order, skipping recordings already there
+(resumable).
 """
 from __future__ import annotations
 
+import functools
+import itertools
 import multiprocessing
 import zlib
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import cv2
 import numpy as np
@@ -231,21 +235,42 @@ def _episode_inputs(rec_dir: Path, masks_dir: Optional[Path], tracks_dir: Option
     return masks, tracks
 
 
-def _process_one(rec_dir: Path, store: Path, cfg: PipelineConfig, masks_dir: Optional[Path],
-                 tracks_dir: Optional[Path]) -> tuple[str, str, bool]:
-    """(recording name, episode name or error message, ok). Runs in a worker process."""
+def _episode_or_error(rec_dir: Path, cfg: PipelineConfig, masks_dir: Optional[Path],
+                      tracks_dir: Optional[Path]) -> tuple[Optional[Episode], str]:
+    """(episode tagged with its recording name, "") or (None, error message); runs in a worker."""
     try:
         masks, tracks = _episode_inputs(rec_dir, masks_dir, tracks_dir)
         ep = preprocess_episode(rec_dir, cfg, masks, tracks)
-        ep.extras[SOURCE_EXTRA] = np.frombuffer(rec_dir.name.encode(), np.uint8).copy()
-        with DatasetWriter(store, create=True) as writer:
-            return rec_dir.name, writer.append(ep), True
     except (RecordingError, ValueError, cv2.error) as e:
-        return rec_dir.name, str(e), False
+        return None, str(e)
+    ep.extras[SOURCE_EXTRA] = np.frombuffer(rec_dir.name.encode(), np.uint8).copy()
+    return ep, ""
 
 
 def _init_worker() -> None:
     cv2.setNumThreads(1)  # one process per core already; OpenCV's own threads would oversubscribe
+
+
+def _in_order(items: list, work, workers: int) -> Iterator[tuple]:
+    """Yield ``(item, work(item))`` in the order of ``items``.
+
+    With ``workers`` > 1, a process pool computes up to ``2 * workers`` items ahead, so results
+    (whole episodes) waiting for their turn stay few.
+    """
+    if workers <= 1 or len(items) <= 1:
+        for item in items:
+            yield item, work(item)
+        return
+    ctx = multiprocessing.get_context("spawn")  # no inherited locks/threads from the parent
+    with ProcessPoolExecutor(min(workers, len(items)), mp_context=ctx, initializer=_init_worker) as pool:
+        queue = iter(items)
+        pending = deque((item, pool.submit(work, item)) for item in itertools.islice(queue, 2 * workers))
+        while pending:
+            item, fut = pending.popleft()
+            result = fut.result()
+            for nxt in itertools.islice(queue, 1):
+                pending.append((nxt, pool.submit(work, nxt)))
+            yield item, result
 
 
 def preprocess_directory(root: str | Path, store: str | Path, cfg: PipelineConfig,
@@ -254,9 +279,10 @@ def preprocess_directory(root: str | Path, store: str | Path, cfg: PipelineConfi
     """Preprocess every recording under ``root`` into the store at ``store``.
 
     Recordings already in the store (by directory name) are skipped, so an interrupted run
-    resumes. ``cfg.workers`` > 1 processes episodes in parallel processes, each appending its
-    own episodes (the store serialises commits). A failing recording writes nothing and is
-    reported in ``failed``; the others go on.
+    resumes. ``cfg.workers`` > 1 preprocesses recordings in parallel processes; episodes are
+    appended in sorted recording order whatever finishes first, so episode indices are
+    reproducible. A failing recording writes nothing and is reported in ``failed``; the others
+    go on. The store is created with the first episode written.
     """
     check_config(cfg)
     store = Path(store)
@@ -264,23 +290,21 @@ def preprocess_directory(root: str | Path, store: str | Path, cfg: PipelineConfi
     done = stored_recordings(store)
     summary = PreprocessSummary(skipped=[r.name for r in recordings if r.name in done])
     todo = [r for r in recordings if r.name not in done]
-    bar = tqdm(total=len(todo), desc="preprocess", unit="episode", disable=not (progress and todo))
-
-    def record(result):
-        name, msg, ok = result
-        (summary.written if ok else summary.failed)[name] = msg
-        bar.update(1)
-
-    if cfg.workers <= 1 or len(todo) <= 1:
-        for r in todo:
-            record(_process_one(r, store, cfg, masks_dir, tracks_dir))
-    else:
-        DatasetWriter(store, create=True).close()  # create it once, not racing in the workers
-        ctx = multiprocessing.get_context("spawn")  # no inherited locks/threads from the parent
-        with ProcessPoolExecutor(min(cfg.workers, len(todo)), mp_context=ctx,
-                                 initializer=_init_worker) as pool:
-            futures = [pool.submit(_process_one, r, store, cfg, masks_dir, tracks_dir) for r in todo]
-            for fut in as_completed(futures):
-                record(fut.result())
-    bar.close()
+    work = functools.partial(_episode_or_error, cfg=cfg, masks_dir=masks_dir, tracks_dir=tracks_dir)
+    writer = None
+    with tqdm(total=len(todo), desc="preprocess", unit="episode", disable=not (progress and todo)) as bar:
+        try:
+            for rec, (ep, error) in _in_order(todo, work, cfg.workers):
+                if ep is not None:
+                    writer = writer or DatasetWriter(store, create=True)
+                    try:
+                        summary.written[rec.name] = writer.append(ep)
+                    except ValueError as e:  # the store's validation (EpisodeValidationError)
+                        error = str(e)
+                if error:
+                    summary.failed[rec.name] = error
+                bar.update(1)
+        finally:
+            if writer is not None:
+                writer.close()
     return summary

@@ -336,7 +336,7 @@ def test_directory_is_processed_in_parallel_and_resumes(small, tmp_path, capsys)
     store = tmp_path / "store"
     first = preprocess_directory(root, store, dataclasses.replace(cfg, workers=2), progress=False)
     assert sorted(first.written) == ["a", "b", "c"] and not first.failed
-    assert sorted(first.written.values()) == ["ep_000000", "ep_000001", "ep_000002"]
+    assert first.written == {"a": "ep_000000", "b": "ep_000001", "c": "ep_000002"}  # recording order
     before = _snapshot(store)
     # Second run through the CLI: everything is already there.
     overrides = ["pipeline.n_points=64", "pipeline.track_grid_stride=8", "pipeline.segmenter=none"]
