@@ -1,7 +1,7 @@
 """CPU benchmark of data_pipeline at 640x480: frames/s per core, and the voxel step vs open3d.
 
 Prints one JSON line per case. Single core: OpenCV and the BLAS pools are limited to one thread,
-so "fps" is frames per second per CPU core. The video is synthetic (a smooth random texture
+and times are CPU seconds of this process, so "fps" is frames per second per CPU core. The video is synthetic (a smooth random texture
 translated by sub-pixel steps over a tilted, rippled depth plane), made here so nothing is
 downloaded. open3d is the optional ``[open3d]`` extra; without it a line says it is unavailable.
 
@@ -61,11 +61,13 @@ def synthetic_video(n_frames: int, seed: int = 0):
 
 
 def timed(fn, repeats: int):
+    """(best CPU seconds of this process, result). CPU time, not wall time: on a shared machine
+    the wall clock also counts other processes' turns, the CPU time only this one's work."""
     best, out = np.inf, None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best, out
 
 
@@ -139,10 +141,11 @@ def main(argv=None) -> int:
         print(json.dumps(dict(base, ours_ms=1e3 * t_ours, open3d="unavailable", reason=str(err))))
         return 0
 
-    def o3d_full():
+    def o3d_full():  # what a numpy pipeline pays to use open3d: conversion in and out
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
         pcd.colors = o3d.utility.Vector3dVector(col.astype(np.float64))
-        return pcd.voxel_down_sample(cfg.voxel_size)
+        down = pcd.voxel_down_sample(cfg.voxel_size)
+        return np.asarray(down.points, np.float32), np.asarray(down.colors, np.float32)
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
     pcd.colors = o3d.utility.Vector3dVector(col.astype(np.float64))

@@ -30,7 +30,8 @@ def voxel_downsample(xyz: np.ndarray, features: np.ndarray, voxel_size: float,
     if len(xyz) == 0:
         return xyz.reshape(0, 3), features.reshape(0, features.shape[1]), labels
     # Axis-major (3, N) so every pass below reads contiguous memory.
-    cell = xyz.T / np.float32(voxel_size)
+    cell = np.empty((3, len(xyz)), np.float32)  # C order: a plain xyz.T / v would stay strided
+    np.divide(xyz.T, np.float32(voxel_size), out=cell)
     np.floor(cell, out=cell)
     cell -= cell.min(axis=1, keepdims=True)
     dims = tuple(int(d) + 1 for d in cell.max(axis=1)) + (int(labels.max()) + 1,)
@@ -43,8 +44,8 @@ def voxel_downsample(xyz: np.ndarray, features: np.ndarray, voxel_size: float,
     inverse[order] = np.cumsum(new_cell) - 1  # voxel id of every input point
     n_vox = int(inverse.max()) + 1 if len(key) else 0
     counts = np.bincount(inverse, minlength=n_vox)
-    cols = np.concatenate([xyz.T, features.T])  # bincount wants one column at a time
-    means = np.stack([np.bincount(inverse, weights=c, minlength=n_vox) for c in cols], axis=1)
+    means = np.stack([np.bincount(inverse, weights=a[:, c], minlength=n_vox)
+                      for a in (xyz, features) for c in range(a.shape[1])], axis=1)
     means = (means / counts[:, None]).astype(np.float32)
     return means[:, :3], means[:, 3:], sorted_key[new_cell] % dims[3]
 
