@@ -46,6 +46,8 @@ def backproject(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarra
 
 def in_box(xyz: np.ndarray, lo, hi) -> np.ndarray:
     """(N,) bool: points inside the axis-aligned world box [lo, hi] (metres)."""
-    lo = np.asarray(lo, np.float32)
-    hi = np.asarray(hi, np.float32)
-    return np.all((xyz >= lo) & (xyz <= hi), axis=-1)
+    inside = np.ones(xyz.shape[:-1], bool)
+    for axis in range(3):  # per axis: cheaper than a (N, 3) comparison reduced over its last axis
+        c = xyz[..., axis]
+        inside &= (c >= np.float32(lo[axis])) & (c <= np.float32(hi[axis]))
+    return inside
