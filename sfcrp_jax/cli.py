@@ -17,6 +17,7 @@ COMMAND_MODULES: list[tuple[str, str]] = [
     ("config", "sfcrp_jax.config_cli"),
     ("data", "sfcrp_jax.data.commands"),
     ("preprocess", "data_pipeline.commands"),
+    ("train-flow", "sfcrp_jax.flow_train"),
     ("train-policy", "sfcrp_jax.policy_cli"),
     ("predict-flows", "sfcrp_jax.predict_flows"),
 ]
