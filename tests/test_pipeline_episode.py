@@ -189,6 +189,23 @@ def test_tracks_match_the_rendered_motion(scene, stored):
     assert ep.extras["track_interpolated"].shape == ep.track_visible.shape
 
 
+def test_tracks_from_a_late_query_frame_run_backwards(scene):
+    """Queries at the last frame: LK runs back in time; box points still follow the motion."""
+    k, cam, q = scene["k"], scene["cam"], T - 1
+    rec = load_recording(scene["root"] / "push_0")
+    cfg = _cfg(query_frames=(-1,), track_grid_stride=12)
+    xyz, visible, qf, _ = episode_tracks(rec, scene["rgb"], scene["depth"].astype(np.float32), cfg, None)
+    assert (qf == q).all() and visible[:, q].all()
+    uv, _ = _project(cam, k, xyz[:, q].astype(np.float64))
+    pix = np.rint(uv).astype(int)
+    on = scene["on_box"][q][pix[:, 1], pix[:, 0]]
+    surf = scene["surface"][q][pix[:, 1], pix[:, 0]]
+    truth = np.stack([np.where(on[:, None], surf @ r.T + t, surf) for r, t in scene["poses"]], axis=1)
+    box = on[:, None] & visible
+    assert box.sum() > 300
+    assert np.median(np.linalg.norm(xyz - truth, axis=-1)[box]) < 0.01
+
+
 def test_imported_2d_tracks_are_lifted_and_short_gaps_filled(scene, tmp_path):
     """CoTracker-style input: the true pixel tracks of box points, hidden for a 2-frame gap."""
     k, cam = scene["k"], scene["cam"]
