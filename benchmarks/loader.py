@@ -25,11 +25,12 @@ from sfcrp_jax.data.store import DatasetReader, DatasetWriter
 from sfcrp_jax.data.synthetic import synthetic_episode
 
 
-def build_store(path: str, episodes: int, frames: int, points: int, tracks: int) -> float:
+def build_store(path: str, episodes: int, frames: int, points: int, tracks: int,
+                compressor: str) -> float:
     """Write the synthetic store; returns seconds taken."""
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
-    with DatasetWriter(path) as w:
+    with DatasetWriter(path, compressor=compressor) as w:
         for i in range(episodes):
             w.append(synthetic_episode(rng, frames, points, tracks,
                                        "robot" if i % 2 == 0 else "human", setting=i % 4))
@@ -41,16 +42,19 @@ def time_case(make, batches: int) -> dict:
     it = iter(make())
     try:
         first = next(it)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         for _ in range(batches):
             next(it)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
     finally:
         if hasattr(it, "close"):
             it.close()
     bsz = len(first["episode"])
+    # CPU of this process (all its threads): with workers = 0 the whole per-sample cost, with
+    # workers > 0 only what the consumer pays.
     return {"first_batch_s": round(t1 - t0, 3), "batches_per_s": round(batches / (t2 - t1), 3),
             "samples_per_s": round(batches * bsz / (t2 - t1), 1),
+            "main_cpu_ms_per_sample": round((c2 - c1) / (batches * bsz) * 1e3, 3),
             "bytes_per_batch": batch_nbytes(first), "batch": bsz}
 
 
@@ -63,7 +67,8 @@ def main() -> None:
     p.add_argument("--points", type=int, default=4096)
     p.add_argument("--tracks", type=int, default=1024)
     p.add_argument("--batch", type=int, default=256)
-    p.add_argument("--batches", type=int, default=4, help="timed batches per case")
+    p.add_argument("--batches", type=int, default=8, help="timed batches per case")
+    p.add_argument("--compressor", default=DataConfig().compressor, help="codec of a new store")
     p.add_argument("--workers", default="0,1,2")
     p.add_argument("--kinds", default="flow,policy")
     p.add_argument("--threads", type=int, default=DataConfig().read_threads)
@@ -81,7 +86,8 @@ def main() -> None:
     if not path:
         tmp = tempfile.mkdtemp(prefix="sfcrp_loader_bench_")
         path = os.path.join(tmp, "store")
-        build_s = build_store(path, args.episodes, args.frames, args.points, args.tracks)
+        build_s = build_store(path, args.episodes, args.frames, args.points, args.tracks,
+                              args.compressor)
     try:
         reader = DatasetReader(path)
         cfg = DataConfig(n_points=args.points, batch_size=args.batch, read_threads=args.threads,
@@ -90,6 +96,7 @@ def main() -> None:
         common = {"bench": "loader", "device_kind": device, "cpu_count": os.cpu_count(),
                   "episodes": len(reader), "frames": args.frames, "points": args.points,
                   "tracks": args.tracks, "read_threads": args.threads,
+                  "compressor": args.compressor if not args.store else "",
                   "store_mib": round(reader.disk_bytes() / 2**20, 1),
                   "store_build_s": round(build_s, 1)}
         for kind in args.kinds.split(","):

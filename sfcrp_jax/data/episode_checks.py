@@ -108,8 +108,13 @@ def check_episode(ep, label: str) -> None:
             c.fail("action", f"expected at least one action dimension, got shape {a.shape}")
     if not isinstance(ep.extras, dict):
         c.fail("extras", f"expected a dict of name -> array, got {type(ep.extras).__name__}")
-    for key, value in ep.extras.items():
-        field = f"extras[{key!r}]"
+    _check_named_arrays(c, ep.extras, "extras")
+
+
+def _check_named_arrays(c: _Checker, arrays: dict, kind: str) -> None:
+    """Each value a numeric/bool ndarray (>= 1-d, finite if float) under a plain name."""
+    for key, value in arrays.items():
+        field = f"{kind}[{key!r}]"
         if not isinstance(key, str) or not NAME_RE.match(key):
             c.fail(field, "names must be letters, digits and '_.-'")
         if not isinstance(value, np.ndarray) or value.ndim < 1 or value.dtype.kind not in "fiub":
@@ -123,11 +128,4 @@ def check_derived(arrays: Any, label: str) -> None:
     c = _Checker(label)
     if not isinstance(arrays, dict) or not arrays:
         c.fail("arrays", "expected a non-empty dict of name -> numpy array")
-    for key, value in arrays.items():
-        field = f"derived[{key!r}]"
-        if not isinstance(key, str) or not NAME_RE.match(key):
-            c.fail(field, "names must be letters, digits and '_.-'")
-        if not isinstance(value, np.ndarray) or value.ndim < 1 or value.dtype.kind not in "fiub":
-            c.fail(field, "expected a numeric or bool numpy array with at least one dimension")
-        if value.dtype.kind == "f":
-            c.array(field, value, value.shape, "f")
+    _check_named_arrays(c, arrays, "derived")
