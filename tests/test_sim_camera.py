@@ -243,3 +243,36 @@ def test_cloud_subsamples_distinct_voxels_when_over_n(scene, to_cloud):
     idx = np.array([ref.tolist().index(np.flatnonzero((fr.xyz == p).all(1))[0])
                     for p in c.points[:, :3]])
     np.testing.assert_array_equal(idx, np.arange(n) * len(ref) // n)
+
+
+# ----------------------------------------------------------------------------- real scenes
+@pytest.mark.parametrize("embodiment,setting,bowl", [("robot", 0, "bowl"), ("human", 6, "bowl_tall")])
+def test_pick_bowl_scene_depth_matches_c_mj_ray(embodiment, setting, bowl):
+    from sfcrp_jax.config import SimConfig
+    from sfcrp_jax.sim.embodiments import seg_geoms
+    from sfcrp_jax.sim.scene import build_scene
+    from sfcrp_jax.sim.tasks import get_task
+
+    sim = SimConfig()
+    scene = build_scene("pick_bowl", embodiment, sim)
+    m = scene.mj_model
+    task = get_task("pick_bowl")
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(task.reset_qpos(jax.random.key(setting), setting, jnp.asarray(m.qpos0),
+                                           task.bind(scene), sim))
+    mujoco.mj_kinematics(m, d)
+    d.mocap_pos[0] = d.xpos[scene.body(bowl)] + [0.0, 0.0, 0.08]  # effector above the bowl
+    mujoco.mj_kinematics(m, d)
+    cfg = dataclasses.replace(sim.camera, width=32, height=24)
+    cam = camlib.make_camera(cfg, m)
+    fr = jax.tree.map(np.asarray, jax.jit(camlib.render)(cam, mjx.put_model(m, impl="jax"),
+                                                         mjx.put_data(m, d, impl="jax")))
+    dist, geom = c_rays(m, d, cam, np.asarray(cfg.geomgroup, np.uint8))
+    valid = (geom >= 0) & (dist <= cfg.max_depth)
+    np.testing.assert_array_equal(fr.valid, valid)
+    np.testing.assert_array_equal(fr.geom, np.where(valid, geom, -1))
+    np.testing.assert_allclose(fr.depth, np.where(valid, dist, 0.0), atol=2e-5)
+    seg = seg_geoms(m)
+    np.testing.assert_array_equal(fr.seg, valid & seg[np.maximum(geom, 0)])
+    names = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in m.geom_bodyid[geom[valid]]}
+    assert fr.seg.any() and {"world", bowl} <= names, names
