@@ -11,7 +11,8 @@ import pytest
 from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
 from sfcrp_jax.data.episode_cache import EpisodeTables
 from sfcrp_jax.data.loader import flow_loader, policy_loader
-from sfcrp_jax.data.samples import flow_index, flow_sample, policy_sample, select_moving_static
+from sfcrp_jax.data.samples import (flow_index, flow_sample, policy_sample, select_moving_static,
+                                    window_samples)
 from sfcrp_jax.data.track_motion import MOVING, STATIC, static_tracks, window_motion
 from sfcrp_jax.data.selection import select_episodes
 from sfcrp_jax.data.store import DatasetReader, DatasetWriter
@@ -115,6 +116,24 @@ def test_query_fallbacks(store):
     sub = flow_sample(store, store.info(2), 1, rng, CFG)  # 80 stored points -> 64
     m = store.read(2, "points_mask", 1, 2)[0]
     assert sub["points_mask"].sum() == min(64, m.sum())
+
+
+def test_window_samples_hold_every_track(store):
+    out = window_samples(store, [store.info(0), store.info(2)], CFG, per_episode=3, n_tracks=70)
+    assert out["tracks"].shape == (6, 70, CFG.horizon + 1, 3)
+    assert out["frame"].tolist() == [0, 10, 21, 0, 8, 15]  # evenly spaced flow states
+    for s in (1, 4):
+        ep, f = int(out["episode"][s]), int(out["frame"][s])
+        tracks, vis = store.read(ep, "tracks"), store.read(ep, "track_visible")
+        assert out["track_mask"][s].sum() == vis[:, f].sum()  # all visible tracks, first
+        frames = f + CFG.frame_stride * np.arange(CFG.horizon + 1)
+        inside = frames < store.info(ep).n_frames
+        for row, m in zip(out["tracks"][s], out["track_mask"][s]):
+            if m:
+                r = np.flatnonzero((tracks[:, f] == row[0]).all(-1))[0]
+                np.testing.assert_array_equal(row[inside], tracks[r, frames[inside]])
+        assert not out["track_visible"][s][:, ~inside].any()
+        assert not out["track_visible"][s][~out["track_mask"][s]][:, 0].any()
 
 
 def _take(it, n):

@@ -27,6 +27,8 @@ QueryConfig.box_half_extent around the s_f gripper (a random subset of at most Q
 the episode end repeating the last frame (the scene is at rest after the demonstration). A
 predicted flow is read from derived arrays (store.PREDICTED_FLOW_LAYOUT) under ``flow_key``.
 Every position stays in the world frame: centring on the gripper happens on the accelerator.
+
+Evaluation of the flow model uses ``window_sample(s)``: every track of the window, padded.
 """
 from __future__ import annotations
 
@@ -161,6 +163,56 @@ def flow_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random
         "gripper": tab.proprio[f, 0] if robot else np.zeros(3, np.float32),
         "has_gripper": np.bool_(robot), "episode": np.int32(info.index), "frame": np.int32(f),
     }
+
+
+def window_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random.Generator,
+                  cfg: DataConfig, n_tracks: int,
+                  tables: Optional[EpisodeTables] = None) -> dict[str, np.ndarray]:
+    """Every track of the flow window at ``f``, for evaluation (queries are chosen on device).
+
+    points (N,7), points_mask (N,), tracks (n_tracks, T+1, 3) positions at f + i*s (world, m;
+    past the episode end the last frame), track_visible (n_tracks, T+1) (False for padding and
+    past the end), track_mask (n_tracks,) = visible at f; plus task_id, embodiment, gripper,
+    has_gripper, episode, frame as in ``flow_sample``. Tracks visible at f come first; with more
+    than ``n_tracks`` of them a random subset is kept.
+    """
+    tab = (tables or EpisodeTables(reader, 0)).get(info)
+    pts = reader.read_frames(info, "points", [f])[0]
+    pmask = reader.read_frames(info, "points_mask", [f])[0]
+    pts, pmask = fit_points(pts, pmask, cfg.n_points, rng)
+    frames, in_range = _future_frames(f, info.n_frames, cfg.horizon, cfg.frame_stride)
+    order = np.argsort(-(tab.visible[:, f] + rng.random(len(tab.visible))), kind="stable")
+    keep = order[:n_tracks]
+    mask = np.arange(n_tracks) < keep.size
+    rows = np.pad(keep, (0, n_tracks - keep.size))
+    vis = _rows(tab.visible, rows, mask)[:, frames] & in_range
+    robot = tab.proprio is not None
+    return {
+        "points": pts, "points_mask": pmask,
+        "tracks": _rows(tab.tracks, rows, mask)[:, frames], "track_visible": vis,
+        "track_mask": vis[:, 0],
+        "task_id": np.int32(info.task_id), "embodiment": np.int32(EMBODIMENT_IDS[info.embodiment]),
+        "gripper": tab.proprio[f, 0] if robot else np.zeros(3, np.float32),
+        "has_gripper": np.bool_(robot), "episode": np.int32(info.index), "frame": np.int32(f),
+    }
+
+
+def window_samples(reader: DatasetReader, episodes: list[EpisodeInfo], cfg: DataConfig,
+                   per_episode: int, n_tracks: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """``window_sample`` at ``per_episode`` evenly spaced flow-state frames of each episode,
+    stacked (S = len(episodes) * per_episode, ...): a fixed held-out evaluation set."""
+    rng = np.random.default_rng(seed)
+    tables = EpisodeTables(reader, 0)
+    out = []
+    for e in episodes:
+        frames = flow_frames(e, cfg)
+        if not len(frames):
+            continue
+        pick = frames[np.linspace(0, len(frames) - 1, per_episode).round().astype(int)]
+        out += [window_sample(reader, e, int(f), rng, cfg, n_tracks, tables) for f in pick]
+    if not out:
+        raise ValueError("window_samples: the episodes give no flow-state frames")
+    return {k: np.stack([o[k] for o in out]) for k in out[0]}
 
 
 def _predicted_flow(reader: DatasetReader, info: EpisodeInfo, f: int, key: str, q: int,
