@@ -54,6 +54,7 @@ class DataConfig:
     chunk_block_frames: int = 16  # frames per chunk of tracks, proprio, action (small per frame)
     compressor: str = "zstd"  # Blosc codec of every stored array: zstd (smaller) or lz4 (faster)
     compression_level: int = 3
+    dp3_fps: float = 10.0  # frame rate given to imported DP3 episodes (DP3 zarrs store none)
     # Loaders (sfcrp_jax/data/loader.py):
     target_visible_only: bool = False  # flow targets valid only where the track is visible
     predicted_flow_key: str = ""  # derived-array key of precomputed SFCr flows; "" = ground truth

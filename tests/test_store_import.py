@@ -59,7 +59,8 @@ def test_import_dp3_rejects_bad_input(tmp_path):
     g.create_array("meta/episode_ends", data=np.array([3, 4]))
     with pytest.raises(StoreError, match="episode_ends"):
         import_dp3(tmp_path / "bad.zarr", tmp_path / "out", "t")
-    assert main(["data", "import-dp3", str(tmp_path / "nowhere"), str(tmp_path / "o")]) == 1
+    assert main(["data", "import-dp3", str(tmp_path / "nowhere"), str(tmp_path / "o"),
+                 "--task", "t"]) == 1
 
 
 def test_data_info_and_import_commands(tmp_path, capsys):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import sys
 from collections import defaultdict
 
+from sfcrp_jax.config import DataConfig
 from sfcrp_jax.data.errors import StoreError
 from sfcrp_jax.data.store import FORMAT, VERSION, DatasetReader
 
@@ -100,10 +101,10 @@ def register(sub) -> None:
     d.add_argument("zarr", help="DP3 zarr directory (data/point_cloud, data/state, "
                    "data/action, meta/episode_ends)")
     d.add_argument("out", help="dataset store directory (created or appended to)")
-    d.add_argument("--task", default="dp3_task", help="task name of the episodes")
+    d.add_argument("--task", required=True, help="task name of the episodes")
     d.add_argument("--task-id", type=int, default=0)
     d.add_argument("--setting", type=int, default=0)
-    d.add_argument("--fps", type=float, default=10.0)
+    d.add_argument("--fps", type=float, default=DataConfig().dp3_fps)
     d.add_argument("--gripper-columns", default="",
                    help="three state columns i,j,k holding the gripper centre xyz")
     d.set_defaults(func=_import_dp3)

@@ -28,6 +28,7 @@ from typing import Callable, Iterable, Optional, Sequence
 import numpy as np
 import zarr
 
+from sfcrp_jax.config import DataConfig
 from sfcrp_jax.data.errors import StoreError
 from sfcrp_jax.data.store import DatasetWriter, Episode
 
@@ -73,10 +74,11 @@ def _colour_scale(pc: zarr.Array) -> float:
 
 
 def dp3_episodes(path: str | os.PathLike, task_name: str, task_id: int = 0, setting: int = 0,
-                 fps: float = 10.0, gripper_columns: Optional[Sequence[int]] = None
+                 fps: Optional[float] = None, gripper_columns: Optional[Sequence[int]] = None
                  ) -> tuple[int, Iterable[Episode]]:
     """(number of episodes, lazy iterator of Episodes) of the DP3 zarr at ``path``."""
     path = Path(path)
+    fps = DataConfig().dp3_fps if fps is None else fps
     arrays = _open_dp3(path)
     pc, state, action, ends_arr = (arrays[k] for k in REQUIRED)
     ends = np.asarray(ends_arr[:]).astype(np.int64)
@@ -116,7 +118,7 @@ def dp3_episodes(path: str | os.PathLike, task_name: str, task_id: int = 0, sett
 
 
 def import_dp3(src: str | os.PathLike, out: str | os.PathLike, task_name: str,
-               task_id: int = 0, setting: int = 0, fps: float = 10.0,
+               task_id: int = 0, setting: int = 0, fps: Optional[float] = None,
                gripper_columns: Optional[Sequence[int]] = None,
                progress: Optional[Callable[[Iterable, int], Iterable]] = None) -> list[str]:
     """Append every episode of DP3 zarr ``src`` to store ``out``; returns the new names.
