@@ -93,7 +93,9 @@ def main() -> None:
         cfg = DataConfig(n_points=args.points, batch_size=args.batch, read_threads=args.threads,
                          heldout_robot_episodes=0)
         fcfg, qcfg = FCrPConfig(), QueryConfig()
+        shm = shutil.disk_usage("/dev/shm").total if os.path.isdir("/dev/shm") else 0
         common = {"bench": "loader", "device_kind": device, "cpu_count": os.cpu_count(),
+                  "dev_shm_gib": round(shm / 2**30, 1),  # worker batches travel through it
                   "episodes": len(reader), "frames": args.frames, "points": args.points,
                   "tracks": args.tracks, "read_threads": args.threads,
                   "compressor": args.compressor if not args.store else "",
