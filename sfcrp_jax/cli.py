@@ -20,6 +20,7 @@ COMMAND_MODULES: list[tuple[str, str]] = [
     ("train-flow", "sfcrp_jax.flow_train"),
     ("train-policy", "sfcrp_jax.policy_cli"),
     ("predict-flows", "sfcrp_jax.predict_flows"),
+    ("gen-demos", "sfcrp_jax.sim.demos"),
 ]
 
 

@@ -207,7 +207,7 @@ class CameraConfig:
 class ExpertConfig:
     """Scripted-expert noise and speed (one section per embodiment, see ``SimConfig``)."""
 
-    speed: float = 0.22  # m/s nominal end-effector speed between waypoints
+    speed: float = 0.2  # m/s nominal end-effector speed between waypoints
     speed_jitter: float = 0.15  # relative; per-episode speed factor in [1-j, 1+j]
     approach_noise: float = 0.004  # m, uniform half-range added to grasp/place waypoints
     hover_noise: float = 0.02  # m, uniform half-range added to the hover (pre-grasp) waypoints
@@ -228,8 +228,12 @@ class SimConfig:
     embodiment: str = "robot"
     episodes: int = 10  # kept (successful) episodes per setting written by gen-demos
     max_attempts: int = 4  # gen-demos gives up on a setting after episodes * max_attempts rollouts
-    episode_steps: int = 80  # control steps per rollout (a demo is cut where the expert ends)
+    episode_steps: int = 90  # control steps per rollout (a demo is cut where the expert ends)
     end_margin: int = 5  # control steps kept after the expert's last waypoint
+    length_bucket: int = 10  # demo lengths are rounded up to a multiple of this (few compiles)
+    # gen-demos job list, each "TASK:EMBODIMENT:SETTINGS:EPISODES" with SETTINGS "0-3", "0,2",
+    # "all" or "robot" (the task's robot-demo settings); empty = one job from the fields above
+    demo_jobs: Tuple[str, ...] = ()
     substeps: int = 10  # physics steps per control step (control/frame rate = 1/(substeps*timestep))
     timestep: float = 0.01
     solver_iterations: int = 6
@@ -254,7 +258,7 @@ class SimConfig:
     seed: int = 0
     robot_expert: ExpertConfig = field(default_factory=ExpertConfig)
     human_expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(
-        speed=0.3, speed_jitter=0.2, approach_noise=0.006, hover_noise=0.03, pause_max=0.4,
+        speed=0.26, speed_jitter=0.2, approach_noise=0.006, hover_noise=0.03, pause_max=0.4,
         close_time=0.4, min_segment=0.3, profile="minjerk", arc_height=0.04))
     camera: CameraConfig = field(default_factory=CameraConfig)
 

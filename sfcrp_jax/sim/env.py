@@ -143,13 +143,13 @@ class Env:
                 ) -> Tuple[State, Frame]:
         """Run ``n_steps`` control steps; returns the final state and per-step Frames (T, ...).
 
-        Frame t holds the state after step t and the action that led to it.
+        Frame t holds the state the policy observed at step t (frame 0 = ``state``) and the
+        action it chose there, as a demonstration stores them.
         """
         def body(c, _):
             carry, state = c
             carry, action = policy(carry, state)
-            state = self.step(state, action)
-            return (carry, state), self.frame(state, action)
+            return (carry, self.step(state, action)), self.frame(state, action)
 
         (_, state), frames = jax.lax.scan(body, (carry, state), None, length=n_steps)
         return state, frames
@@ -165,6 +165,7 @@ class Env:
         profile = experts.expert_config(self.cfg, self.embodiment.name).profile
 
         def policy(plan, state):
+            # the target for the end of this control step
             return plan, experts.plan_action(plan, (state.t + 1) * self.dt, profile)
 
         return policy

@@ -1,0 +1,237 @@
+"""Scripted demonstrations -> dataset store (``sfcrp gen-demos``).
+
+For one job (task, embodiment, settings, episodes per setting): batched expert rollouts in one
+jitted vmap (``Env.expert_episode``), kept only where the demo's last frame shows success; each
+kept episode is cut where its expert ends (+ ``end_margin``, rounded up to ``length_bucket``),
+rendered by the ray camera frame by frame, turned into fixed-size clouds, given ground-truth
+tracks, and appended to the store. Failed rollouts are retried with new keys, at most
+``episodes * max_attempts`` rollouts per setting.
+
+    sfcrp gen-demos OUT --task pick_bowl --settings 0-3 --embodiment robot --episodes 10
+    sfcrp gen-demos OUT --preset gen_r10h30          # the paper's R10+H30 set, every task
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+from typing import Dict, List, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from sfcrp_jax.config import Config, ConfigError, load_config
+from sfcrp_jax.sim import camera, cloud, tracks
+from sfcrp_jax.sim.embodiments import EMBODIMENTS
+from sfcrp_jax.sim.env import Env, Frame
+from sfcrp_jax.sim.tasks import get_task
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoJob:
+    task: str
+    embodiment: str
+    settings: Tuple[int, ...]
+    episodes: int  # kept episodes per setting
+
+
+def parse_settings(text: str, task: str) -> Tuple[int, ...]:
+    """"0-3" | "0,2,5" | "all" | "robot" (the task's robot-demo settings) -> setting indices."""
+    t = get_task(task)
+    text = text.strip()
+    if text == "all":
+        out = tuple(range(t.n_settings))
+    elif text == "robot":
+        out = tuple(t.robot_settings)
+    else:
+        out = []
+        for part in text.split(","):
+            lo, sep, hi = part.partition("-")
+            try:
+                out += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+            except ValueError:
+                raise ConfigError(f"settings {text!r}: expected e.g. '0-3', '0,2', 'all' or 'robot'") from None
+        out = tuple(out)
+    bad = [s for s in out if not 0 <= s < t.n_settings]
+    if not out or bad:
+        raise ConfigError(f"settings {text!r}: task {task!r} has settings 0-{t.n_settings - 1}")
+    return out
+
+
+def parse_job(text: str) -> DemoJob:
+    """"TASK:EMBODIMENT:SETTINGS:EPISODES" (a ``sim.demo_jobs`` entry) -> DemoJob."""
+    parts = text.split(":")
+    if len(parts) != 4:
+        raise ConfigError(f"sim.demo_jobs entry {text!r}: expected TASK:EMBODIMENT:SETTINGS:EPISODES")
+    task, emb, settings, episodes = parts
+    return make_job(task, emb, settings, episodes, where=f"sim.demo_jobs entry {text!r}")
+
+
+def make_job(task: str, embodiment: str, settings, episodes, where: str = "gen-demos") -> DemoJob:
+    if embodiment not in EMBODIMENTS:
+        raise ConfigError(f"{where}: embodiment {embodiment!r}, expected one of {EMBODIMENTS}")
+    try:
+        get_task(task)
+        n = int(episodes)
+    except ValueError as e:
+        raise ConfigError(f"{where}: {e}") from None
+    if n <= 0:
+        raise ConfigError(f"{where}: episodes must be > 0, got {episodes}")
+    if not isinstance(settings, str):
+        settings = ",".join(str(int(s)) for s in settings)
+    return DemoJob(task, embodiment, parse_settings(settings, task), n)
+
+
+def jobs_from_config(cfg: Config) -> List[DemoJob]:
+    sim = cfg.sim
+    if sim.demo_jobs:
+        return [parse_job(j) for j in sim.demo_jobs]
+    return [make_job(sim.task, sim.embodiment, sim.settings, sim.episodes)]
+
+
+class DemoGenerator:
+    """Expert rollouts and their observations for one (task, embodiment); compiled once."""
+
+    def __init__(self, cfg: Config, task: str, embodiment: str):
+        self.cfg = cfg
+        self.env = Env(cfg.sim, task=task, embodiment=embodiment)
+        self.cam = camera.make_camera(cfg.sim.camera, self.env.mj_model, self.env.seg)
+        n = cfg.sim.episode_steps
+        self.rollouts = jax.jit(jax.vmap(lambda k, s: self.env.expert_episode(k, s, n)))
+        self.observe = jax.jit(self._observe)  # one compile per length bucket
+
+    def _observe(self, key: jax.Array, frames: Frame):
+        """Clouds (T, N, ...) and Tracks of one episode's frames (leading axis T)."""
+        cam, m, ccfg = self.cam, self.env.model, self.cfg.sim.camera
+        d0 = self.env.reset(key, 0).data  # any data of the model: the poses are replaced
+        k_render, k_cloud, k_tracks = jax.random.split(key, 3)
+        t = frames.xpos.shape[0]
+
+        def one(f: Frame, kr, kc):
+            d = camera.posed(d0, f.geom_xpos, f.geom_xmat, f.xpos, f.xquat)
+            return cloud.frame_to_cloud(cam, camera.render(cam, m, d, kr), self.cfg.data.n_points, kc)
+
+        clouds = jax.vmap(one)(frames, jax.random.split(k_render, t), jax.random.split(k_cloud, t))
+        tr = tracks.episode_tracks(k_tracks, cam, m, d0, clouds, frames.xpos, frames.xquat,
+                                   frames.geom_xpos, frames.geom_xmat, self.cfg.sim.n_tracks,
+                                   ccfg.n_query_frames, ccfg.visibility_tol)
+        return clouds, tr
+
+    def demo_length(self, duration: np.ndarray) -> np.ndarray:
+        """Frames kept per episode: expert duration + margin, bucketed, at most episode_steps."""
+        sim = self.cfg.sim
+        n = np.ceil(np.asarray(duration) / self.env.dt).astype(int) + sim.end_margin
+        n = -(-n // sim.length_bucket) * sim.length_bucket
+        return np.minimum(n, sim.episode_steps)
+
+    def episode(self, key: jax.Array, frames: Frame, setting: int):
+        """A store ``Episode`` from one episode's frames (already cut to its length)."""
+        from sfcrp_jax.data.store import Episode
+
+        clouds, tr = jax.device_get(self.observe(key, frames))
+        f = jax.device_get(frames)
+        robot = self.env.embodiment.name == "robot"
+        return Episode(
+            points=np.asarray(clouds.points, np.float32),
+            points_mask=np.asarray(clouds.mask, bool),
+            tracks=np.asarray(tr.tracks, np.float32),
+            track_visible=np.asarray(tr.visible, bool),
+            track_query_frame=np.asarray(tr.query_frame, np.int32),
+            embodiment=self.env.embodiment.name,
+            task_id=self.env.task.task_id,
+            task_name=self.env.task.name,
+            setting=int(setting),
+            intrinsics=np.asarray(self.cam.intrinsics, np.float64),
+            extrinsics=np.asarray(self.cam.extrinsics, np.float64),
+            fps=float(self.env.fps),
+            proprio=np.asarray(f.proprio, np.float32),
+            action=np.asarray(f.action, np.float32) if robot else None,
+            success=True,
+            extras={"first_stage": np.asarray(f.lifted, bool)},
+        )
+
+
+def _job_key(cfg: Config, job: DemoJob) -> jax.Array:
+    key = jax.random.PRNGKey(cfg.sim.seed)
+    key = jax.random.fold_in(key, get_task(job.task).task_id)
+    return jax.random.fold_in(key, EMBODIMENTS.index(job.embodiment))
+
+
+def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True) -> Dict:
+    """Generate ``job`` into ``writer`` (a ``DatasetWriter``); returns per-setting statistics."""
+    gen = DemoGenerator(cfg, job.task, job.embodiment)
+    need = {s: job.episodes for s in job.settings}
+    tries = {s: 0 for s in job.settings}
+    wins = {s: 0 for s in job.settings}
+    budget = job.episodes * cfg.sim.max_attempts
+    batch = max(1, min(cfg.sim.batch_size, job.episodes * len(job.settings)))
+    base, counter = _job_key(cfg, job), 0
+    bar = tqdm(total=sum(need.values()), desc=f"gen-demos {job.task}/{job.embodiment}",
+               disable=not progress, file=sys.stderr)
+    while True:
+        queue = [s for s in job.settings if need[s] > 0 and tries[s] < budget
+                 for _ in range(min(need[s], budget - tries[s]))]
+        if not queue:
+            break
+        queue = (queue * math.ceil(batch / len(queue)))[: max(batch, len(queue))]
+        for start in range(0, len(queue), batch):
+            chunk = queue[start:start + batch]
+            chunk += queue[: batch - len(chunk)]  # static batch shape: pad by repeating
+            keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(counter, counter + batch))
+            counter += batch
+            final, frames, plans = gen.rollouts(keys, jnp.asarray(chunk, jnp.int32))
+            lengths = gen.demo_length(jax.device_get(plans.duration))
+            ok = np.asarray(frames.success)[np.arange(batch), lengths - 1]
+            for i, s in enumerate(chunk):
+                tries[s] += 1
+                wins[s] += int(ok[i])
+                if ok[i] and need[s] > 0:
+                    ep = jax.tree.map(lambda x: x[i, : lengths[i]], frames)
+                    writer.append(gen.episode(jax.random.fold_in(keys[i], 1), ep, s))
+                    need[s] -= 1
+                    bar.update(1)
+    bar.close()
+    return {
+        "task": job.task, "embodiment": job.embodiment,
+        "settings": {str(s): {"kept": job.episodes - need[s], "rollouts": tries[s],
+                              "success_rate": wins[s] / max(tries[s], 1)} for s in job.settings},
+        "complete": all(v == 0 for v in need.values()),
+    }
+
+
+def generate(cfg: Config, jobs: Sequence[DemoJob], out: str, progress: bool = True) -> List[Dict]:
+    from sfcrp_jax.data.store import DatasetWriter
+
+    with DatasetWriter(out) as writer:
+        return [run_job(cfg, job, writer, progress) for job in jobs]
+
+
+# ----------------------------------------------------------------------------- CLI
+def _main(args) -> int:
+    cfg = load_config(args.preset, args.overrides)
+    if args.task or args.embodiment or args.settings or args.episodes:
+        sim = cfg.sim
+        jobs = [make_job(args.task or sim.task, args.embodiment or sim.embodiment,
+                         args.settings or sim.settings, args.episodes or sim.episodes)]
+    else:
+        jobs = jobs_from_config(cfg)
+    stats = generate(cfg, jobs, args.out, progress=not args.quiet)
+    for s in stats:
+        print(json.dumps(s))
+    return 0 if all(s["complete"] for s in stats) else 1
+
+
+def register(sub) -> None:
+    p = sub.add_parser("gen-demos", help="scripted MJX demonstrations -> dataset store")
+    p.add_argument("out", help="dataset store directory (created if missing, else appended to)")
+    p.add_argument("overrides", nargs="*", metavar="key.sub=value", help="config overrides")
+    p.add_argument("--preset", default=None, help="preset name in configs/ or a YAML path")
+    p.add_argument("--task", default=None, help="task name (default: sim.task / sim.demo_jobs)")
+    p.add_argument("--settings", default=None, help="'0-3', '0,2', 'all' or 'robot'")
+    p.add_argument("--embodiment", default=None, choices=EMBODIMENTS)
+    p.add_argument("--episodes", type=int, default=None, help="kept episodes per setting")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_main)

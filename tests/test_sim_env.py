@@ -1,0 +1,150 @@
+"""MJX env + scripted experts on Pick Bowl: success rates, a real failure, determinism,
+batched vs single-env agreement. One compiled batched rollout per embodiment, shared."""
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfcrp_jax.config import load_config, replace
+from sfcrp_jax.sim.env import Env
+from sfcrp_jax.sim.tasks.pick_bowl import PLATFORM_HALF, PLATFORM_POS
+
+CFG = load_config(None, []).sim
+N_PER_SETTING = 16
+N_SETTINGS = 7
+TOO_HIGH = 0.06  # m: fingers close above the rim
+
+
+@dataclasses.dataclass
+class Run:
+    env: Env
+    settings: np.ndarray
+    states: object  # reset States (batched)
+    final: object
+    frames: object
+    plans: object
+    n_good: int  # the first n_good envs follow the real expert; the rest close too high
+
+
+def _run(embodiment: str, seed: int, n_bad: int) -> Run:
+    env = Env(CFG, task="pick_bowl", embodiment=embodiment)
+    settings = np.concatenate([np.repeat(np.arange(N_SETTINGS), N_PER_SETTING),
+                               np.arange(n_bad) % N_SETTINGS]).astype(np.int32)
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(settings))
+    k_reset, k_plan = jnp.swapaxes(jax.vmap(jax.random.split)(keys), 0, 1)
+    states = jax.jit(jax.vmap(env.reset))(k_reset, settings)
+    plans = jax.jit(jax.vmap(env.expert_plan))(k_plan, states)
+    if n_bad:  # the same physics, an expert whose grasp waypoint is too high
+        bad_cfg = replace(CFG, **{f"{embodiment}_expert.grasp_height_offset": TOO_HIGH})
+        bad_env = Env(bad_cfg, task="pick_bowl", embodiment=embodiment)
+        bad = jax.jit(jax.vmap(bad_env.expert_plan))(k_plan[-n_bad:],
+                                                     jax.tree.map(lambda x: x[-n_bad:], states))
+        plans = jax.tree.map(lambda a, b: a.at[-n_bad:].set(b), plans, bad)
+    n_steps = int(math.ceil(float(jnp.max(plans.duration)) / env.dt)) + CFG.end_margin
+    run = jax.jit(jax.vmap(lambda s, p: env.rollout(env.expert_policy(), p, s, n_steps)))
+    final, frames = run(states, plans)
+    return Run(env, settings, states, final, frames, plans, len(settings) - n_bad)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return _run("robot", seed=0, n_bad=N_SETTINGS)
+
+
+@pytest.fixture(scope="module")
+def human():
+    return _run("human", seed=1, n_bad=0)
+
+
+def _rates(r: Run, flag):
+    flag = np.asarray(flag)[: r.n_good]
+    s = r.settings[: r.n_good]
+    return {int(k): float(flag[s == k].mean()) for k in np.unique(s)}
+
+
+def test_robot_expert_succeeds(robot):
+    rates = _rates(robot, robot.final.success)
+    assert min(rates.values()) >= 0.95, rates
+    assert min(_rates(robot, robot.final.lifted).values()) >= 0.95
+    # success = the bowl rests on the platform, its own instance (#6: the tall bowl)
+    ids = robot.env.ids
+    inst = np.where(robot.settings == 6, 1, 0)
+    body = np.asarray(ids.bowl_body)[inst]
+    pos = np.asarray(robot.final.data.xpos)[np.arange(len(body)), body]
+    ok = np.asarray(robot.final.success)
+    assert np.all(np.abs(pos[ok, :2] - PLATFORM_POS) < PLATFORM_HALF[:2])
+    parked = np.asarray(robot.final.data.xpos)[np.arange(len(body)), np.asarray(ids.bowl_body)[1 - inst]]
+    assert np.all(parked[:, 0] > 2.0)  # the unused bowl never moved into the workspace
+
+
+def test_closing_too_high_does_not_lift(robot):
+    bad = slice(robot.n_good, None)
+    assert not np.any(np.asarray(robot.final.lifted)[bad])
+    assert not np.any(np.asarray(robot.final.success)[bad])
+    # nothing but physics differs: the bowl stays where it was reset
+    ids = robot.env.ids
+    b = np.asarray(ids.bowl_body)[np.where(robot.settings[bad] == 6, 1, 0)]
+    start = np.asarray(robot.states.data.xpos)[bad][np.arange(len(b)), b]
+    end = np.asarray(robot.final.data.xpos)[bad][np.arange(len(b)), b]
+    np.testing.assert_allclose(end, start, atol=0.01)
+
+
+def test_human_expert_succeeds(human):
+    rates = _rates(human, human.final.success)
+    assert min(rates.values()) >= 0.90, rates
+
+
+def test_human_is_faster_than_robot(robot, human):
+    r = np.asarray(robot.plans.duration)[: robot.n_good].mean()
+    h = np.asarray(human.plans.duration).mean()
+    assert h < 0.9 * r
+    for run in (robot, human):  # demos of ~5-12 s at 10 Hz
+        frames = np.asarray(run.plans.duration)[: run.n_good] / run.env.dt + CFG.end_margin
+        assert frames.min() > 50 and frames.max() < 120, (frames.min(), frames.max())
+
+
+def test_proprio_is_gripper_and_fingertips(robot):
+    env, f = robot.env, robot.frames
+    p = np.asarray(f.proprio)  # (B, T, 3, 3)
+    mid = 0.5 * (p[..., 1, :] + p[..., 2, :])
+    np.testing.assert_allclose(mid, p[..., 0, :], atol=2e-3)  # centre between the tips
+    gap = p[..., 1, 1] - p[..., 2, 1]  # jaw opening along y
+    assert gap.max() > 2 * env.embodiment.open_q - 0.005
+    assert gap.min() > 0.0
+    # the effector follows its targets (real dynamics, small lag): reached one step later
+    err = np.linalg.norm(p[:, 1:, 0, :] - np.asarray(f.action)[:, :-1, :3], axis=-1)
+    assert np.median(err) < 0.005
+
+
+def test_reset_is_deterministic_and_randomised(robot):
+    env = robot.env
+    keys = jax.random.split(jax.random.PRNGKey(5), 3)
+    reset = jax.jit(jax.vmap(env.reset))
+    a, b = reset(keys, jnp.zeros(3, jnp.int32)), reset(keys, jnp.zeros(3, jnp.int32))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    bowl = np.asarray(a.data.xpos)[:, env.ids.bowl_body[0]]
+    assert np.all(np.abs(bowl[:, :2] - [0.45, 0.10]) <= CFG.randomisation + 1e-6)
+    assert np.ptp(bowl[:, 0]) > 0.0
+
+
+def test_single_env_steps_match_batch_and_repeat(robot):
+    env, i, n = robot.env, 3, 25  # through the grasp of env 3
+    step = jax.jit(env.step)
+    s0 = jax.tree.map(lambda x: x[i], robot.states)
+    actions = robot.frames.action[i, :n]
+
+    def go():
+        s = s0
+        for t in range(n):
+            s = step(s, actions[t])
+        return s
+
+    s, again = go(), go()
+    for x, y in zip(jax.tree.leaves(s), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_allclose(s.data.xpos, robot.frames.xpos[i, n], atol=1e-4)
+    np.testing.assert_allclose(s.proprio, robot.frames.proprio[i, n], atol=1e-4)
