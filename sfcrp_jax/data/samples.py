@@ -120,10 +120,16 @@ def _future_frames(f: int, n_frames: int, horizon: int, stride: int):
     return np.minimum(frames, n_frames - 1), frames <= n_frames - 1
 
 
-def _rows(arr: np.ndarray, idx: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """``arr[idx]`` where ``mask``, zeros elsewhere (idx may be anything where not mask)."""
-    out = np.zeros((idx.size,) + arr.shape[1:], arr.dtype)
-    out[mask] = arr[idx[mask]]
+def _rows(arr: np.ndarray, idx: np.ndarray, mask: np.ndarray,
+          frames: Optional[np.ndarray] = None) -> np.ndarray:
+    """``arr[idx]`` (or ``arr[idx][:, frames]``) where ``mask``, zeros elsewhere (idx may be
+    anything where not mask)."""
+    if frames is None:
+        out = np.zeros((idx.size,) + arr.shape[1:], arr.dtype)
+        out[mask] = arr[idx[mask]]
+    else:
+        out = np.zeros((idx.size, frames.size) + arr.shape[2:], arr.dtype)
+        out[mask] = arr[idx[mask][:, None], frames[None]]
     return out
 
 
@@ -149,10 +155,10 @@ def flow_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random
         moving[unsure] = ~static_tracks(window, thr)
     idx, qmask = select_moving_static(moving, nq, rng)
     rows = cand[idx] if cand.size else idx
-    traj = _rows(tab.tracks, rows, qmask)[:, frames]  # (Nq, T+1, 3)
+    traj = _rows(tab.tracks, rows, qmask, frames)  # (Nq, T+1, 3)
     tmask = qmask[:, None] & in_range[None, 1:]
     if cfg.target_visible_only:
-        tmask &= _rows(tab.visible, rows, qmask)[:, frames[1:]]
+        tmask &= _rows(tab.visible, rows, qmask, frames[1:])
     targets = np.where(tmask[..., None], traj[:, 1:] - traj[:, :1], 0.0).astype(np.float32)
     robot = tab.proprio is not None
     return {
@@ -185,11 +191,11 @@ def window_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
     keep = order[:n_tracks]
     mask = np.arange(n_tracks) < keep.size
     rows = np.pad(keep, (0, n_tracks - keep.size))
-    vis = _rows(tab.visible, rows, mask)[:, frames] & in_range
+    vis = _rows(tab.visible, rows, mask, frames) & in_range
     robot = tab.proprio is not None
     return {
         "points": pts, "points_mask": pmask,
-        "tracks": _rows(tab.tracks, rows, mask)[:, frames], "track_visible": vis,
+        "tracks": _rows(tab.tracks, rows, mask, frames), "track_visible": vis,
         "track_mask": vis[:, 0],
         "task_id": np.int32(info.task_id), "embodiment": np.int32(EMBODIMENT_IDS[info.embodiment]),
         "gripper": tab.proprio[f, 0] if robot else np.zeros(3, np.float32),
@@ -241,7 +247,7 @@ def _truth_flow(tab: EpisodeTable, f: int, n_frames: int, rng: np.random.Generat
     inside = np.all(np.abs(tab.tracks[:, f] - gripper) <= qcfg.box_half_extent, axis=-1)
     chosen = rng.permutation(np.flatnonzero(tab.visible[:, f] & inside))[:q]
     mask = np.arange(q) < chosen.size
-    traj = _rows(tab.tracks, np.pad(chosen, (0, q - chosen.size)), mask)[:, frames]
+    traj = _rows(tab.tracks, np.pad(chosen, (0, q - chosen.size)), mask, frames)
     return traj[:, 0], traj[:, 1:] - traj[:, :1], mask
 
 
