@@ -142,6 +142,11 @@ def test_foreign_and_corrupt_directories(tmp_path, store):
     (broken / "index.json").write_text('{"format": "sfcrp-episodes", "episodes": [{"index": 5}]}')
     with pytest.raises(StoreError, match="index.json"):
         DatasetReader(broken)
+    doc = json.loads(good_index)
+    del doc["episodes"][1]["n_frames"]
+    (broken / "index.json").write_text(json.dumps(doc))
+    with pytest.raises(StoreError, match="malformed index.json entry"):
+        DatasetReader(broken)
     (broken / "index.json").write_text(good_index)
     os.remove(broken / "episodes" / "ep_000000" / "points" / "c" / "3" / "0" / "0")
     r = DatasetReader(broken)

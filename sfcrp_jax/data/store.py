@@ -392,7 +392,11 @@ class DatasetReader:
         self._files.check_marker()
         self._entries = self._files.read_index()
         self._arrays: dict[tuple[str, str], ChunkedArray] = {}
-        self.episodes: list[EpisodeInfo] = [_entry_info(e) for e in self._entries]
+        try:
+            self.episodes: list[EpisodeInfo] = [_entry_info(e) for e in self._entries]
+        except (TypeError, KeyError, AttributeError) as e:
+            raise StoreError(f"{self.root}: corrupt dataset store: malformed index.json entry "
+                             f"({e})") from None
         self._by_name = {e.name: e for e in self.episodes}
 
     def __getstate__(self):
