@@ -2,6 +2,7 @@
 atomicity under kill -9."""
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -116,26 +117,21 @@ def test_validation_names_episode_and_field(tmp_path, field, change, message):
 
 
 def test_foreign_and_corrupt_directories(tmp_path, store):
-    with pytest.raises(StoreError, match="does not exist"):
-        DatasetReader(tmp_path / "missing")
     (tmp_path / "plain").mkdir()
     (tmp_path / "plain" / "notes.txt").write_text("hello")
-    with pytest.raises(StoreError, match="no zarr.json"):
-        DatasetReader(tmp_path / "plain")
-    with pytest.raises(StoreError, match="not a dataset store"):
-        DatasetWriter(tmp_path / "plain")
     zarr.open_group(str(tmp_path / "other"), mode="w", zarr_format=3).attrs["x"] = 1
-    with pytest.raises(StoreError, match="not an sfcrp dataset store"):
-        DatasetReader(tmp_path / "other")
     (tmp_path / "garbage").mkdir()
     (tmp_path / "garbage" / "zarr.json").write_text("{not json")
-    with pytest.raises(StoreError, match="zarr.json unreadable"):
-        DatasetReader(tmp_path / "garbage")
-    with pytest.raises(StoreError, match="create=False"):
-        DatasetWriter(tmp_path / "new", create=False)
+    for opener, name, message in [
+            (DatasetReader, "missing", "does not exist"),
+            (DatasetReader, "plain", "no zarr.json"),
+            (DatasetWriter, "plain", "not a dataset store"),
+            (DatasetReader, "other", "not an sfcrp dataset store"),
+            (DatasetReader, "garbage", "zarr.json unreadable"),
+            (lambda p: DatasetWriter(p, create=False), "new", "create=False")]:
+        with pytest.raises(StoreError, match=message):
+            opener(tmp_path / name)
     # a copy of the real store with a broken index, then with a missing chunk
-    import shutil
-
     broken = tmp_path / "broken"
     shutil.copytree(store[0], broken)
     good_index = (broken / "index.json").read_text()
