@@ -174,6 +174,29 @@ def test_derived_arrays(tmp_path):
         r.read_derived(0, "sfcr-b", "flow")
 
 
+def test_derived_write_failing_at_commit_keeps_the_old_set(tmp_path, monkeypatch):
+    from sfcrp_jax.data import store as store_mod
+
+    with DatasetWriter(tmp_path / "ds") as w:
+        w.append(synthetic_episode(np.random.default_rng(4), 5, 16, 8))
+    r = DatasetReader(tmp_path / "ds")
+    r.write_derived(0, "m", {"flow": np.zeros((2, 3), np.float32)})
+
+    def crash(self, entries):
+        raise KeyboardInterrupt  # Ctrl-C after the rename, before the index update
+
+    monkeypatch.setattr(store_mod._Files, "write_index", crash)
+    with pytest.raises(KeyboardInterrupt):
+        r.write_derived(0, "m", {"flow": np.ones((2, 3), np.float32)}, overwrite=True)
+    monkeypatch.undo()
+    derived = tmp_path / "ds/episodes/ep_000000/derived"
+    assert len([d for d in derived.iterdir() if d.name.startswith("m.")]) == 2  # orphan left
+    np.testing.assert_array_equal(DatasetReader(tmp_path / "ds").load_derived(0, "m")["flow"],
+                                  np.zeros((2, 3)))
+    DatasetWriter(tmp_path / "ds").close()  # a writer cleans the orphan
+    assert len([d for d in derived.iterdir() if d.name.startswith("m.")]) == 1
+
+
 _CHILD = textwrap.dedent("""
     import sys, time, numpy as np
     from sfcrp_jax.data import store
