@@ -71,8 +71,6 @@ def check_episode(ep, label: str) -> None:
     if m and (qf.min() < 0 or qf.max() >= t):
         c.fail("track_query_frame", f"frames must lie in [0, {t}), got range "
                f"[{qf.min()}, {qf.max()}]")
-    if m and not np.all(ep.track_visible[np.arange(m), qf]):
-        c.fail("track_visible", "every track must be visible at its own track_query_frame")
     if ep.embodiment not in EMBODIMENTS:
         c.fail("embodiment", f"expected one of {EMBODIMENTS}, got {ep.embodiment!r}")
     for name in ("task_id", "setting"):

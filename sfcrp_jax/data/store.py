@@ -71,7 +71,8 @@ class Episode:
 
     points (T,N,7) f32: xyz (m, world), rgb in [0,1], seg flag (1 = robot/hand); points_mask
     (T,N) bool; tracks (M,T,3) f32 world positions at every frame; track_visible (M,T) bool;
-    track_query_frame (M,) int (frame each track was sampled at; visible there); intrinsics
+    track_query_frame (M,) int (frame each track was sampled at; informative: samplers use a
+    track at frame f when it is visible at f); intrinsics
     (3,3); extrinsics (4,4) camera->world; fps; proprio (T,3,3) f32 world positions of gripper
     centre + two fingertips and action (T,A) f32, both required for robot episodes.
     """
