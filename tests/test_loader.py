@@ -38,6 +38,9 @@ def store(tmp_path_factory):
         w.append(synthetic_episode(rng, 20, 48, 40, "human", setting=1))  # N < n_points
         w.append(synthetic_episode(rng, 18, 80, 5, "robot", setting=2))  # N > n_points, M < Nq
         w.append(synthetic_episode(rng, 16, 64, 32, "robot", moving_fraction=0.0))
+        hand = synthetic_episode(rng, 12, 64, 16, "robot")
+        hand.embodiment, hand.action = "human", None  # a human episode with hand poses
+        w.append(hand)
     return DatasetReader(path)
 
 
@@ -108,8 +111,11 @@ def test_query_fallbacks(store):
     n_vis = store.read(2, "track_visible")[:, 4].sum()
     assert few["query_mask"].sum() == n_vis
     assert not few["target_mask"][n_vis:].any() and not few["targets"][n_vis:].any()
+    for ep in (1, 4):
+        human = flow_sample(store, store.info(ep), 0, rng, CFG)
+        assert human["embodiment"] == 1 and not human["has_gripper"]
+        assert not human["gripper"].any()
     human = flow_sample(store, store.info(1), 0, rng, CFG)
-    assert human["embodiment"] == 1 and not human["has_gripper"] and not human["gripper"].any()
     assert human["points"].shape == (64, 7) and human["points_mask"][48:].sum() == 0
     robot = flow_sample(store, store.info(0), 5, rng, CFG)
     np.testing.assert_array_equal(robot["gripper"], store.read(0, "proprio", 5, 6)[0, 0])

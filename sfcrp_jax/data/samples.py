@@ -13,6 +13,7 @@ s = frame_stride):
   query_mask (Nq,) bool, query_moving (Nq,) bool     padding / moving (width >= threshold)
   task_id, embodiment (0 robot, 1 human), episode, frame: () int32
   gripper (3,) f32, has_gripper () bool              proprio[f, 0] (robot); zeros for human
+                                                     (even where a hand pose is stored)
 
 Policy sample at flow state f and current state t, 0 <= t - f < FCrPConfig.max_offset, t >= 1
 (H = FCrPConfig.horizon, Q = QueryConfig.max_queries):
@@ -160,7 +161,7 @@ def flow_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random
     if cfg.target_visible_only:
         tmask &= _rows(tab.visible, rows, qmask, frames[1:])
     targets = np.where(tmask[..., None], traj[:, 1:] - traj[:, :1], 0.0).astype(np.float32)
-    robot = tab.proprio is not None
+    robot = info.embodiment == "robot" and tab.proprio is not None
     return {
         "points": pts, "points_mask": pmask,
         "query_points": traj[:, 0], "targets": targets, "target_mask": tmask,
@@ -192,7 +193,7 @@ def window_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
     mask = np.arange(n_tracks) < keep.size
     rows = np.pad(keep, (0, n_tracks - keep.size))
     vis = _rows(tab.visible, rows, mask, frames) & in_range
-    robot = tab.proprio is not None
+    robot = info.embodiment == "robot" and tab.proprio is not None
     return {
         "points": pts, "points_mask": pmask,
         "tracks": _rows(tab.tracks, rows, mask, frames), "track_visible": vis,
