@@ -27,11 +27,19 @@ class EpisodeTable:
     proprio: Optional[np.ndarray]  # (T, 3, 3) f32
     action: Optional[np.ndarray]  # (T, A) f32
     motion: dict = field(default_factory=dict)  # (horizon, stride, threshold) -> (M, T) int8
+    derived_frames: dict = field(default_factory=dict)  # derived key -> (F,) frames of its rows
 
     @property
     def nbytes(self) -> int:
-        arrays = [self.tracks, self.visible, self.proprio, self.action, *self.motion.values()]
+        arrays = [self.tracks, self.visible, self.proprio, self.action, *self.motion.values(),
+                  *self.derived_frames.values()]
         return sum(a.nbytes for a in arrays if a is not None)
+
+    def rows_of(self, reader: DatasetReader, info: EpisodeInfo, key: str) -> np.ndarray:
+        """Flow-state frames of the rows of derived set ``key`` (e.g. predicted flows)."""
+        if key not in self.derived_frames:
+            self.derived_frames[key] = reader.read_derived(info, key, "frames")
+        return self.derived_frames[key]
 
     def motion_class(self, horizon: int, stride: int, threshold: float) -> np.ndarray:
         key = (horizon, stride, threshold)

@@ -222,9 +222,9 @@ def window_samples(reader: DatasetReader, episodes: list[EpisodeInfo], cfg: Data
     return {k: np.stack([o[k] for o in out]) for k in out[0]}
 
 
-def _predicted_flow(reader: DatasetReader, info: EpisodeInfo, f: int, key: str, q: int,
-                    horizon: int):
-    rows = reader.read_derived(info, key, "frames")
+def _predicted_flow(reader: DatasetReader, info: EpisodeInfo, tab: EpisodeTable, f: int,
+                    key: str, q: int, horizon: int):
+    rows = tab.rows_of(reader, info, key)
     r = int(np.searchsorted(rows, f))
     if r >= rows.size or rows[r] != f:
         raise StoreError(f"episode {info.name}: derived flow {key!r} has no row for frame {f}")
@@ -266,7 +266,7 @@ def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
     pmask = reader.read_frames(info, "points_mask", states)
     pts, pmask = fit_points(pts, pmask, dcfg.n_points, rng)
     if flow_key:
-        start, flow, fmask = _predicted_flow(reader, info, f, flow_key, qcfg.max_queries,
+        start, flow, fmask = _predicted_flow(reader, info, tab, f, flow_key, qcfg.max_queries,
                                              dcfg.horizon)
     else:
         start, flow, fmask = _truth_flow(tab, f, n, rng, dcfg, qcfg)

@@ -563,7 +563,7 @@ class DatasetReader:
 
     def write_derived(self, episode: str | int | EpisodeInfo, key: str,
                       arrays: dict[str, np.ndarray], overwrite: bool = False) -> None:
-        """Store ``arrays`` (name -> ndarray, chunked per row of axis 0) under ``key``.
+        """Store ``arrays`` (name -> ndarray; >= 2-d ones chunked per row of axis 0) under ``key``.
 
         ``key`` is e.g. a flow model id; predicted flows follow ``PREDICTED_FLOW_LAYOUT``.
         Atomic: readers opened later see either the old set or the complete new one.
@@ -581,8 +581,9 @@ class DatasetReader:
             work = staging.dir / dirname
             g = _write_group(work, {"key": key})
             d = DataConfig()
-            for name, value in arrays.items():
-                write_array(g, name, value, 0, 1, cname=d.compressor, clevel=d.compression_level)
+            for name, value in arrays.items():  # rows of >= 2-d arrays are read one at a time
+                write_array(g, name, value, 0, 1 if value.ndim > 1 else len(value),
+                            cname=d.compressor, clevel=d.compression_level)
             with self._files.locked():
                 entries = self._files.read_index()
                 if info.index >= len(entries) or entries[info.index]["name"] != info.name:
