@@ -38,6 +38,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--small", action="store_true")
     ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--warmup", type=int, default=2)
     args = ap.parse_args()
     key = jax.random.PRNGKey(0)
     for b, n_pts, n, k in SMALL if args.small else CASES:
@@ -47,9 +48,9 @@ def main() -> None:
         f1 = jax.jit(fps_only, static_argnums=2)
         f2 = jax.jit(fps_group, static_argnums=(2, 3))
         emit(bench="fps", batch=b, n_points=n_pts, n_samples=n,
-             ms=round(time_fn(f1, points, mask, n, iters=args.iters), 3))
+             ms=round(time_fn(f1, points, mask, n, warmup=args.warmup, iters=args.iters), 3))
         emit(bench="fps+knn_group", batch=b, n_points=n_pts, n_samples=n, k=k,
-             ms=round(time_fn(f2, points, mask, n, k, iters=args.iters), 3))
+             ms=round(time_fn(f2, points, mask, n, k, warmup=args.warmup, iters=args.iters), 3))
 
 
 if __name__ == "__main__":
