@@ -9,7 +9,7 @@ from mujoco import mjx
 from sfcrp_jax.config import CameraConfig
 from sfcrp_jax.sim import camera as camlib
 from sfcrp_jax.sim import tracks as tr
-from sfcrp_jax.sim.cloud import Cloud, frame_to_cloud
+from sfcrp_jax.sim.cloud import Cloud, episode_clouds, frame_to_cloud
 
 XML = """
 <mujoco>
@@ -68,8 +68,7 @@ def episode():
 
     @jax.jit
     def run(key, gx, gm, xp, xq):
-        frames = jax.vmap(lambda *a: camlib.render(cam, mx, camlib.posed(d0, *a)))(gx, gm, xp, xq)
-        clouds = jax.vmap(lambda f: frame_to_cloud(cam, f, N_POINTS))(frames)
+        clouds = episode_clouds(cam, mx, d0, gx, gm, xp, xq, N_POINTS)
         out = tr.episode_tracks(key, cam, mx, d0, clouds, xp, xq, gx, gm, N_TRACKS,
                                 CFG.n_query_frames, CFG.visibility_tol)
         return clouds, out
@@ -77,6 +76,16 @@ def episode():
     args = [jnp.asarray(rec[k]) for k in ("geom_xpos", "geom_xmat", "xpos", "xquat")]
     clouds, out = jax.tree.map(np.asarray, run(jax.random.key(0), *args))
     return dict(m=m, datas=datas, rec=rec, cam=cam, clouds=clouds, out=out, run=run, args=args)
+
+
+def test_episode_clouds_render_each_recorded_frame(episode):
+    m, datas, cam, clouds = episode["m"], episode["datas"], episode["cam"], episode["clouds"]
+    render = jax.jit(lambda d: frame_to_cloud(cam, camlib.render(cam, mx, d), N_POINTS))
+    mx = mjx.put_model(m, impl="jax")
+    for t in (0, 3):
+        want = jax.tree.map(np.asarray, render(mjx.put_data(m, datas[t], impl="jax")))
+        for x, y in zip(want, jax.tree.map(lambda a: a[t], clouds)):
+            np.testing.assert_allclose(x, y, atol=1e-5)
 
 
 def test_query_frames_and_sampling(episode):

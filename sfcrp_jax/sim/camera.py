@@ -258,7 +258,7 @@ def render_batch(cam: Camera, m: mjx.Model, d: mjx.Data, key: Optional[jax.Array
 
 
 def image(cam: Camera, x: jax.Array) -> jax.Array:
-    """Reshape a per-pixel array (..., P, ...) with P at axis -1 or -2 for (P, C) to (H, W, ...)."""
+    """Per-pixel array to image layout: (..., P) -> (..., H, W); (..., P, C) -> (..., H, W, C)."""
     p = cam.n_pixels
     if x.shape[-1] == p:
         return x.reshape(x.shape[:-1] + (cam.height, cam.width))

@@ -19,7 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sfcrp_jax.sim.camera import Camera, Frame
+from mujoco import mjx
+
+from sfcrp_jax.sim.camera import Camera, Frame, posed, render
 
 _SENTINEL = np.iinfo(np.int32).max
 
@@ -92,3 +94,24 @@ def frame_to_cloud(cam: Camera, frame: Frame, n_points: int,
         body=jnp.where(mask, frame.body[src], -1),
         local=jnp.where(m1, frame.local[src], 0.0),
     )
+
+
+def episode_clouds(cam: Camera, m: mjx.Model, d: mjx.Data, geom_xpos: jax.Array,
+                   geom_xmat: jax.Array, xpos: jax.Array, xquat: jax.Array, n_points: int,
+                   key: Optional[jax.Array] = None) -> Cloud:
+    """Clouds (leading axis T) of one episode's recorded poses, e.g. ``env.Frame`` fields:
+    geom_xpos (T, ngeom, 3), geom_xmat (T, ngeom, 3, 3), xpos (T, nbody, 3), xquat (T, nbody, 4).
+
+    d: any MJX data of the model (poses are replaced per frame). Frames are rendered one at a
+    time (lax.map), so per-pixel buffers never exist for the whole episode. With ``key``, each
+    frame gets its own depth noise and subsampling keys. Batch episodes with ``jax.vmap``.
+    """
+    n_frames = xpos.shape[0]
+    keys = None if key is None else jax.random.split(key, (n_frames, 2))
+
+    def one(args):
+        gx, gm, xp, xq, k = args
+        frame = render(cam, m, posed(d, gx, gm, xp, xq), None if k is None else k[0])
+        return frame_to_cloud(cam, frame, n_points, None if k is None else k[1])
+
+    return jax.lax.map(one, (geom_xpos, geom_xmat, xpos, xquat, keys))
