@@ -3,11 +3,12 @@
 The core is a pure, jittable ``agent_step(state, obs, key) -> (state, action, info)`` built by
 ``make_agent_step(flow_fn, plan_fn, cfg)`` over two model functions:
 
-- ``flow_fn(cloud (N, C), mask (N,), proprio (3, 3), task_id, key) -> (flow (Q, T, 3), mask (Q,))``
-  world trajectories predicted at the current state (SFCr with in-box grid queries);
-- ``plan_fn(raw, key) -> (H, A)`` absolute actions from one raw policy sample (the dict of
-  ``sfcrp_jax.policy`` without the batch axis: clouds/cloud_masks/proprio of (s_f, s_{t-1}, s_t),
-  flow, flow_mask, offset = t - f).
+- ``flow_fn(cloud (N, C), mask (N,), proprio (3, 3), task_id, key) -> (flow_start (Q, 3),
+  flow (Q, T, 3), flow_mask (Q,))``: world query starts and displacements predicted at the
+  current state (SFCr with in-box grid queries);
+- ``plan_fn(raw, key) -> (H, A)`` absolute actions from one raw policy sample (the layout of
+  ``sfcrp_jax.policy`` without the batch axis: points/points_mask/proprio of
+  (s_f, s_{t-1}, s_t), flow_start, flow, flow_mask, offset = t - f).
 
 Per control step t: the flow is re-predicted every ``flow_every`` steps (and at t = 0) unless the
 current plan closes the gripper within the next ``skip_window`` steps (skip-near-grasp, allowed only
@@ -40,12 +41,14 @@ class AgentObs(NamedTuple):
 
 class AgentState(NamedTuple):
     """t: () steps taken; flow_step: () f; state_f / prev: AgentObs at s_f and s_{t-1};
-    flow (Q, T, 3) + flow_mask (Q,); plan (H, A) absolute from plan_step; task_id ()."""
+    flow_start (Q, 3) + flow (Q, T, 3) + flow_mask (Q,); plan (H, A) absolute from plan_step;
+    task_id ()."""
 
     t: jax.Array
     flow_step: jax.Array
     state_f: AgentObs
     prev: AgentObs
+    flow_start: jax.Array
     flow: jax.Array
     flow_mask: jax.Array
     plan: jax.Array
@@ -58,6 +61,7 @@ def init_state(obs: AgentObs, task_id, n_queries: int, flow_horizon: int,
     """Empty state before step 0 (no flow, no plan; the gripper held open)."""
     zero = jnp.zeros((), jnp.int32)
     return AgentState(t=zero, flow_step=zero, state_f=obs, prev=obs,
+                      flow_start=jnp.zeros((n_queries, 3), jnp.float32),
                       flow=jnp.zeros((n_queries, flow_horizon, 3), jnp.float32),
                       flow_mask=jnp.zeros((n_queries,), bool),
                       plan=jnp.zeros((cfg.horizon, cfg.action_dim), jnp.float32),
@@ -99,8 +103,9 @@ def make_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -> Callab
             predict, skipped = flow_due(state, cfg)
 
             def new_flow(s):
-                flow, fmask = flow_fn(obs.cloud, obs.mask, obs.proprio, s.task_id, k_flow)
-                return s._replace(flow=flow.astype(s.flow.dtype), flow_mask=fmask,
+                start, flow, fmask = flow_fn(obs.cloud, obs.mask, obs.proprio, s.task_id, k_flow)
+                return s._replace(flow_start=start.astype(s.flow_start.dtype),
+                                  flow=flow.astype(s.flow.dtype), flow_mask=fmask,
                                   flow_step=s.t, state_f=obs)
 
             state = jax.lax.cond(predict, new_flow, lambda s: s, state)
@@ -114,10 +119,11 @@ def make_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -> Callab
 
         def new_plan(s):
             f = s.state_f
-            raw = dict(clouds=jnp.stack([f.cloud, prev.cloud, obs.cloud]),
-                       cloud_masks=jnp.stack([f.mask, prev.mask, obs.mask]),
+            raw = dict(points=jnp.stack([f.cloud, prev.cloud, obs.cloud]),
+                       points_mask=jnp.stack([f.mask, prev.mask, obs.mask]),
                        proprio=jnp.stack([f.proprio, prev.proprio, obs.proprio]),
-                       flow=s.flow, flow_mask=s.flow_mask, offset=offset)
+                       flow_start=s.flow_start, flow=s.flow, flow_mask=s.flow_mask,
+                       offset=offset)
             plan = plan_fn(raw, k_plan)
             return s._replace(plan=plan.astype(s.plan.dtype), plan_step=s.flow_step)
 
@@ -132,17 +138,17 @@ def make_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -> Callab
 
 def make_flow_fn(sfcr_params, config: Config, n_crop: Optional[int] = None) -> FlowFn:
     """SFCr as a ``FlowFn``: grid queries from the box crop around the gripper (``config.query``),
-    one forward pass, absolute trajectories (Q, T, 3) and the query mask."""
+    one forward pass: query starts (Q, 3), displacements (Q, T, 3) and the query mask."""
     from sfcrp_jax.flow import box_queries
-    from sfcrp_jax.nn.sfcr import sfcr_apply
+    from sfcrp_jax.nn.sfcr import sfcr_offsets
 
     n_crop = n_crop or config.fcrp.n_crop_points
 
     def flow_fn(cloud, mask, proprio, task_id, key):
         del key  # SFCr is deterministic at execution
         queries, qmask = box_queries(cloud, mask, proprio[0], config.query, n_crop)
-        traj = sfcr_apply(sfcr_params, cloud, mask, queries, qmask, task_id, config=config.sfcr)
-        return traj, qmask
+        off = sfcr_offsets(sfcr_params, cloud, mask, queries, qmask, task_id, config=config.sfcr)
+        return queries, off, qmask
 
     return flow_fn
 

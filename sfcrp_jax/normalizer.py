@@ -56,11 +56,14 @@ class LimitsAccumulator:
         self.hi: dict[str, np.ndarray] = {}
 
     def update(self, field: str, x, mask=None) -> None:
-        """x (..., D); mask broadcastable to x[..., 0] (True = counts)."""
+        """x (..., D); mask (True = counts) over leading axes of x: its shape is a prefix of
+        x.shape[:-1] (e.g. a (B, Q) query mask for (B, Q, T, 3) flows)."""
         x = np.asarray(x, np.float64)
         flat = x.reshape(-1, x.shape[-1])
         if mask is not None:
-            m = np.broadcast_to(np.asarray(mask, bool), x.shape[:-1]).reshape(-1)
+            m = np.asarray(mask, bool)
+            m = m.reshape(m.shape + (1,) * (x.ndim - 1 - m.ndim))
+            m = np.broadcast_to(m, x.shape[:-1]).reshape(-1)
             flat = flat[m]
         if flat.shape[0] == 0:
             return

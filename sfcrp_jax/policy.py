@@ -1,15 +1,17 @@
 """FCrP as pure functions: parameter init, the denoising loss, action sampling and the one-call
 raw-observation -> absolute-action function used by the agent, the evaluator and the benchmark.
 
-A raw policy batch is a dict of arrays with a leading batch axis B:
-  clouds (B, 3, N, C) world clouds of (s_f, s_{t-1}, s_t), cloud_masks (B, 3, N) bool,
+A raw policy batch is the store's policy-sample layout (``sfcrp_jax.data.samples``) with a
+leading batch axis B:
+  points (B, 3, N, C) world clouds of (s_f, s_{t-1}, s_t), points_mask (B, 3, N) bool,
   proprio (B, 3, 3, 3) world gripper centre + fingertips per state,
-  flow (B, Q, T, 3) world trajectories predicted at s_f, flow_mask (B, Q) bool,
-  offset (B,) int32 t - f; for training also actions (B, H, A) absolute (gripper target xyz,
-  command) from f and action_mask (B, H) bool.
+  flow_start (B, Q, 3) world F_0 and flow (B, Q, T, 3) displacements F_i - F_0 at s_f,
+  flow_mask (B, Q) bool, offset (B,) int32 t - f; for training also action (B, H, A) absolute
+  (gripper target xyz, command) from f and action_mask (B, H) bool. Other keys are ignored.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable
 
 import jax
@@ -20,17 +22,15 @@ from sfcrp_jax.config import DiffusionConfig, FCrPConfig
 from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.policy_obs import PolicyObs, absolute_actions, build_batch, relative_actions
 
-OBS_KEYS = ("clouds", "cloud_masks", "proprio", "flow", "flow_mask", "offset")
-
 
 def observe(batch: dict, key: jax.Array, cfg: FCrPConfig, norm, train: bool) -> PolicyObs:
     """Batched ``PolicyObs`` from a raw batch (see module docstring)."""
-    return build_batch(*(batch[k] for k in OBS_KEYS), key, cfg, norm, train)
+    return build_batch(batch, key, cfg, norm, train)
 
 
 def normalized_actions(batch: dict, cfg: FCrPConfig, norm) -> jax.Array:
     """(B, H, A) demonstration actions, s_f-relative and normalised to [-1, 1]."""
-    rel = jax.vmap(lambda a, p: relative_actions(a, p, cfg))(batch["actions"], batch["proprio"])
+    rel = jax.vmap(lambda a, p: relative_actions(a, p, cfg))(batch["action"], batch["proprio"])
     return nz.normalize(norm, "action", rel)
 
 
@@ -95,6 +95,13 @@ def make_act_fn(model: FCrPNet, dcfg: DiffusionConfig) -> Callable[..., jax.Arra
         return jax.vmap(lambda a, p: absolute_actions(a, p, cfg))(rel, batch["proprio"])
 
     return act
+
+
+@functools.lru_cache(maxsize=16)
+def jitted_act_fn(cfg: FCrPConfig, dcfg: DiffusionConfig) -> Callable[..., jax.Array]:
+    """``jax.jit(make_act_fn(...))`` shared by everything that acts with the same configs, so
+    training evaluation, the agent and tests reuse one compilation per input shape."""
+    return jax.jit(make_act_fn(FCrPNet(cfg), dcfg))
 
 
 def make_loss_fn(model: FCrPNet, dcfg: DiffusionConfig, norm) -> Callable[..., Any]:

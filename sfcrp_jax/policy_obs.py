@@ -66,18 +66,20 @@ def _crop_states(clouds, masks, grippers, key, cfg: FCrPConfig):
     return jax.vmap(one)(clouds, masks, centres, keys)
 
 
-def build_observation(clouds: jax.Array, cloud_masks: jax.Array, proprio: jax.Array,
-                      flow: jax.Array, flow_mask: jax.Array, offset: jax.Array, key: jax.Array,
-                      cfg: FCrPConfig, norm: Optional[nz.Normalizer] = None,
-                      train: bool = False) -> PolicyObs:
-    """One observation from raw world-frame data.
+def build_observation(points: jax.Array, points_mask: jax.Array, proprio: jax.Array,
+                      flow_start: jax.Array, flow: jax.Array, flow_mask: jax.Array,
+                      offset: jax.Array, key: jax.Array, cfg: FCrPConfig,
+                      norm: Optional[nz.Normalizer] = None, train: bool = False) -> PolicyObs:
+    """One observation from raw world-frame data (the store's policy-sample layout).
 
-    clouds (3, N, C) xyz first, metres, world; cloud_masks (3, N); proprio (3, 3, 3) world
-    gripper centre + fingertips per state; flow (Q, T, 3) world trajectory positions predicted
-    at s_f, flow_mask (Q,); offset () int t - f; key: crop subsampling and MP; train: apply MP
-    (zero every cloud with probability ``cfg.mask_point_cloud_p``). ``norm``: fitted normaliser
-    with fields points/proprio/flow (None = raw, used to fit it).
+    points (3, N, C) xyz first, metres, world; points_mask (3, N); proprio (3, 3, 3) world
+    gripper centre + fingertips per state; flow at s_f as flow_start (Q, 3) world F_0 and
+    flow (Q, T, 3) displacements F_i - F_0, flow_mask (Q,); offset () int t - f; key: crop
+    subsampling and MP; train: apply MP (zero every cloud with probability
+    ``cfg.mask_point_cloud_p``). ``norm``: fitted normaliser with fields points/proprio/flow
+    (None = raw, used to fit it). The network sees the trajectory positions F_1..F_T.
     """
+    clouds, cloud_masks = points, points_mask
     if clouds.shape[0] != N_STATES or proprio.shape[:1] != (N_STATES,):
         raise ValueError(f"build_observation: expected {N_STATES} states (s_f, s_t-1, s_t), got "
                          f"clouds {clouds.shape} proprio {proprio.shape}")
@@ -86,7 +88,7 @@ def build_observation(clouds: jax.Array, cloud_masks: jax.Array, proprio: jax.Ar
     keep = slice(N_STATES - cfg.n_obs_states, N_STATES)
     points, pmask = _crop_states(clouds[keep], cloud_masks[keep], proprio[keep, 0], k_crop, cfg)
     prop = proprio[keep] - ref
-    traj = jnp.where(flow_mask[:, None, None], flow - ref, 0.0)
+    traj = jnp.where(flow_mask[:, None, None], flow_start[:, None, :] + flow - ref, 0.0)
     if norm is not None:
         points = jnp.where(pmask[..., None], nz.normalize(norm, "points", points), 0.0)
         prop = nz.normalize(norm, "proprio", prop)
@@ -101,13 +103,15 @@ def build_observation(clouds: jax.Array, cloud_masks: jax.Array, proprio: jax.Ar
                      exec_mask=execution_mask(offset, cfg.horizon))
 
 
-def build_batch(clouds, cloud_masks, proprio, flow, flow_mask, offset, key, cfg: FCrPConfig,
+OBS_KEYS = ("points", "points_mask", "proprio", "flow_start", "flow", "flow_mask", "offset")
+
+
+def build_batch(batch: dict, key: jax.Array, cfg: FCrPConfig,
                 norm: Optional[nz.Normalizer] = None, train: bool = False) -> PolicyObs:
-    """``build_observation`` vmapped over a leading batch axis of every array (one key)."""
-    keys = jax.random.split(key, clouds.shape[0])
-    return jax.vmap(lambda c, m, p, f, fm, o, k: build_observation(
-        c, m, p, f, fm, o, k, cfg, norm, train))(clouds, cloud_masks, proprio, flow, flow_mask,
-                                                  offset, keys)
+    """``build_observation`` vmapped over the leading batch axis of ``batch[OBS_KEYS]``."""
+    keys = jax.random.split(key, batch["points"].shape[0])
+    return jax.vmap(lambda args, k: build_observation(*args, k, cfg, norm, train))(
+        tuple(batch[k] for k in OBS_KEYS), keys)
 
 
 def relative_actions(actions: jax.Array, proprio: jax.Array, cfg: FCrPConfig) -> jax.Array:

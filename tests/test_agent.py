@@ -14,13 +14,14 @@ Q, T, H, N = 4, 6, 48, 16
 
 
 def _obs(t):
-    """The step index is written into the proprio x of every point, so models can read it."""
-    return AgentObs(cloud=jnp.full((N, 7), float(t)), mask=jnp.ones((N,), bool),
-                    proprio=jnp.full((3, 3), float(t)))
+    """The step index is written into the cloud and proprio, so the models can read it."""
+    t = jnp.asarray(t, jnp.float32)
+    return AgentObs(cloud=jnp.full((N, 7), t), mask=jnp.ones((N,), bool),
+                    proprio=jnp.full((3, 3), t))
 
 
 def fake_flow(cloud, mask, proprio, task_id, key):
-    return jnp.full((Q, T, 3), proprio[0, 0]), jnp.ones((Q,), bool)
+    return jnp.full((Q, 3), proprio[0, 0]), jnp.zeros((Q, T, 3)), jnp.ones((Q,), bool)
 
 
 def make_fake_plan(grasp_step, h=H):
@@ -29,19 +30,23 @@ def make_fake_plan(grasp_step, h=H):
         f = t - raw["offset"]
         steps = f + jnp.arange(h, dtype=jnp.float32)
         closed = (steps >= grasp_step).astype(jnp.float32)
-        return jnp.stack([steps, jnp.full((h,), raw["flow"][0, 0, 0]),
+        return jnp.stack([steps, jnp.full((h,), raw["flow_start"][0, 0]),
                           jnp.full((h,), raw["offset"], jnp.float32), closed], axis=-1)
     return plan
 
 
 def _run(cfg, grasp_step, n_steps=64):
-    step = jax.jit(make_agent_step(fake_flow, make_fake_plan(grasp_step, cfg.horizon), cfg))
-    state = init_state(_obs(0), 0, Q, T, cfg)
-    rows = []
-    for t in range(n_steps):
-        state, action, info = step(state, _obs(t), jax.random.key(t))
-        rows.append((np.asarray(action), {k: int(v) for k, v in info.items()}))
-    return rows
+    """Roll the agent for n_steps in one lax.scan; per step (action, info) as numpy."""
+    step = make_agent_step(fake_flow, make_fake_plan(grasp_step, cfg.horizon), cfg)
+
+    def body(state, t):
+        state, action, info = step(state, _obs(t), jax.random.fold_in(jax.random.key(0), t))
+        return state, (action, info)
+
+    _, (actions, infos) = jax.jit(lambda: jax.lax.scan(
+        body, init_state(_obs(0), 0, Q, T, cfg), jnp.arange(n_steps)))()
+    infos = {k: np.asarray(v).astype(int) for k, v in infos.items()}
+    return [(np.asarray(actions[t]), {k: v[t] for k, v in infos.items()}) for t in range(n_steps)]
 
 
 @pytest.fixture(scope="module")

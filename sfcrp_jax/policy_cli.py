@@ -1,0 +1,78 @@
+"""``sfcrp train-policy PRESET [key=value ...] [--resume] [--workdir DIR]``."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def policy_data(cfg):
+    """(training batch iterator, normaliser-fitting iterator, held-out samples or None, reader,
+    training episodes) for ``cfg`` from the dataset store at ``cfg.data.path``."""
+    import numpy as np
+
+    from sfcrp_jax.data.loader import policy_loader
+    from sfcrp_jax.data.selection import select_episodes
+    from sfcrp_jax.data.store import DatasetReader
+    from sfcrp_jax.policy_train import flow_key
+
+    reader = DatasetReader(cfg.data.path)
+    key = flow_key(cfg)
+    args = (reader, cfg.data, cfg.fcrp, cfg.query)
+    train = iter(policy_loader(*args, flow_key=key))
+    fit = iter(policy_loader(*args, flow_key=key, seed=cfg.data.seed + 1, num_epochs=1,
+                             num_workers=0))
+    split = select_episodes(reader, cfg.data)
+    held = None
+    robot_held = [e for e in split.heldout if e.embodiment == "robot"]
+    if robot_held and cfg.policy_train.eval_samples > 0:
+        it = iter(policy_loader(*args, flow_key=key, episodes=robot_held, shuffle=False,
+                                num_epochs=1, num_workers=0, shard=(0, 1),
+                                batch_size=cfg.policy_train.eval_samples))
+        try:
+            held = {k: np.asarray(v) for k, v in next(it).items()}
+        except StopIteration:  # fewer held-out samples than one evaluation batch
+            held = None
+    return train, fit, held, reader, [e for e in split.train if e.embodiment == "robot"]
+
+
+def _train(args) -> int:
+    from sfcrp_jax import normalizer as nz
+    from sfcrp_jax.config import load_config, replace
+    from sfcrp_jax.policy_train import NORMALIZER_FILE, fit_normalizer, train_policy
+    from sfcrp_jax.train.loop import NonFiniteLossError
+
+    cfg = load_config(args.preset, args.overrides)
+    if args.workdir:
+        cfg = replace(cfg, **{"policy_train.workdir": args.workdir})
+    workdir = Path(cfg.policy_train.workdir)
+    train, fit, held, reader, episodes = policy_data(cfg)
+    example = next(fit)
+    saved = workdir / NORMALIZER_FILE
+    if args.resume and saved.exists():
+        norm = nz.load(saved)
+    else:
+        n = cfg.fcrp.normalizer_samples if cfg.fcrp.normalizer_samples > 0 else sys.maxsize
+        norm = fit_normalizer(iter([example]) if n <= len(example["offset"]) else
+                              _chain(example, fit), n, cfg, reader, episodes)
+    try:
+        train_policy(cfg, train, norm, example, held, resume=args.resume)
+    except NonFiniteLossError as e:
+        print(f"sfcrp train-policy: {e}", file=sys.stderr)
+        return 3
+    return 0
+
+
+def _chain(first, rest):
+    yield first
+    yield from rest
+
+
+def register(sub) -> None:
+    from sfcrp_jax.config_cli import add_config_args
+
+    p = sub.add_parser("train-policy", help="train the FCrP diffusion policy")
+    add_config_args(p)
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the latest checkpoint in the run directory")
+    p.add_argument("--workdir", default=None, help="run directory (default policy_train.workdir)")
+    p.set_defaults(func=_train)

@@ -1,0 +1,216 @@
+"""FCrP training: limits-normaliser fitting, the train state/step, held-out action evaluation,
+and ``train_policy`` on the shared machinery of ``sfcrp_jax.train`` (sharding, orbax resume,
+metrics, NaN guard, progress bar).
+
+Batches are the store's policy samples (``sfcrp_jax.data.samples``; layout in
+``sfcrp_jax.policy``). The normaliser is fitted once per run and written to
+``WORKDIR/normalizer.npz`` next to ``checkpoints/``; a resumed run reads it back.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sfcrp_jax import normalizer as nz
+from sfcrp_jax.config import Config, ConfigError
+from sfcrp_jax.nn.fcrp import FCrPNet
+from sfcrp_jax.policy import init_params, jitted_act_fn, make_loss_fn, observe
+from sfcrp_jax.policy_obs import relative_actions
+from sfcrp_jax.train import sharding
+from sfcrp_jax.train.loop import run_training
+from sfcrp_jax.train.optim import lr_schedule, make_optimizer
+from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
+
+NORMALIZER_FILE = "normalizer.npz"
+OBS_FIELDS = ("points", "proprio", "flow")
+
+
+def check_policy_config(cfg: Config) -> None:
+    f = cfg.fcrp
+    if f.n_obs_states not in (2, 3):
+        raise ConfigError(f"fcrp.n_obs_states must be 2 or 3, got {f.n_obs_states}")
+    if f.horizon % (2 ** (len(f.down_dims) - 1)):
+        raise ConfigError(f"fcrp.horizon={f.horizon} must be divisible by "
+                          f"{2 ** (len(f.down_dims) - 1)} (fcrp.down_dims={list(f.down_dims)})")
+    if f.max_offset + f.n_action > f.horizon and f.fixed_offset < 0:
+        raise ConfigError(f"fcrp.horizon={f.horizon} must cover max_offset + n_action = "
+                          f"{f.max_offset + f.n_action} actions from s_f")
+    if f.crop_method not in ("random", "fps", "first"):
+        raise ConfigError(f"fcrp.crop_method must be random|fps|first, got {f.crop_method!r}")
+
+
+def flow_key(cfg: Config) -> str:
+    """Derived-array key of the flows the policy trains on ("" = ground-truth tracks)."""
+    f = cfg.fcrp
+    if not (f.use_flow and f.use_predicted_flow):
+        return ""
+    key = f.flow_id or cfg.data.predicted_flow_key
+    if not key:
+        raise ConfigError("fcrp.use_predicted_flow=true (PF) needs fcrp.flow_id: the id printed "
+                          "by `sfcrp predict-flows FLOW_CKPT DATASET`; or set "
+                          "fcrp.use_predicted_flow=false to train on ground-truth flow")
+    return key
+
+
+# ----------------------------------------------------------------------------- normaliser
+def action_proprio_limits(reader, episodes, cfg: Config, acc: nz.LimitsAccumulator) -> None:
+    """Exact limits of the s_f-relative actions and proprio over every (episode, f) window."""
+    f = cfg.fcrp
+    for info in episodes:
+        if info.action_dim == 0 or not info.has_proprio:
+            continue
+        action = reader.read(info, "action")
+        proprio = reader.read(info, "proprio")
+        n = len(action)
+        frames = np.arange(n)
+        ref = proprio[:, 0] if f.local_frame else np.zeros_like(proprio[:, 0])
+        win = np.minimum(frames[:, None] + np.arange(f.horizon)[None], n - 1)
+        rel = action[win].copy()
+        rel[..., :3] -= ref[:, None]
+        acc.update("action", rel)
+        off = np.minimum(frames[:, None] + np.arange(f.max_offset)[None], n - 1)
+        acc.update("proprio", proprio[off] - ref[:, None, None])
+
+
+def fit_normalizer(batches: Iterator, n_samples: int, cfg: Config, reader=None,
+                   episodes=()) -> nz.Normalizer:
+    """Limits normaliser: actions and proprio exactly from ``episodes`` of ``reader`` (when
+    given) and from the batches; points and flow from up to ``n_samples`` samples of
+    ``batches`` (raw observations built as in training, without MP)."""
+    acc = nz.LimitsAccumulator()
+    if reader is not None:
+        action_proprio_limits(reader, episodes, cfg, acc)
+    build = jax.jit(lambda b, k: observe(b, k, cfg.fcrp, None, train=False))
+    seen = 0
+    key = jax.random.PRNGKey(cfg.policy_train.seed)
+    rel = jax.jit(jax.vmap(lambda a, p: relative_actions(a, p, cfg.fcrp)))
+    while seen < n_samples:
+        try:
+            batch = next(batches)
+        except StopIteration:
+            break
+        obs = jax.device_get(build(batch, jax.random.fold_in(key, seen)))
+        acc.update("points", obs.points, obs.points_mask)
+        acc.update("proprio", obs.proprio.reshape(obs.proprio.shape[:-1] + (3, 3)))
+        acc.update("flow", obs.flow, obs.flow_mask)
+        acc.update("action", np.asarray(rel(batch["action"], batch["proprio"])),
+                   batch["action_mask"])
+        seen += len(batch["offset"])
+    if seen == 0:
+        raise ValueError("fit_normalizer: no training samples to fit the limits on")
+    for field, dims in (("points", 3), ("flow", 3)):
+        if field not in acc.lo:  # no valid entries at all (e.g. w/o flow): leave unscaled
+            acc.lo[field], acc.hi[field] = np.full(dims, -1.0), np.full(dims, 1.0)
+    return acc.fit(cfg.fcrp.normalizer_range_eps)
+
+
+# ----------------------------------------------------------------------------- state + step
+def build_policy_training(cfg: Config, mesh, example_batch: dict, norm: nz.Normalizer):
+    """(model, initial TrainState with EMA, jitted step) for ``cfg`` on ``mesh``."""
+    check_policy_config(cfg)
+    tc = cfg.policy_train
+    model = FCrPNet(cfg.fcrp)
+    small = jax.tree.map(lambda x: np.asarray(x)[:1], example_batch)
+    params = jax.jit(lambda b, k: init_params(model, b, k, norm))(
+        small, jax.random.PRNGKey(tc.seed))
+    tx = make_optimizer(tc.optim, tc.steps)
+    state = create_train_state(params, tx, tc.seed + 1, use_ema=tc.ema)
+    step = make_train_step(make_loss_fn(model, cfg.diffusion, norm), tx,
+                           lr_schedule(tc.optim, tc.steps), ema=tc.optim if tc.ema else None)
+    return model, state, sharding.jit_step(step, mesh)
+
+
+def eval_params(state: TrainState, cfg: Config):
+    """The parameters used for evaluation and deployment: EMA when kept."""
+    return state.ema_params if cfg.policy_train.ema and state.ema_params else state.params
+
+
+def action_errors(pred: jax.Array, batch: dict, cfg: Config) -> dict:
+    """Scalar metrics of sampled vs demonstrated absolute actions (B, H, A).
+
+    pos_err_cm: mean gripper-target distance over valid actions; exec_pos_err_cm: the same over
+    the n_action actions executed after the offset; grip_acc: command agreement (closed iff
+    above ``gripper_closed_above``) over valid actions."""
+    f = cfg.fcrp
+    demo, valid = batch["action"], batch["action_mask"]
+    dist = jnp.linalg.norm(pred[..., :3] - demo[..., :3], axis=-1)
+    h = jnp.arange(f.horizon)[None]
+    off = batch["offset"][:, None]
+    ex = valid & (h >= off) & (h < off + f.n_action)
+    thr = f.gripper_closed_above
+    agree = (pred[..., 3] > thr) == (demo[..., 3] > thr)
+    mean = lambda x, m: jnp.sum(jnp.where(m, x, 0.0)) / jnp.maximum(jnp.sum(m), 1)  # noqa: E731
+    return {"pos_err_cm": 100 * mean(dist, valid), "exec_pos_err_cm": 100 * mean(dist, ex),
+            "grip_acc": mean(agree.astype(jnp.float32), valid)}
+
+
+def make_policy_eval(cfg: Config, model: FCrPNet, samples: dict, norm: nz.Normalizer):
+    """``eval_fn(state, step)``: action errors of the evaluation params on ``samples``."""
+    act = jitted_act_fn(model.cfg, cfg.diffusion)
+    key = jax.random.PRNGKey(cfg.policy_train.seed + 7)
+
+    def eval_fn(state: TrainState, step: int) -> dict:
+        pred = act(eval_params(state, cfg), norm, samples, key)
+        return {k: float(v) for k, v in action_errors(pred, samples, cfg).items()}
+
+    return eval_fn
+
+
+def train_policy(cfg: Config, batches: Iterator, norm: nz.Normalizer, example_batch: dict,
+                 eval_samples: Optional[dict] = None, workdir: Optional[str] = None,
+                 resume: bool = False, mesh=None) -> TrainState:
+    """Train FCrP on ``batches`` (host-local numpy policy batches); writes the normaliser
+    next to the checkpoints in ``workdir`` (default ``policy_train.workdir``)."""
+    sharding.maybe_initialize_distributed()
+    mesh = mesh if mesh is not None else sharding.make_mesh()
+    sharding.check_batch_size(cfg.data.batch_size, mesh)
+    workdir = Path(workdir or cfg.policy_train.workdir)
+    if jax.process_index() == 0:
+        nz.save(norm, workdir / NORMALIZER_FILE)
+    model, state, step = build_policy_training(cfg, mesh, example_batch, norm)
+    eval_fn = (make_policy_eval(cfg, model, eval_samples, norm)
+               if eval_samples is not None else None)
+    return run_training(cfg=cfg.policy_train, workdir=workdir, state=state, step_fn=step,
+                        batches=batches, mesh=mesh, resume=resume, eval_fn=eval_fn, config=cfg,
+                        desc="train-policy")
+
+
+def load_policy(workdir: str | Path, step: Optional[int] = None):
+    """(config, evaluation params, normaliser) of a policy run directory (for the agent)."""
+    from sfcrp_jax.config import load_config
+    from sfcrp_jax.train.checkpoint import Checkpointer
+
+    workdir = Path(workdir)
+    cfg_path = workdir / "config.yaml"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{workdir}: not a policy run directory (no config.yaml)")
+    cfg = load_config(str(cfg_path))
+    norm = nz.load(workdir / NORMALIZER_FILE)
+    ckpt = Checkpointer(workdir / "checkpoints", cfg.policy_train.keep_checkpoints, False)
+    try:
+        template = _state_template(cfg, norm)
+        state, _ = ckpt.restore(template, step)
+    finally:
+        ckpt.close()
+    return cfg, eval_params(state, cfg), norm
+
+
+def _state_template(cfg: Config, norm: nz.Normalizer) -> TrainState:
+    """Abstract TrainState (ShapeDtypeStructs, nothing computed) for orbax to restore into."""
+    f = cfg.fcrp
+    q, t, n = cfg.query.max_queries, cfg.data.horizon, f.n_crop_points
+    example = {"points": np.zeros((1, 3, n, 7), np.float32),
+               "points_mask": np.ones((1, 3, n), bool),
+               "proprio": np.zeros((1, 3, 3, 3), np.float32),
+               "flow_start": np.zeros((1, q, 3), np.float32),
+               "flow": np.zeros((1, q, t, 3), np.float32),
+               "flow_mask": np.ones((1, q), bool), "offset": np.zeros((1,), np.int32)}
+    model = FCrPNet(f)
+    tx = make_optimizer(cfg.policy_train.optim, cfg.policy_train.steps)
+    return jax.eval_shape(lambda: create_train_state(
+        init_params(model, example, jax.random.PRNGKey(0), norm), tx, 0,
+        use_ema=cfg.policy_train.ema))

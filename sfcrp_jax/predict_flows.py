@@ -1,0 +1,132 @@
+"""Predicted flows for PF training: a trained SFCr run over every (episode, f) a policy can train
+on, with in-box grid queries exactly as at execution (``agent.make_flow_fn``), written into the
+dataset as derived arrays under the flow model's id (``store.PREDICTED_FLOW_LAYOUT``).
+
+Frames are processed in fixed-size, vmapped batches (the last one padded) so the forward pass
+compiles once.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from sfcrp_jax.config import Config
+
+ID_CHARS = re.compile(r"[^A-Za-z0-9_.-]")
+
+
+def flow_model_id(run_dir: str | Path, step: int) -> str:
+    """Derived-array key of a flow checkpoint: ``RUNDIR.stepSTEP`` (store-safe characters)."""
+    return ID_CHARS.sub("_", f"{Path(run_dir).absolute().name}.step{int(step)}")
+
+
+def load_flow_model(run_dir: str | Path, step: Optional[int] = None):
+    """(config, evaluation params, step) of an SFCr run directory (config.yaml + checkpoints/)."""
+    from sfcrp_jax.config import load_config
+    from sfcrp_jax.flow_train import build_flow_training
+    from sfcrp_jax.train import sharding
+    from sfcrp_jax.train.checkpoint import Checkpointer
+
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.yaml").exists():
+        raise FileNotFoundError(f"{run_dir}: not a flow run directory (no config.yaml); pass the "
+                                "workdir of `sfcrp train-flow`")
+    cfg = load_config(str(run_dir / "config.yaml"))
+    ckpt = Checkpointer(run_dir / "checkpoints", cfg.flow_train.keep_checkpoints, False)
+    try:
+        step = ckpt.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"{run_dir}/checkpoints: no checkpoint")
+        template, _ = build_flow_training(cfg, sharding.make_mesh(jax.local_devices()))
+        state, _ = ckpt.restore(template, step)
+    finally:
+        ckpt.close()
+    params = state.ema_params if cfg.flow_train.ema and state.ema_params else state.params
+    return cfg, params, int(step)
+
+
+def make_batched_flow_fn(params, cfg: Config):
+    """Jitted ``(points (B,N,7), mask (B,N), proprio (B,3,3), task_id (B,)) ->
+    (flow_start (B,Q,3), flow (B,Q,T,3), flow_mask (B,Q))``."""
+    from sfcrp_jax.agent import make_flow_fn
+
+    one = make_flow_fn(params, cfg)
+    key = jax.random.PRNGKey(0)
+    return jax.jit(jax.vmap(lambda c, m, p, t: one(c, m, p, t, key)))
+
+
+def episode_flows(reader, info, predict, batch_size: int, n_points: int,
+                  rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Predicted flows for every frame of one robot episode, in PREDICTED_FLOW_LAYOUT."""
+    from sfcrp_jax.data.samples import fit_points
+
+    n = info.n_frames
+    frames = np.arange(n, dtype=np.int32)
+    out: dict[str, list] = {"flow_start": [], "flow": [], "flow_mask": []}
+    for lo in range(0, n, batch_size):
+        idx = frames[lo:lo + batch_size]
+        pad = np.r_[idx, np.full(batch_size - len(idx), idx[-1])]
+        pts, pmask = fit_points(reader.read_frames(info, "points", pad),
+                                reader.read_frames(info, "points_mask", pad), n_points, rng)
+        proprio = reader.read_frames(info, "proprio", pad)
+        task = np.full(batch_size, info.task_id, np.int32)
+        res = jax.device_get(predict(jnp.asarray(pts), jnp.asarray(pmask), jnp.asarray(proprio),
+                                     jnp.asarray(task)))
+        for k, v in zip(("flow_start", "flow", "flow_mask"), res):
+            out[k].append(np.asarray(v)[:len(idx)])
+    arrays = {k: np.concatenate(v) for k, v in out.items()}
+    arrays["frames"] = frames
+    arrays["flow_start"] = arrays["flow_start"].astype(np.float32)
+    arrays["flow"] = arrays["flow"].astype(np.float32)
+    arrays["flow_mask"] = arrays["flow_mask"].astype(bool)
+    return arrays
+
+
+def predict_flows(flow_run: str | Path, dataset: str | Path, batch_size: int = 256,
+                  step: Optional[int] = None, overwrite: bool = False,
+                  progress: bool = True) -> str:
+    """Write predicted flows of every policy-usable robot episode of ``dataset``; returns the id
+    (pass it as ``fcrp.flow_id``)."""
+    from sfcrp_jax.data.samples import policy_frames
+    from sfcrp_jax.data.store import DatasetReader
+
+    cfg, params, step = load_flow_model(flow_run, step)
+    key = flow_model_id(flow_run, step)
+    reader = DatasetReader(dataset)
+    episodes = [e for e in reader.episodes if len(policy_frames(reader, e))]
+    if not episodes:
+        raise ValueError(f"{dataset}: no robot episodes with actions and proprio to predict for")
+    predict = make_batched_flow_fn(params, cfg)
+    rng = np.random.default_rng(cfg.data.seed)
+    for info in tqdm(episodes, desc=f"predict-flows {key}", disable=not progress):
+        arrays = episode_flows(reader, info, predict, batch_size, cfg.data.n_points, rng)
+        reader.write_derived(info, key, arrays, overwrite=overwrite)
+    return key
+
+
+def _run(args) -> int:
+    import sys
+
+    key = predict_flows(args.flow_run, args.dataset, batch_size=args.batch_size, step=args.step,
+                        overwrite=args.overwrite)
+    print(key)
+    print(f"train the policy on these flows with: fcrp.flow_id={key}", file=sys.stderr)
+    return 0
+
+
+def register(sub) -> None:
+    """``sfcrp predict-flows FLOW_RUN DATASET [--step S] [--batch-size B] [--overwrite]``."""
+    q = sub.add_parser("predict-flows",
+                       help="store SFCr flows of every policy sample frame of a dataset (PF)")
+    q.add_argument("flow_run", help="run directory of `sfcrp train-flow` (config.yaml + checkpoints/)")
+    q.add_argument("dataset", help="dataset store directory")
+    q.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
+    q.add_argument("--batch-size", type=int, default=256, help="frames per vmapped forward pass")
+    q.add_argument("--overwrite", action="store_true", help="replace flows stored under the id")
+    q.set_defaults(func=_run)

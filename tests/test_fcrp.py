@@ -1,0 +1,119 @@
+"""FCrP network: condition layout, masking, permutation invariance, switches, sizes, bf16."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfcrp_jax.config import FCrPConfig
+from sfcrp_jax.nn.fcrp import FCrPNet
+from sfcrp_jax.nn.unet1d import ConditionalUnet1D
+from sfcrp_jax.policy_obs import PolicyObs
+
+B, S, P, Q, T, H = 2, 3, 32, 6, 8, 16
+TINY = FCrPConfig(down_dims=(16, 32), n_groups=4, point_dims=(8, 16), point_out_dim=8,
+                  proprio_dim=8, flow_dim=8, step_embed_dim=8, horizon=H, n_crop_points=P)
+
+
+def random_params(model, *args, seed=0, scale=0.3):
+    """Parameters of ``model`` drawn in numpy (shapes from eval_shape: nothing is compiled)."""
+    shapes = jax.eval_shape(model.init, jax.random.key(0), *args)["params"]
+    r = np.random.default_rng(seed)
+    return jax.tree.map(lambda s: jnp.asarray(r.normal(0, scale, s.shape), s.dtype), shapes)
+
+
+def _obs(seed=0):
+    r = np.random.default_rng(seed)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return PolicyObs(points=f32(r.normal(size=(B, S, P, 3))),
+                     points_mask=jnp.asarray(np.arange(P) < 20).at[None, None].get()
+                     .repeat(B, 0).repeat(S, 1),
+                     proprio=f32(r.normal(size=(B, S, 9))), flow=f32(r.normal(size=(B, Q, T, 3))),
+                     flow_mask=jnp.asarray(np.arange(Q) < 4)[None].repeat(B, 0),
+                     exec_mask=jnp.asarray(np.arange(H) < 5, jnp.float32)[None].repeat(B, 0))
+
+
+@pytest.fixture(scope="module")
+def net():
+    model = FCrPNet(TINY)
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(B, H, 4)), jnp.float32)
+    t = jnp.array([3, 70])
+    params = random_params(model, x, t, _obs())
+    apply = jax.jit(lambda p, o, cfg=None: model.apply({"params": p}, x, t, o))
+    return model, params, apply, x, t
+
+
+def test_shapes_and_condition_size(net):
+    model, params, apply, x, t = net
+    assert apply(params, _obs()).shape == (B, H, 4)
+    cond = jax.eval_shape(lambda p, o: model.apply({"params": p}, o, method=FCrPNet.encode),
+                          params, _obs())
+    assert cond.shape == (B, S * (8 + 8) + 8)
+
+
+def test_padded_points_and_queries_do_not_matter(net):
+    _, params, apply, _, _ = net
+    base = _obs()
+    ref = apply(params, base)
+    junk = base._replace(points=base.points.at[:, :, 20:].set(1e3),
+                         flow=base.flow.at[:, 4:].set(-1e3))
+    np.testing.assert_allclose(apply(params, junk), ref, atol=1e-5)
+
+
+def test_point_and_query_order_does_not_matter(net):
+    _, params, apply, _, _ = net
+    base = _obs()
+    perm_p = np.r_[np.random.default_rng(0).permutation(20), np.arange(20, P)]
+    perm_q = np.r_[np.random.default_rng(1).permutation(4), np.arange(4, Q)]
+    shuffled = base._replace(points=base.points[:, :, perm_p], flow=base.flow[:, perm_q])
+    np.testing.assert_allclose(apply(params, shuffled), apply(params, base), atol=1e-5)
+
+
+def test_inputs_reach_the_output(net):
+    _, params, apply, _, _ = net
+    base = _obs()
+    ref = np.asarray(apply(params, base))
+    other = _obs(5)
+    for field in ("points", "proprio", "flow", "exec_mask"):
+        changed = base._replace(**{field: getattr(other, field) if field != "exec_mask"
+                                   else 1.0 - base.exec_mask})
+        assert np.abs(np.asarray(apply(params, changed)) - ref).max() > 1e-4, field
+
+
+@pytest.mark.parametrize("switch,field", [("use_point_cloud", "points"), ("use_flow", "flow")])
+def test_ablation_switches_remove_an_input(switch, field):
+    cfg = dataclasses.replace(TINY, down_dims=(16,), **{switch: False})
+    model = FCrPNet(cfg)
+    x = jnp.zeros((B, H, 4))
+    t = jnp.zeros((B,), jnp.int32)
+    params = random_params(model, x, t, _obs())
+    apply = jax.jit(lambda o: model.apply({"params": params}, x, t, o))
+    a = apply(_obs())
+    b = apply(_obs()._replace(**{field: getattr(_obs(9), field)}))
+    np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_dp3_sized_unet_has_dp3s_parameter_count():
+    # DP3: down dims (512, 1024, 2048), horizon 16, condition 2 obs x (64 + 64), 4-d actions.
+    model = ConditionalUnet1D(4, (512, 1024, 2048))
+    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, 16, 4)),
+                                               jnp.zeros((1,), jnp.int32), jnp.zeros((1, 256))))
+    n = sum(x.size for x in jax.tree.leaves(shapes))
+    assert 250e6 < n < 260e6
+
+
+def test_horizon_must_fit_the_downsampling():
+    model = ConditionalUnet1D(4, (8, 16, 32), n_groups=4)
+    with pytest.raises(ValueError, match="divisible by 4"):
+        model.init(jax.random.key(0), jnp.zeros((1, 18, 4)), jnp.zeros((1,), jnp.int32),
+                   jnp.zeros((1, 8)))
+
+
+def test_bf16_matches_fp32_with_the_same_params(net):
+    _, params, apply, x, t = net
+    bf = FCrPNet(dataclasses.replace(TINY, bf16=True))
+    out = jax.jit(lambda p, o: bf.apply({"params": p}, x, t, o))(params, _obs())
+    ref = apply(params, _obs())
+    assert out.dtype == jnp.float32
+    assert np.abs(np.asarray(out) - np.asarray(ref)).max() < 0.1 * np.abs(np.asarray(ref)).max()

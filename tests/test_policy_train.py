@@ -1,0 +1,73 @@
+"""End to end on CPU: `sfcrp train-policy` overfits a tiny dataset; the run reloads for the agent."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfcrp_jax.cli import main
+from sfcrp_jax.config import ConfigError, load_config
+from sfcrp_jax.data.loader import policy_loader
+from sfcrp_jax.data.store import DatasetWriter
+from sfcrp_jax.data.synthetic import synthetic_episode
+from sfcrp_jax.policy import jitted_act_fn, normalized_actions
+from sfcrp_jax.policy_train import action_errors, check_policy_config, flow_key, load_policy
+from sfcrp_jax.train.metrics import read_metrics
+
+STEPS = 400
+
+
+def make_store(path, n_episodes=3, seed=0):
+    rng = np.random.default_rng(seed)
+    with DatasetWriter(path) as w:
+        for _ in range(n_episodes):
+            w.append(synthetic_episode(rng, n_frames=20, n_points=256, n_tracks=64))
+    return path
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("policy")
+    store = make_store(root / "store")
+    workdir = root / "run"
+    overrides = [f"data.path={store}", f"policy_train.workdir={workdir}",
+                 f"policy_train.steps={STEPS}", "policy_train.log_every=10",
+                 f"policy_train.eval_every={STEPS}", f"policy_train.ckpt_every={STEPS}"]
+    assert main(["train-policy", "policy_tiny", *overrides]) == 0
+    return load_config("policy_tiny", overrides), store, workdir
+
+
+def test_denoising_loss_drops_by_an_order_of_magnitude(trained):
+    _, _, workdir = trained
+    rows = [r for r in read_metrics(workdir) if r["split"] == "train"]
+    assert rows[-1]["step"] == STEPS
+    assert rows[0]["loss"] / rows[-1]["loss"] > 10, (rows[0]["loss"], rows[-1]["loss"])
+    evals = [r for r in read_metrics(workdir) if r["split"] == "eval"]
+    assert evals and np.isfinite(evals[-1]["pos_err_cm"])
+
+
+def test_sampled_actions_land_within_a_centimetre_on_training_observations(trained):
+    cfg, store, workdir = trained
+    run_cfg, params, norm = load_policy(workdir)
+    assert run_cfg.fcrp == cfg.fcrp and (workdir / "normalizer.npz").exists()
+    batch = next(iter(policy_loader(store, cfg.data, cfg.fcrp, cfg.query, flow_key="",
+                                    batch_size=cfg.policy_train.eval_samples, seed=11,
+                                    shard=(0, 1))))
+    batch = {k: jnp.asarray(v) for k, v in batch.items()}
+    act = jitted_act_fn(cfg.fcrp, cfg.diffusion)  # compiled once by the training evaluation
+    pred = act(params, norm, batch, jax.random.PRNGKey(0))
+    err = {k: float(v) for k, v in action_errors(pred, batch, cfg).items()}
+    assert err["pos_err_cm"] < 1.0, err
+    assert err["grip_acc"] > 0.95, err
+    # the limits were fitted on every training window: demo actions normalise into [-1, 1]
+    assert float(jnp.abs(normalized_actions(batch, cfg.fcrp, norm)).max()) <= 1.0 + 1e-5
+
+
+def test_policy_config_errors_name_the_key():
+    with pytest.raises(ConfigError, match="fcrp.flow_id"):
+        flow_key(load_config("policy_full"))
+    assert flow_key(load_config("policy_full", ["fcrp.flow_id=sfcr.step5"])) == "sfcr.step5"
+    assert flow_key(load_config("policy_wo_pf")) == ""
+    with pytest.raises(ConfigError, match="fcrp.horizon"):
+        check_policy_config(load_config("policy_tiny", ["fcrp.horizon=18"]))
+    with pytest.raises(ConfigError, match="max_offset"):
+        check_policy_config(load_config("policy_tiny", ["fcrp.max_offset=16"]))
