@@ -16,7 +16,7 @@ fcrp:
   n_action: 4
   max_offset: 8
   flow_every: 8
-  down_dims: [32, 64]
+  down_dims: [64, 128]
   n_groups: 4
   point_dims: [16, 32]
   point_out_dim: 16
@@ -27,10 +27,10 @@ fcrp:
   mask_point_cloud_p: 0.0
   normalizer_samples: 64
 policy_train:
-  steps: 600
+  steps: 500
   log_every: 50
-  eval_every: 600
-  ckpt_every: 600
+  eval_every: 500
+  ckpt_every: 500
   eval_samples: 16
   progress: false
   async_checkpoint: false

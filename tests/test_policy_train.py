@@ -13,7 +13,7 @@ from sfcrp_jax.policy import jitted_act_fn, normalized_actions
 from sfcrp_jax.policy_train import action_errors, check_policy_config, flow_key, load_policy
 from sfcrp_jax.train.metrics import read_metrics
 
-STEPS = 400
+STEPS = 500
 
 
 def make_store(path, n_episodes=3, seed=0):

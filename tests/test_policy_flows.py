@@ -1,0 +1,91 @@
+"""`sfcrp predict-flows`: SFCr flows of every policy frame stored under the checkpoint id and
+read back by the PF policy loader; identical to the agent's execution-time flow function."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfcrp_jax.agent import make_flow_fn
+from sfcrp_jax.cli import main
+from sfcrp_jax.config import load_config, save_config
+from sfcrp_jax.data.loader import policy_loader
+from sfcrp_jax.data.store import DatasetReader, DatasetWriter
+from sfcrp_jax.data.synthetic import synthetic_episode
+from sfcrp_jax.flow_train import build_flow_training
+from sfcrp_jax.predict_flows import load_flow_model
+from sfcrp_jax.train import sharding
+from sfcrp_jax.train.checkpoint import Checkpointer
+
+SFCR = ["sfcr.n_groups=16", "sfcr.group_size=8", "sfcr.pointnet_dims=[16,32]",
+        "sfcr.d_model=32", "sfcr.n_heads=4", "sfcr.n_layers=1", "sfcr.mlp_ratio=2",
+        "sfcr.horizon=8", "sfcr.n_tasks=2"]
+
+
+@pytest.fixture(scope="module")
+def predicted(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pf")
+    rng = np.random.default_rng(0)
+    store = root / "store"
+    with DatasetWriter(store) as w:
+        for i in range(2):
+            w.append(synthetic_episode(rng, n_frames=11 + 4 * i, n_points=256, n_tracks=32))
+        w.append(synthetic_episode(rng, n_frames=9, n_points=256, embodiment="human"))
+    cfg = load_config("policy_tiny", SFCR)
+    run = root / "sfcr_run"
+    state, _ = build_flow_training(cfg, sharding.make_mesh(jax.local_devices()))
+    save_config(cfg, run)
+    ckpt = Checkpointer(run / "checkpoints", 1, async_save=False)
+    ckpt.save(3, state, {"note": "untrained"})
+    ckpt.close()
+    assert main(["predict-flows", str(run), str(store), "--batch-size", "4"]) == 0
+    return cfg, run, store
+
+
+def test_every_robot_frame_has_a_flow_under_the_checkpoint_id(predicted):
+    cfg, run, store = predicted
+    reader = DatasetReader(store)
+    key = "sfcr_run.step3"
+    robot = [e for e in reader.episodes if e.embodiment == "robot"]
+    human = [e for e in reader.episodes if e.embodiment == "human"]
+    assert all(key in reader.derived_keys(e) for e in robot)
+    assert all(key not in reader.derived_keys(e) for e in human)
+    q, t = cfg.query.max_queries, cfg.data.horizon
+    for e in robot:
+        d = reader.load_derived(e, key)
+        np.testing.assert_array_equal(d["frames"], np.arange(e.n_frames))
+        assert d["flow_start"].shape == (e.n_frames, q, 3)
+        assert d["flow"].shape == (e.n_frames, q, t, 3) and d["flow_mask"].any(axis=1).all()
+
+
+def test_stored_flows_equal_the_execution_time_flow_function(predicted):
+    cfg, run, store = predicted
+    reader = DatasetReader(store)
+    _, params, step = load_flow_model(run)
+    assert step == 3
+    flow_fn = jax.jit(make_flow_fn(params, cfg))
+    info = reader.episodes[1]
+    d = reader.load_derived(info, "sfcr_run.step3")
+    for f in (0, 5, info.n_frames - 1):  # rows from full, padded and last batches
+        start, flow, mask = flow_fn(jnp.asarray(reader.read(info, "points", f, f + 1)[0]),
+                                    jnp.asarray(reader.read(info, "points_mask", f, f + 1)[0]),
+                                    jnp.asarray(reader.read(info, "proprio", f, f + 1)[0]),
+                                    info.task_id, jax.random.PRNGKey(0))
+        np.testing.assert_array_equal(mask, d["flow_mask"][f])
+        np.testing.assert_allclose(start, d["flow_start"][f], atol=1e-6)
+        np.testing.assert_allclose(flow, d["flow"][f], atol=1e-5)
+        gripper = reader.read(info, "proprio", f, f + 1)[0, 0]
+        inside = np.abs(d["flow_start"][f][d["flow_mask"][f]] - gripper) <= cfg.query.box_half_extent
+        assert inside.all()  # in-box grid queries, as at execution
+
+
+def test_pf_loader_reads_the_predicted_flows(predicted):
+    cfg, _, store = predicted
+    reader = DatasetReader(store)
+    batch = next(iter(policy_loader(store, cfg.data, cfg.fcrp, cfg.query,
+                                    flow_key="sfcr_run.step3", batch_size=4, shard=(0, 1))))
+    for i in range(4):
+        info = reader.episodes[int(batch["episode"][i])]
+        d = reader.load_derived(info, "sfcr_run.step3")
+        f = int(batch["frames"][i, 0])
+        np.testing.assert_allclose(batch["flow"][i], d["flow"][f])
+        np.testing.assert_allclose(batch["flow_start"][i], d["flow_start"][f])
