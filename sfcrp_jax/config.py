@@ -146,6 +146,7 @@ class DiffusionConfig:
     eta: float = 0.0
     set_alpha_to_one: bool = True
     timestep_spacing: str = "leading"
+    scan_unroll: int = 1  # lax.scan unroll of the sampler loop (num_inference_steps = no loop)
 
 
 @dataclass(frozen=True)

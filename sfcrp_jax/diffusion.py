@@ -191,12 +191,13 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
            schedule: Schedule, timesteps: np.ndarray, *, sampler: str = "ddim",
            prediction_type: str = "sample", clip_sample: bool = True,
            clip_sample_range: float = 1.0, eta: float = 0.0, set_alpha_to_one: bool = True,
-           dtype=jnp.float32) -> jax.Array:
+           dtype=jnp.float32, unroll: int | bool = 1) -> jax.Array:
     """Run the reverse process from pure noise: one ``lax.scan`` over ``timesteps``.
 
     denoise_fn(x (shape), t () int32, cond) -> model_output (shape); cond: any pytree passed
     through unchanged; key: PRNG key for the initial noise and every step's noise;
-    timesteps: descending static int array (``ddim_timesteps``). Returns the clean sample (shape).
+    timesteps: descending static int array (``ddim_timesteps``); unroll: ``lax.scan`` unroll
+    (True = fully unrolled, no device loop). Returns the clean sample (shape).
     Vmap over (cond, key) for a batch, or over key alone for several samples per condition.
     """
     if sampler not in SAMPLERS:
@@ -221,7 +222,8 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
                           clip_sample=clip_sample, clip_sample_range=clip_sample_range)
         return x, None
 
-    x, _ = jax.lax.scan(body, x, (jnp.asarray(timesteps), jnp.asarray(prev_timesteps), step_keys))
+    x, _ = jax.lax.scan(body, x, (jnp.asarray(timesteps), jnp.asarray(prev_timesteps), step_keys),
+                        unroll=unroll)
     return x
 
 
@@ -233,4 +235,4 @@ def sample_from_config(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: 
     return sample(denoise_fn, cond, key, shape, schedule, ts, sampler=cfg.sampler,
                   prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample,
                   clip_sample_range=cfg.clip_sample_range, eta=cfg.eta,
-                  set_alpha_to_one=cfg.set_alpha_to_one)
+                  set_alpha_to_one=cfg.set_alpha_to_one, unroll=cfg.scan_unroll)

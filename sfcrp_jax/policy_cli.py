@@ -25,7 +25,7 @@ def policy_data(cfg):
     held = None
     robot_held = [e for e in split.heldout if e.embodiment == "robot"]
     if robot_held and cfg.policy_train.eval_samples > 0:
-        it = iter(policy_loader(*args, flow_key=key, episodes=robot_held, shuffle=False,
+        it = iter(policy_loader(*args, flow_key=key, episodes=robot_held, seed=cfg.data.seed + 2,
                                 num_epochs=1, num_workers=0, shard=(0, 1),
                                 batch_size=cfg.policy_train.eval_samples))
         try:
@@ -36,8 +36,10 @@ def policy_data(cfg):
 
 
 def _train(args) -> int:
+    import numpy as np
+
     from sfcrp_jax import normalizer as nz
-    from sfcrp_jax.config import load_config, replace
+    from sfcrp_jax.config import ConfigError, load_config, replace
     from sfcrp_jax.policy_train import NORMALIZER_FILE, fit_normalizer, train_policy
     from sfcrp_jax.train.loop import NonFiniteLossError
 
@@ -47,6 +49,11 @@ def _train(args) -> int:
     workdir = Path(cfg.policy_train.workdir)
     train, fit, held, reader, episodes = policy_data(cfg)
     example = next(fit)
+    fixed = cfg.fcrp.fixed_offset
+    if fixed >= 0 and np.any(np.asarray(example["offset"]) != fixed):
+        raise ConfigError(f"fcrp.fixed_offset={fixed} but the policy loader sampled offsets "
+                          f"{sorted(set(np.asarray(example['offset']).tolist()))}: the data "
+                          "samples must draw t = f + fcrp.fixed_offset for this preset")
     saved = workdir / NORMALIZER_FILE
     if args.resume and saved.exists():
         norm = nz.load(saved)

@@ -68,6 +68,6 @@ def test_policy_config_errors_name_the_key():
     assert flow_key(load_config("policy_full", ["fcrp.flow_id=sfcr.step5"])) == "sfcr.step5"
     assert flow_key(load_config("policy_wo_pf")) == ""
     with pytest.raises(ConfigError, match="fcrp.horizon"):
-        check_policy_config(load_config("policy_tiny", ["fcrp.horizon=18"]))
+        check_policy_config(load_config("policy_tiny", ["fcrp.horizon=15"]))
     with pytest.raises(ConfigError, match="max_offset"):
         check_policy_config(load_config("policy_tiny", ["fcrp.max_offset=16"]))
