@@ -72,19 +72,22 @@ def select_queries(key: jax.Array, tracks: jnp.ndarray, visible: jnp.ndarray,
 
 
 def random_queries(key: jax.Array, track_mask: jnp.ndarray, n_queries: int):
-    """Uniformly random subset of usable tracks: idx (Nq,) int32, qmask (Nq,) bool."""
+    """Uniformly random subset of usable tracks: idx (Q,) int32, qmask (Q,) bool with
+    Q = min(n_queries, M)."""
     u = jax.random.uniform(key, track_mask.shape)
-    return _gather_selected(track_mask, u, n_queries)
+    return _gather_selected(track_mask, u, min(n_queries, track_mask.shape[0]))
 
 
 def box_track_queries(key: jax.Array, starts: jnp.ndarray, track_mask: jnp.ndarray,
                       gripper: jnp.ndarray, qcfg: QueryConfig):
     """Tracks whose start lies in the box around the gripper (evaluation's "Box" queries).
 
-    starts (M, 3) m, track_mask (M,), gripper (3,) -> idx (max_queries,) int32, qmask.
+    starts (M, 3) m, track_mask (M,), gripper (3,) -> idx (Q,) int32, qmask (Q,) with
+    Q = min(max_queries, M).
     """
-    _, qmask, idx = geometry.crop_box(starts, track_mask, gripper, qcfg.box_half_extent,
-                                      qcfg.max_queries, key=key)
+    n = min(qcfg.max_queries, starts.shape[0])
+    _, qmask, idx = geometry.crop_box(starts, track_mask, gripper, qcfg.box_half_extent, n,
+                                      key=key)
     return idx, qmask
 
 

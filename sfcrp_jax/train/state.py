@@ -33,10 +33,11 @@ class TrainState:
 
 def create_train_state(params, tx: optax.GradientTransformation, seed: int,
                        use_ema: bool = False) -> TrainState:
-    return TrainState(
-        step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
-        ema_params=jax.tree.map(jnp.copy, params) if use_ema else {},
-        rng=jax.random.PRNGKey(seed))
+    # one jit instead of an eager op (and a compile) per parameter shape
+    opt_state, ema_params = jax.jit(
+        lambda p: (tx.init(p), jax.tree.map(jnp.copy, p) if use_ema else {}))(params)
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt_state,
+                      ema_params=ema_params, rng=jax.random.PRNGKey(seed))
 
 
 def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation,

@@ -1,0 +1,86 @@
+"""SFCr training end to end on CPU: overfits rigid-motion scenes, evaluates, plots, CLI."""
+import numpy as np
+import pytest
+
+from sfcrp_jax import flow_train as ft
+from sfcrp_jax.cli import main
+from sfcrp_jax.config import ConfigError, load_config
+from sfcrp_jax.train.metrics import read_metrics
+
+OVERFIT = ["sfcr.n_groups=16", "sfcr.group_size=8", "sfcr.pointnet_dims=[32,64]",
+           "sfcr.d_model=32", "sfcr.n_heads=4", "sfcr.n_layers=2", "sfcr.mlp_ratio=2",
+           "sfcr.horizon=4", "data.horizon=4", "data.n_points=256", "data.n_queries=16",
+           "data.batch_size=8", "sfcr.n_tasks=2", "flow_train.steps=400",
+           "flow_train.log_every=100", "flow_train.ckpt_every=400", "flow_train.eval_every=400",
+           "flow_train.optim.lr=5e-3", "flow_train.optim.warmup_steps=20",
+           "flow_train.progress=false", "flow_train.plot_samples=2"]
+
+
+@pytest.fixture(scope="module")
+def overfit(tmp_path_factory):
+    cfg = load_config(None, OVERFIT)
+    scenes = ft.synthetic_flow_scenes(16, 256, 4, 2, seed=0)
+    samples = ft.training_samples(scenes, 16, cfg.data.static_threshold, seed=0)
+    workdir = tmp_path_factory.mktemp("overfit")
+    ft.train_flow(cfg, ft.grain_batches(samples, 8, seed=0), scenes, workdir=workdir)
+    return scenes, workdir
+
+
+def zero_motion_ade_cm(scenes):
+    tr, vis = scenes["tracks"], scenes["track_visible"]
+    err = np.linalg.norm(tr[:, :, 1:] - tr[:, :, :1], axis=-1)
+    return 100 * err[vis[:, :, 1:]].mean()
+
+
+def test_synthetic_scenes_have_moving_and_static_parts():
+    scenes = ft.synthetic_flow_scenes(4, 128, 4, 2, seed=0)
+    disp = np.linalg.norm(scenes["tracks"][:, :, -1] - scenes["tracks"][:, :, 0], axis=-1)
+    valid = scenes["cloud_mask"]
+    assert (disp[valid] < 1e-6).mean() > 0.4 and (disp[valid] > 0.02).mean() > 0.3
+    # rigid: distances between moving points are preserved over time
+    s = scenes["tracks"][0][disp[0] > 0.02]
+    d0 = np.linalg.norm(s[:, None, 0] - s[None, :, 0], axis=-1)
+    d4 = np.linalg.norm(s[:, None, -1] - s[None, :, -1], axis=-1)
+    np.testing.assert_allclose(d0, d4, atol=1e-5)
+
+
+def test_overfits_below_1cm_and_zero_motion_baseline(overfit):
+    scenes, workdir = overfit
+    ev = [r for r in read_metrics(workdir) if r["split"] == "eval"][-1]
+    baseline = zero_motion_ade_cm(scenes)
+    assert baseline > 3.0
+    assert ev["random_ade_cm"] < 1.0, ev
+    assert ev["random_ade_cm"] < 0.25 * baseline
+    assert ev["box_ade_cm"] < 0.5 * baseline
+    np.testing.assert_allclose(ev["random_ade_m"] * 100, ev["random_ade_cm"], rtol=1e-6)
+    assert ev["random_fde_cm"] >= ev["random_ade_cm"]  # error grows along the horizon
+    train = [r for r in read_metrics(workdir) if r["split"] == "train"]
+    assert train[-1]["loss"] < 0.2 * train[0]["loss"]
+
+
+def test_run_directory_has_plot_config_tensorboard(overfit):
+    _, workdir = overfit
+    png = workdir / "plots" / "flow_step0000400.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (workdir / "config.yaml").read_text().count("n_groups: 16") == 1
+    assert list((workdir / "tb").iterdir())
+    assert (workdir / "checkpoints" / "400").is_dir()
+
+
+def test_cli_train_flow_synthetic(tmp_path):
+    args = ["train-flow", "default", "sfcr.n_groups=8", "sfcr.group_size=4",
+            "sfcr.pointnet_dims=[8]", "sfcr.d_model=16", "sfcr.n_heads=2", "sfcr.n_layers=1",
+            "sfcr.horizon=2", "data.horizon=2", "data.n_points=32", "data.n_queries=4",
+            "data.batch_size=2", "flow_train.steps=2", "flow_train.eval_samples=2",
+            "flow_train.plot_samples=0", "flow_train.progress=false",
+            "--synthetic", "4", "--workdir", str(tmp_path)]
+    assert main(args) == 0
+    recs = read_metrics(tmp_path)
+    assert [r["step"] for r in recs if r["split"] == "train"] == [2]
+    assert {"random_ade_cm", "box_fde_cm"} <= set(recs[-1])
+    assert (tmp_path / "checkpoints" / "2").is_dir()
+
+
+def test_horizon_mismatch_is_a_config_error():
+    with pytest.raises(ConfigError, match="data.horizon"):
+        ft.check_flow_config(load_config(None, ["sfcr.horizon=8"]))
