@@ -4,16 +4,21 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sfcrp_jax.agent import AgentObs, SFCrPAgent
 from sfcrp_jax.cli import main
 from sfcrp_jax.config import ConfigError, load_config
 from sfcrp_jax.data.loader import policy_loader
-from sfcrp_jax.data.store import DatasetWriter
+from sfcrp_jax.data.store import DatasetReader, DatasetWriter
 from sfcrp_jax.data.synthetic import synthetic_episode
+from sfcrp_jax.nn.sfcr import init_sfcr
 from sfcrp_jax.policy import jitted_act_fn, normalized_actions
 from sfcrp_jax.policy_train import action_errors, check_policy_config, flow_key, load_policy
 from sfcrp_jax.train.metrics import read_metrics
 
 STEPS = 500
+SFCR_TINY = ["sfcr.n_groups=16", "sfcr.group_size=8", "sfcr.pointnet_dims=[16,32]",
+             "sfcr.d_model=32", "sfcr.n_heads=4", "sfcr.n_layers=1", "sfcr.mlp_ratio=2",
+             "sfcr.horizon=8", "sfcr.n_tasks=2"]
 
 
 def make_store(path, n_episodes=3, seed=0):
@@ -71,3 +76,25 @@ def test_policy_config_errors_name_the_key():
         check_policy_config(load_config("policy_tiny", ["fcrp.horizon=15"]))
     with pytest.raises(ConfigError, match="max_offset"):
         check_policy_config(load_config("policy_tiny", ["fcrp.max_offset=16"]))
+
+
+def test_agent_runs_the_trained_policy_with_sfcr_in_the_loop(trained):
+    cfg, store, workdir = trained
+    _, params, norm = load_policy(workdir)
+    cfg = load_config("policy_tiny", SFCR_TINY)
+    sfcr_params = jax.jit(lambda k: init_sfcr(k, cfg.sfcr, cfg.data.n_points,
+                                              cfg.query.max_queries))(jax.random.PRNGKey(0))
+    agent = SFCrPAgent.from_params(sfcr_params, params, norm, cfg)
+    reader = DatasetReader(store)
+    info = reader.episodes[0]
+    pts, mask, proprio = (reader.read(info, k) for k in ("points", "points_mask", "proprio"))
+    obs = lambda t: AgentObs(jnp.asarray(pts[t]), jnp.asarray(mask[t]), jnp.asarray(proprio[t]))  # noqa: E731
+    agent.reset(obs(0), info.task_id)
+    log = []
+    for t in range(10):
+        action = np.asarray(agent.act(obs(t)))
+        log.append({k: bool(v) for k, v in agent.last_info.items() if k != "offset"})
+        assert action.shape == (4,) and np.isfinite(action).all()
+        assert np.linalg.norm(action[:3] - proprio[t, 0]) < 0.15  # an absolute target nearby
+    assert [t for t, i in enumerate(log) if i["predicted_flow"]] == [0, 8]
+    assert [t for t, i in enumerate(log) if i["replanned"]] == [0, 4, 8]
