@@ -1,0 +1,155 @@
+"""Open Drawer on MJX: expert success per embodiment, a hook that misses the handle, tracks on
+the drawer front along the slide axis, the scene's contacts. One compiled batched rollout per
+embodiment, shared by all tests (the missing hook runs in the robot batch)."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from sfcrp_jax.config import load_config, replace
+from sfcrp_jax.sim import tracks
+from sfcrp_jax.sim.env import Env
+from sfcrp_jax.sim.tasks import get_task
+
+CFG = load_config(None, []).sim
+TASK = get_task("open_drawer")
+N_PER_SETTING = 4
+MISS = 0.07  # m along the slide axis: the fingers come down in front of the handle bar
+# XLA CPU compiles MJX rollouts 2x faster at backend optimisation level 0 (runs 2x slower,
+# but a test batch runs for seconds while it compiles for tens of seconds)
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+@dataclasses.dataclass
+class Run:
+    env: Env
+    settings: np.ndarray
+    states: object  # reset States (batched)
+    final: object
+    frames: object
+    plans: object
+    n_good: int  # the first n_good envs follow the expert; the rest the faulty plans
+
+
+def expert_rollouts(task: str, embodiment: str, seed: int, n_per_setting: int,
+                    bad_overrides: dict | None = None, n_bad: int = 0) -> Run:
+    """Batched expert episodes over every setting of ``task``: reset, plan and rollout in one
+    compiled function. The last ``n_bad`` envs follow the plans of an expert built with
+    ``bad_overrides`` (same physics, same reset states)."""
+    env = Env(CFG, task=task, embodiment=embodiment)
+    bad_env = Env(replace(CFG, **bad_overrides), task=task, embodiment=embodiment) if n_bad else env
+    n = env.task.n_settings
+    settings = np.concatenate([np.repeat(np.arange(n), n_per_setting),
+                               np.arange(n_bad) % n]).astype(np.int32)
+    is_bad = np.arange(len(settings)) >= len(settings) - n_bad
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(settings))
+    # the plans end before the nominal duration at the slowest speed jitter
+    n_steps = CFG.episode_steps
+
+    def episode(key, setting, bad):
+        k_reset, k_plan = jax.random.split(key)
+        state = env.reset(k_reset, setting)
+        plan = jax.tree.map(lambda g, b: jnp.where(bad, b, g), env.expert_plan(k_plan, state),
+                            bad_env.expert_plan(k_plan, state))
+        final, frames = env.rollout(env.expert_policy(), plan, state, n_steps)
+        return state, final, frames, plan
+
+    args = (keys, jnp.asarray(settings), jnp.asarray(is_bad))
+    compiled = jax.jit(jax.vmap(episode)).lower(*args).compile(compiler_options=FAST_COMPILE)
+    states, final, frames, plans = compiled(*args)
+    assert float(jnp.max(plans.duration)) + CFG.end_margin * env.dt < n_steps * env.dt
+    return Run(env, settings, states, final, frames, plans, len(settings) - n_bad)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return expert_rollouts("open_drawer", "robot", seed=0, n_per_setting=N_PER_SETTING,
+                           bad_overrides={"drawer_hook_offset": MISS}, n_bad=TASK.n_settings)
+
+
+@pytest.fixture(scope="module")
+def human():
+    return expert_rollouts("open_drawer", "human", seed=1, n_per_setting=N_PER_SETTING)
+
+
+def _opening(r: Run, data) -> np.ndarray:
+    return np.asarray(data.qpos)[:, r.env.ids.drawer_qpos]
+
+
+def test_robot_expert_opens_the_drawer(robot):
+    good = slice(0, robot.n_good)
+    assert np.asarray(robot.final.success)[good].mean() >= 0.95
+    assert np.asarray(robot.final.lifted)[good].mean() >= 0.95  # handle hooked
+    opening = _opening(robot, robot.final.data)[good]
+    assert np.median(opening) > CFG.drawer_open_threshold + 0.01, opening
+    assert np.all(opening <= CFG.drawer_travel + 1e-3)
+
+
+def test_human_expert_opens_the_drawer(human):
+    assert np.asarray(human.final.success).mean() >= 0.90
+    assert np.asarray(human.final.lifted).mean() >= 0.90
+
+
+def test_hook_that_misses_the_handle_does_not_open(robot):
+    bad = slice(robot.n_good, None)
+    assert not np.any(np.asarray(robot.final.success)[bad])
+    assert not np.any(np.asarray(robot.final.lifted)[bad])
+    assert np.all(_opening(robot, robot.final.data)[bad] < 0.01)
+
+
+def test_drawer_front_tracks_move_along_the_slide_axis(robot):
+    ids = robot.env.ids
+    m = robot.env.mj_model
+    g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "drawer_front")
+    rng = np.random.default_rng(0)
+    local = m.geom_pos[g] + rng.uniform(-1, 1, (32, 3)) * m.geom_size[g]  # drawer body frame
+    body = jnp.full((len(local),), ids.drawer_body, jnp.int32)
+    xpos = jnp.asarray(robot.frames.xpos)  # (B, T, nbody, 3)
+    rot = jax.vmap(jax.vmap(tracks.quat_to_mat))(jnp.asarray(robot.frames.xquat))
+    pts = np.asarray(jax.vmap(lambda x, r: tracks.carry(body, jnp.asarray(local), x, r))(xpos, rot))
+    disp = pts - pts[:, :, :1]  # (B, M, T, 3) from the first frame
+    axis = np.asarray(robot.states.data.xmat)[:, ids.cabinet_body, :, 0]  # (B, 3) slide axis
+    along = np.einsum("bmtk,bk->bmt", disp, axis)
+    across = disp - along[..., None] * axis[:, None, None]
+    assert np.abs(across).max() < 2e-3
+    # every point moves exactly as far as the slide joint opens
+    rel = np.asarray(xpos[:, :, ids.drawer_body] - xpos[:, :, ids.cabinet_body])
+    opening = np.einsum("btk,bk->bt", rel, axis)
+    assert np.abs(along - (opening - opening[:, :1])[:, None]).max() < 1e-3
+    assert (opening[: robot.n_good, -1] > CFG.drawer_open_threshold).mean() >= 0.95
+    # the cabinet (a static part) stays put while the drawer is pulled
+    cab = np.asarray(xpos[:, :, ids.cabinet_body])
+    assert np.abs(cab - cab[:, :1]).max() < 2e-3
+
+
+def test_scene_contacts_and_bodies():
+    from sfcrp_jax.sim.scene import build_scene
+
+    for emb in ("robot", "human"):
+        sc = build_scene("open_drawer", emb, CFG)
+        m = sc.mj_model
+        assert sc.n_pairs == 5  # cabinet-table, 2 fingers x (handle bar, drawer front)
+        assert mujoco.mjtGeom.mjGEOM_CYLINDER not in set(m.geom_type)
+        drawer, cab = sc.body("drawer"), sc.body("cabinet")
+        assert m.body_parentid[drawer] == cab and drawer != cab
+        j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "drawer_slide")
+        assert m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE
+        np.testing.assert_allclose(m.jnt_range[j], [0.0, CFG.drawer_travel])
+        assert m.dof_damping[m.jnt_dofadr[j]] == pytest.approx(CFG.drawer_damping)
+    assert set(TASK.robot_settings) < set(range(TASK.n_settings))
+
+
+def test_settings_vary_the_cabinet_pose(robot):
+    ids = robot.env.ids
+    q = np.asarray(robot.states.data.qpos)[:, ids.cabinet_qpos:ids.cabinet_qpos + 7]
+    yaw = 2 * np.arctan2(q[:, 6], q[:, 3])
+    per = [yaw[robot.settings == s].mean() for s in range(TASK.n_settings)]
+    assert len(np.unique(np.round(per, 3))) >= 3
+    # randomisation within +-cfg.randomisation of the setting's position
+    from sfcrp_jax.sim.tasks.open_drawer import SETTINGS
+    dev = q[:, :2] - SETTINGS[robot.settings, :2]
+    assert np.abs(dev).max() <= CFG.randomisation + 1e-6
+    assert np.abs(dev).max() > 0.3 * CFG.randomisation
