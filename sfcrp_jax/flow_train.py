@@ -1,12 +1,14 @@
 """SFCr training: L1 flow loss, held-out ADE/FDE evaluation and the ``sfcrp train-flow`` command.
 
-Batches (host-local numpy, leading axis B):
-  cloud (B,N,7) f32, cloud_mask (B,N) bool, query (B,Nq,3) f32 starts F_0 (m),
-  query_mask (B,Nq) bool, target (B,Nq,T,3) f32 absolute F_1..F_T (m), target_mask (B,Nq,T) bool,
+Batches are the store's flow samples (``sfcrp_jax.data.samples.flow_sample``), host-local numpy
+with leading axis B; the keys used here:
+  points (B,N,7) f32, points_mask (B,N) bool, query_points (B,Nq,3) f32 starts F_0 (m),
+  query_mask (B,Nq) bool, targets (B,Nq,T,3) f32 offsets F_i - F_0 (m), target_mask (B,Nq,T),
   task_id (B,) int32.
-Evaluation samples (held-out robot windows) carry every track instead of chosen queries:
-  cloud, cloud_mask, tracks (S,M,T+1,3) f32 from the flow-state frame, track_visible (S,M,T+1),
-  task_id (S,), gripper (S,3) gripper centre at the flow-state frame (m).
+Evaluation samples (``samples.window_samples`` of held-out robot episodes) carry every track:
+  points, points_mask, tracks (S,M,T+1,3) f32 positions from the flow-state frame (m),
+  track_visible (S,M,T+1), track_mask (S,M) usable at f, task_id (S,), gripper (S,3) gripper
+  centre at the flow-state frame (m), has_gripper (S,).
 """
 from __future__ import annotations
 
@@ -27,15 +29,16 @@ from sfcrp_jax.train.loop import NonFiniteLossError, run_training
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
 from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
 
-TRAIN_KEYS = ("cloud", "cloud_mask", "query", "query_mask", "target", "target_mask", "task_id")
+TRAIN_KEYS = ("points", "points_mask", "query_points", "query_mask", "targets", "target_mask",
+              "task_id")
 
 
 # ----------------------------------------------------------------------------- loss
 def batched_offsets(params, batch, config: SFCrConfig, train: bool = False, key=None):
     """(B,Nq,T,3) predicted offsets for a batch; one group-drop key per sample when training."""
-    keys = jax.random.split(key, batch["cloud"].shape[0]) if key is not None else None
+    keys = jax.random.split(key, batch["points"].shape[0]) if key is not None else None
     fn = partial(sfcr_offsets, config=config, train=train)
-    args = (batch["cloud"], batch["cloud_mask"], batch["query"], batch["query_mask"],
+    args = (batch["points"], batch["points_mask"], batch["query_points"], batch["query_mask"],
             batch["task_id"])
     if keys is None:
         return jax.vmap(fn, in_axes=(None, 0, 0, 0, 0, 0))(params, *args)
@@ -46,7 +49,7 @@ def batched_offsets(params, batch, config: SFCrConfig, train: bool = False, key=
 def flow_loss(params, batch, key, *, config: SFCrConfig):
     """Mean L1 over xyz of offsets ``F_i - F_0`` at valid (query, step); metrics in cm."""
     pred = batched_offsets(params, batch, config, train=True, key=key)
-    target = batch["target"] - batch["query"][:, :, None, :]
+    target = batch["targets"]
     valid = batch["target_mask"] & batch["query_mask"][:, :, None]
     l1 = jnp.sum(jnp.where(valid[..., None], jnp.abs(pred - target), 0.0))
     loss = l1 / jnp.maximum(3 * jnp.sum(valid), 1)
@@ -84,23 +87,25 @@ def eval_predictions(params, samples, key, *, config: SFCrConfig, qcfg, n_random
     Returns {"random"|"box": (query (S,Q,3), qmask (S,Q), pred (S,Q,T,3) abs, target
     (S,Q,T,3) abs, valid (S,Q,T))}.
     """
-    s = samples["cloud"].shape[0]
+    s = samples["points"].shape[0]
     k_rand, k_box = jax.random.split(key)
-    usable = samples["track_visible"][:, :, 0] & jnp.any(samples["track_visible"][:, :, 1:], -1)
+    usable = samples["track_mask"] & jnp.any(samples["track_visible"][:, :, 1:], -1)
     starts = samples["tracks"][:, :, 0]
     idx_r, qm_r = jax.vmap(partial(flow.random_queries, n_queries=n_random))(
         jax.random.split(k_rand, s), usable)
     idx_b, qm_b = jax.vmap(partial(flow.box_track_queries, qcfg=qcfg))(
         jax.random.split(k_box, s), starts, usable, samples["gripper"])
+    qm_b = qm_b & samples["has_gripper"][:, None]  # no box without a gripper (human episodes)
 
     def run(idx, qmask):
         take = jax.vmap(lambda a, i: a[i])
         tracks, vis = take(samples["tracks"], idx), take(samples["track_visible"], idx)
-        batch = {"cloud": samples["cloud"], "cloud_mask": samples["cloud_mask"],
-                 "query": tracks[:, :, 0], "query_mask": qmask, "task_id": samples["task_id"]}
+        batch = {"points": samples["points"], "points_mask": samples["points_mask"],
+                 "query_points": tracks[:, :, 0], "query_mask": qmask,
+                 "task_id": samples["task_id"]}
         off = batched_offsets(params, batch, config)
         pred = tracks[:, :, :1] + off
-        return batch["query"], qmask, pred, tracks[:, :, 1:], vis[:, :, 1:] & qmask[..., None]
+        return batch["query_points"], qmask, pred, tracks[:, :, 1:], vis[:, :, 1:] & qmask[..., None]
 
     return {"random": run(idx_r, qm_r), "box": run(idx_b, qm_b)}
 
@@ -137,7 +142,7 @@ def make_flow_eval(cfg: Config, samples: dict, workdir: Path | str, chunk: int =
             m = min(tc.plot_samples, n)
             q, qm, pred, target, _ = first["random"]
             plot_flows(Path(workdir) / "plots" / f"flow_step{step:07d}.png",
-                       samples["cloud"][:m], samples["cloud_mask"][:m], q[:m], pred[:m],
+                       samples["points"][:m], samples["points_mask"][:m], q[:m], pred[:m],
                        target[:m], qm[:m], titles=[f"step {step} sample {i}" for i in range(m)])
         return metrics
 
@@ -158,9 +163,10 @@ def synthetic_flow_scenes(n_scenes: int, n_points: int, horizon: int, n_tasks: i
     n_valid = int(round(n_points * (1 - pad_fraction)))
     n_table, n_cube = int(0.55 * n_valid), int(0.3 * n_valid)
     n_grip = n_valid - n_table - n_cube
-    task_rate = rng.uniform(-0.25, 0.25, n_tasks)  # rad per step
+    task_rate = rng.uniform(-0.1, 0.1, n_tasks)  # rad per step
     task_vel = rng.uniform(-0.03, 0.03, (n_tasks, 3)) + np.array([0.0, 0.0, 0.02])  # m per step
-    out = {k: [] for k in ("cloud", "cloud_mask", "tracks", "track_visible", "task_id", "gripper")}
+    out = {k: [] for k in ("points", "points_mask", "tracks", "track_visible", "task_id",
+                           "gripper")}
     for _ in range(n_scenes):
         task = rng.integers(n_tasks)
         centre = np.array([*rng.uniform(-0.15, 0.15, 2), 0.05])
@@ -186,29 +192,35 @@ def synthetic_flow_scenes(n_scenes: int, n_points: int, horizon: int, n_tasks: i
         full_tracks = np.zeros((n_points, horizon + 1, 3), np.float32)
         full_tracks[:n_valid] = tracks
         mask = np.arange(n_points) < n_valid
-        out["cloud"].append(cloud)
-        out["cloud_mask"].append(mask)
+        out["points"].append(cloud)
+        out["points_mask"].append(mask)
         out["tracks"].append(full_tracks)
         out["track_visible"].append(np.repeat(mask[:, None], horizon + 1, 1))
         out["task_id"].append(np.int32(task))
         out["gripper"].append(centre + np.array([0, 0, 0.09]))
-    dtypes = {"cloud_mask": bool, "track_visible": bool, "task_id": np.int32}
-    return {k: np.stack(v).astype(dtypes.get(k, np.float32)) for k, v in out.items()}
+    dtypes = {"points_mask": bool, "track_visible": bool, "task_id": np.int32}
+    out = {k: np.stack(v).astype(dtypes.get(k, np.float32)) for k, v in out.items()}
+    out["track_mask"] = out["points_mask"].copy()
+    out["has_gripper"] = np.ones(n_scenes, bool)
+    return out
 
 
 def training_samples(scenes: dict, n_queries: int, threshold: float, seed: int = 0) -> list[dict]:
-    """Training samples (one per scene) with the paper's moving/static query split (jax)."""
+    """Training samples (one per scene, flow-sample keys) with the paper's moving/static query
+    split (``flow.select_queries``)."""
     keys = jax.random.split(jax.random.PRNGKey(seed), len(scenes["task_id"]))
-    usable = jnp.asarray(scenes["track_visible"][:, :, 0])
+    usable = jnp.asarray(scenes["track_mask"])
     idx, qmask, _ = jax.jit(jax.vmap(partial(flow.select_queries, n_queries=n_queries,
                                              threshold=threshold)))(
         keys, jnp.asarray(scenes["tracks"]), jnp.asarray(scenes["track_visible"]), usable)
     idx, qmask = np.asarray(idx), np.asarray(qmask)
     take = lambda a: np.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), 1)
     tracks, vis = take(scenes["tracks"]), take(scenes["track_visible"])
-    batch = {"cloud": scenes["cloud"], "cloud_mask": scenes["cloud_mask"],
-             "query": tracks[:, :, 0], "query_mask": qmask, "target": tracks[:, :, 1:],
-             "target_mask": vis[:, :, 1:] & qmask[..., None], "task_id": scenes["task_id"]}
+    tmask = vis[:, :, 1:] & qmask[..., None]
+    batch = {"points": scenes["points"], "points_mask": scenes["points_mask"],
+             "query_points": tracks[:, :, 0], "query_mask": qmask,
+             "targets": np.where(tmask[..., None], tracks[:, :, 1:] - tracks[:, :, :1], 0.0),
+             "target_mask": tmask, "task_id": scenes["task_id"]}
     return [{k: v[i] for k, v in batch.items()} for i in range(len(qmask))]
 
 
@@ -236,6 +248,32 @@ def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = No
                         desc="train-flow")
 
 
+def dataset_inputs(cfg: Config):
+    """(training batch iterator, held-out evaluation samples or None) from ``cfg.data.path``.
+
+    Training uses the store's flow loader on the "train" episodes (each process reads its
+    share of the global batch); evaluation uses ``eval_samples`` windows spread evenly over the
+    held-out robot episodes (``selection.select_episodes``).
+    """
+    from sfcrp_jax.data.loader import flow_loader
+    from sfcrp_jax.data.samples import window_samples
+    from sfcrp_jax.data.selection import select_episodes
+    from sfcrp_jax.data.store import DatasetReader
+
+    reader = DatasetReader(cfg.data.path)
+    batches = iter(flow_loader(reader, cfg.data))
+    heldout = list(select_episodes(reader, cfg.data).heldout)
+    tc = cfg.flow_train
+    if not heldout or tc.eval_samples <= 0:
+        print(f"sfcrp train-flow: no held-out robot episodes in {cfg.data.path}; "
+              "training without evaluation", file=sys.stderr)
+        return batches, None
+    per_episode = -(-tc.eval_samples // len(heldout))
+    held = window_samples(reader, heldout, cfg.data, per_episode, tc.eval_tracks,
+                          seed=cfg.data.seed)
+    return batches, held
+
+
 def _run(args) -> int:
     from sfcrp_jax.config import load_config, replace
 
@@ -252,15 +290,15 @@ def _run(args) -> int:
         held = synthetic_flow_scenes(max(cfg.flow_train.eval_samples, 1), cfg.data.n_points,
                                      cfg.data.horizon, cfg.sfcr.n_tasks, seed=cfg.data.seed + 1)
     else:
-        from sfcrp_jax.flow_data import flow_eval_samples, flow_train_batches
-
-        batches = flow_train_batches(cfg, local_batch)
-        held = flow_eval_samples(cfg)
+        batches, held = dataset_inputs(cfg)
     try:
         train_flow(cfg, batches, held, resume=args.resume)
     except NonFiniteLossError as e:
         print(f"sfcrp train-flow: {e}", file=sys.stderr)
         return 3
+    except FileExistsError as e:
+        print(f"sfcrp train-flow: {e}", file=sys.stderr)
+        return 1
     return 0
 
 

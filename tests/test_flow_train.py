@@ -5,6 +5,8 @@ import pytest
 from sfcrp_jax import flow_train as ft
 from sfcrp_jax.cli import main
 from sfcrp_jax.config import ConfigError, load_config
+from sfcrp_jax.data.store import DatasetWriter
+from sfcrp_jax.data.synthetic import synthetic_episode
 from sfcrp_jax.train.metrics import read_metrics
 
 OVERFIT = ["sfcr.n_groups=16", "sfcr.group_size=8", "sfcr.pointnet_dims=[32,64]",
@@ -35,7 +37,7 @@ def zero_motion_ade_cm(scenes):
 def test_synthetic_scenes_have_moving_and_static_parts():
     scenes = ft.synthetic_flow_scenes(4, 128, 4, 2, seed=0)
     disp = np.linalg.norm(scenes["tracks"][:, :, -1] - scenes["tracks"][:, :, 0], axis=-1)
-    valid = scenes["cloud_mask"]
+    valid = scenes["points_mask"]
     assert (disp[valid] < 1e-6).mean() > 0.4 and (disp[valid] > 0.02).mean() > 0.3
     # rigid: distances between moving points are preserved over time
     s = scenes["tracks"][0][disp[0] > 0.02]
@@ -67,18 +69,27 @@ def test_run_directory_has_plot_config_tensorboard(overfit):
     assert (workdir / "checkpoints" / "400").is_dir()
 
 
-def test_cli_train_flow_synthetic(tmp_path):
-    args = ["train-flow", "default", "sfcr.n_groups=8", "sfcr.group_size=4",
-            "sfcr.pointnet_dims=[8]", "sfcr.d_model=16", "sfcr.n_heads=2", "sfcr.n_layers=1",
-            "sfcr.horizon=2", "data.horizon=2", "data.n_points=32", "data.n_queries=4",
-            "data.batch_size=2", "flow_train.steps=2", "flow_train.eval_samples=2",
-            "flow_train.plot_samples=0", "flow_train.progress=false",
-            "--synthetic", "4", "--workdir", str(tmp_path)]
+def test_cli_train_flow_on_a_store(tmp_path):
+    rng = np.random.default_rng(0)
+    store = tmp_path / "store"
+    with DatasetWriter(store) as w:
+        for i, emb in enumerate(["robot", "robot", "robot", "human", "human"]):
+            w.append(synthetic_episode(rng, n_frames=12, n_points=64, n_tracks=32,
+                                       embodiment=emb))
+    run = tmp_path / "run"
+    args = ["train-flow", "default", f"data.path={store}", "data.heldout_robot_episodes=1",
+            "sfcr.n_groups=8", "sfcr.group_size=4", "sfcr.pointnet_dims=[8]", "sfcr.d_model=16",
+            "sfcr.n_heads=2", "sfcr.n_layers=1", "sfcr.horizon=2", "data.horizon=2",
+            "data.n_points=64", "data.n_queries=4", "data.batch_size=2", "flow_train.steps=2",
+            "flow_train.eval_samples=2", "flow_train.eval_tracks=16", "flow_train.plot_samples=0",
+            "flow_train.progress=false", "--workdir", str(run)]
     assert main(args) == 0
-    recs = read_metrics(tmp_path)
+    recs = read_metrics(run)
     assert [r["step"] for r in recs if r["split"] == "train"] == [2]
-    assert {"random_ade_cm", "box_fde_cm"} <= set(recs[-1])
-    assert (tmp_path / "checkpoints" / "2").is_dir()
+    ev = recs[-1]
+    assert ev["split"] == "eval" and ev["box_ade_cm"] > 0 and ev["random_fde_cm"] > 0
+    assert (run / "checkpoints" / "2").is_dir()
+    assert main(args) == 1  # an existing run is not overwritten without --resume
 
 
 def test_horizon_mismatch_is_a_config_error():

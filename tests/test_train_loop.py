@@ -49,7 +49,7 @@ class PoisonAt(StopAfter):
         self.n -= 1
         b = next(self.it)
         if self.n == 0:
-            b = dict(b, target=np.full_like(b["target"], np.nan))
+            b = dict(b, targets=np.full_like(b["targets"], np.nan))
         return b
 
 
@@ -135,7 +135,7 @@ def test_train_step_guard_leaves_state_unchanged_on_nan(setup):
     from sfcrp_jax.train.sharding import replicate, shard_batch
 
     batch = {k: np.stack([s[k] for s in samples[:4]]) for k in samples[0]}
-    batch["query"][0, 0, 0] = np.inf
+    batch["query_points"][0, 0, 0] = np.inf
     batch["query_mask"][0, 0] = True
     before = leaves(state)
     new, m = step(replicate(state, mesh), shard_batch(batch, mesh))
