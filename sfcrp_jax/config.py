@@ -175,6 +175,7 @@ class TrainConfig:
     workdir: str = "runs/train"
     ema: bool = False  # keep an EMA of the params (OptimConfig.ema_*); used for evaluation
     eval_samples: int = 64  # held-out samples per evaluation
+    eval_tracks: int = 1024  # flow model: tracks kept per held-out window (queries drawn on device)
     plot_samples: int = 4  # samples drawn in each evaluation plot
     progress: bool = True  # tqdm bar
     optim: OptimConfig = field(default_factory=OptimConfig)
