@@ -76,10 +76,9 @@ def _chain(first, rest):
 
 def register(sub) -> None:
     from sfcrp_jax.config_cli import add_config_args
+    from sfcrp_jax.train.cli_args import add_run_args
 
     p = sub.add_parser("train-policy", help="train the FCrP diffusion policy")
     add_config_args(p)
-    p.add_argument("--resume", action="store_true",
-                   help="continue from the latest checkpoint in the run directory")
-    p.add_argument("--workdir", default=None, help="run directory (default policy_train.workdir)")
+    add_run_args(p, "policy_train")
     p.set_defaults(func=_train)

@@ -1,0 +1,9 @@
+"""Command-line arguments every training command shares (``--resume``, ``--workdir``)."""
+from __future__ import annotations
+
+
+def add_run_args(p, section: str) -> None:
+    """Add ``--resume`` and ``--workdir DIR`` (default ``SECTION.workdir`` of the config)."""
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the latest checkpoint in the run directory")
+    p.add_argument("--workdir", default=None, help=f"run directory (default {section}.workdir)")
