@@ -234,7 +234,8 @@ class SimConfig:
     end_margin: int = 5  # control steps kept after the expert's last waypoint
     length_bucket: int = 10  # demo lengths are rounded up to a multiple of this (few compiles)
     # gen-demos job list, each "TASK:EMBODIMENT:SETTINGS:EPISODES" with SETTINGS "0-3", "0,2",
-    # "all" or "robot" (the task's robot-demo settings); empty = one job from the fields above
+    # "all" or "robot" (the task's robot-demo settings) and EPISODES "10" per setting or "10t"
+    # in total over the settings; empty = one job from task/embodiment/settings/episodes
     demo_jobs: Tuple[str, ...] = ()
     substeps: int = 10  # physics steps per control step (control/frame rate = 1/(substeps*timestep))
     timestep: float = 0.01

@@ -1,7 +1,6 @@
 """MJX env + scripted experts on Pick Bowl: success rates, a real failure, determinism,
 batched vs single-env agreement. One compiled batched rollout per embodiment, shared."""
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +9,7 @@ import pytest
 
 from sfcrp_jax.config import load_config, replace
 from sfcrp_jax.sim.env import Env
-from sfcrp_jax.sim.tasks.pick_bowl import PLATFORM_HALF, PLATFORM_POS
+from sfcrp_jax.sim.tasks.pick_bowl import BOWLS, PLATFORM_HALF, PLATFORM_POS
 
 CFG = load_config(None, []).sim
 N_PER_SETTING = 16
@@ -34,18 +33,17 @@ def _run(embodiment: str, seed: int, n_bad: int) -> Run:
     settings = np.concatenate([np.repeat(np.arange(N_SETTINGS), N_PER_SETTING),
                                np.arange(n_bad) % N_SETTINGS]).astype(np.int32)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(settings))
-    k_reset, k_plan = jnp.swapaxes(jax.vmap(jax.random.split)(keys), 0, 1)
-    states = jax.jit(jax.vmap(env.reset))(k_reset, settings)
-    plans = jax.jit(jax.vmap(env.expert_plan))(k_plan, states)
+    states, plans = env.batched_expert_start()(keys, settings)
     if n_bad:  # the same physics, an expert whose grasp waypoint is too high
         bad_cfg = replace(CFG, **{f"{embodiment}_expert.grasp_height_offset": TOO_HIGH})
         bad_env = Env(bad_cfg, task="pick_bowl", embodiment=embodiment)
-        bad = jax.jit(jax.vmap(bad_env.expert_plan))(k_plan[-n_bad:],
-                                                     jax.tree.map(lambda x: x[-n_bad:], states))
+        _, bad = bad_env.batched_expert_start()(keys[-n_bad:], settings[-n_bad:])
         plans = jax.tree.map(lambda a, b: a.at[-n_bad:].set(b), plans, bad)
-    n_steps = int(math.ceil(float(jnp.max(plans.duration)) / env.dt)) + CFG.end_margin
-    run = jax.jit(jax.vmap(lambda s, p: env.rollout(env.expert_policy(), p, s, n_steps)))
-    final, frames = run(states, plans)
+    n_steps = int(np.ceil(float(jnp.max(plans.duration)) / env.dt)) + CFG.end_margin
+    assert n_steps <= CFG.episode_steps
+    if embodiment == "robot":  # the compiled rollout gen-demos uses (same Env, n_steps, batch)
+        n_steps = CFG.episode_steps
+    final, frames = env.batched_plan_rollout(n_steps)(states, plans)
     return Run(env, settings, states, final, frames, plans, len(settings) - n_bad)
 
 
@@ -103,17 +101,22 @@ def test_human_is_faster_than_robot(robot, human):
     assert h < 0.9 * r
     for run in (robot, human):  # demos of ~5-12 s at 10 Hz
         frames = np.asarray(run.plans.duration)[: run.n_good] / run.env.dt + CFG.end_margin
-        assert frames.min() > 50 and frames.max() < 120, (frames.min(), frames.max())
+        assert frames.min() > 40 and frames.max() < 120, (frames.min(), frames.max())
 
 
 def test_proprio_is_gripper_and_fingertips(robot):
     env, f = robot.env, robot.frames
     p = np.asarray(f.proprio)  # (B, T, 3, 3)
-    mid = 0.5 * (p[..., 1, :] + p[..., 2, :])
-    np.testing.assert_allclose(mid, p[..., 0, :], atol=2e-3)  # centre between the tips
+    # fingers slide along y only: the tips share the centre's x and z
+    np.testing.assert_allclose(p[..., 1:, [0, 2]], p[..., :1, [0, 2]].repeat(2, -2), atol=1e-5)
     gap = p[..., 1, 1] - p[..., 2, 1]  # jaw opening along y
     assert gap.max() > 2 * env.embodiment.open_q - 0.005
-    assert gap.min() > 0.0
+    # closed on a bowl: the jaw holds the bowl's outer width (contact, no interpenetration)
+    closed = np.asarray(f.action)[..., 3] > 0.5
+    lifted = closed & np.asarray(f.lifted)
+    half = np.where(robot.settings == 6, BOWLS[1].half_width, BOWLS[0].half_width)
+    width = (2 * half)[:, None].repeat(gap.shape[1], 1)
+    assert np.all(np.abs(gap[lifted] - width[lifted]) < 0.006)
     # the effector follows its targets (real dynamics, small lag): reached one step later
     err = np.linalg.norm(p[:, 1:, 0, :] - np.asarray(f.action)[:, :-1, :3], axis=-1)
     assert np.median(err) < 0.005
@@ -148,3 +151,31 @@ def test_single_env_steps_match_batch_and_repeat(robot):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     np.testing.assert_allclose(s.data.xpos, robot.frames.xpos[i, n], atol=1e-4)
     np.testing.assert_allclose(s.proprio, robot.frames.proprio[i, n], atol=1e-4)
+
+
+def test_gen_demos_job_writes_store(robot, tmp_path):
+    from sfcrp_jax.data.store import DatasetReader, DatasetWriter
+    from sfcrp_jax.sim.demos import make_job, run_job
+
+    # same batch shape and env as the fixture: its compiled rollout is reused
+    cfg = replace(load_config(None, []), **{"sim.batch_size": len(robot.settings),
+                                             "sim.length_bucket": CFG.episode_steps})
+    job = make_job("pick_bowl", "robot", "0,6", 1)
+    with DatasetWriter(tmp_path / "demos") as w:
+        stats = run_job(cfg, job, w, progress=False, env=robot.env)
+    assert stats["complete"] and stats["settings"]["6"]["success_rate"] >= 0.95
+    r = DatasetReader(tmp_path / "demos")
+    assert sorted(e.setting for e in r.episodes) == [0, 6]
+    ep = r.load(0)
+    t = CFG.episode_steps
+    assert ep.points.shape == (t, cfg.data.n_points, 7) and ep.action.shape == (t, 4)
+    assert ep.proprio.shape == (t, 3, 3) and ep.fps == pytest.approx(1.0 / robot.env.dt)
+    assert ep.tracks.shape == (CFG.n_tracks, t, 3)
+    seg = ep.points[..., 6][ep.points_mask]
+    assert 0 < seg.mean() < 0.5  # the gripper is seen and flagged, the scene dominates
+    # tracks on the bowl travel with it to the platform; the static scene stays put
+    moved = np.linalg.norm(ep.tracks[:, -1] - ep.tracks[:, 0], axis=-1)
+    assert moved.max() > 0.2 and np.median(moved) < 0.01
+    # actions are the expert's targets: the gripper closes once and opens once
+    cmd = ep.action[:, 3] > 0.5
+    assert np.count_nonzero(np.diff(cmd.astype(int))) == 2

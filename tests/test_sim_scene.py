@@ -106,3 +106,29 @@ def test_human_moves_arc_sideways():
     mid = experts.plan_action(plan, 0.5 * (start + t[1]), "minjerk")[:3]
     chord = 0.5 * (plan.pos[0] + plan.pos[1])
     np.testing.assert_allclose(np.linalg.norm(mid - chord), ecfg.arc_height, rtol=1e-4)
+
+
+def test_demo_jobs_parse():
+    from sfcrp_jax.config import ConfigError
+    from sfcrp_jax.sim.demos import jobs_from_config, make_job, parse_job, parse_settings
+
+    assert parse_settings("0-3", "pick_bowl") == (0, 1, 2, 3)
+    assert parse_settings("1,5", "pick_bowl") == (1, 5)
+    assert parse_settings("all", "pick_bowl") == tuple(range(7))
+    assert parse_settings("robot", "pick_bowl") == (0, 1, 2, 3)
+    for bad in ("7", "x", "2-9"):
+        with pytest.raises(ConfigError, match="settings"):
+            parse_settings(bad, "pick_bowl")
+    job = parse_job("pick_bowl:human:4-6:30")
+    assert job.settings == (4, 5, 6) and job.counts == (30, 30, 30) and job.episodes == 90
+    spread = make_job("pick_bowl", "robot", "0-2", "10t")
+    assert spread.counts == (4, 3, 3)
+    with pytest.raises(ConfigError, match="TASK:EMBODIMENT"):
+        parse_job("pick_bowl:robot:0")
+    with pytest.raises(ConfigError, match="embodiment"):
+        parse_job("pick_bowl:alien:0:1")
+    paper = {(j.task, j.embodiment): j for j in jobs_from_config(load_config("gen_r10h30", []))}
+    assert paper["pick_bowl", "robot"].counts == (10,) * 4
+    assert paper["pick_bowl", "human"].counts == (30,) * 7
+    assert all(j.episodes == (10 if e == "robot" else 30) for (t, e), j in paper.items()
+               if t != "pick_bowl")

@@ -35,7 +35,11 @@ class DemoJob:
     task: str
     embodiment: str
     settings: Tuple[int, ...]
-    episodes: int  # kept episodes per setting
+    counts: Tuple[int, ...]  # kept episodes of each setting
+
+    @property
+    def episodes(self) -> int:
+        return sum(self.counts)
 
 
 def parse_settings(text: str, task: str) -> Tuple[int, ...]:
@@ -62,7 +66,9 @@ def parse_settings(text: str, task: str) -> Tuple[int, ...]:
 
 
 def parse_job(text: str) -> DemoJob:
-    """"TASK:EMBODIMENT:SETTINGS:EPISODES" (a ``sim.demo_jobs`` entry) -> DemoJob."""
+    """"TASK:EMBODIMENT:SETTINGS:EPISODES" (a ``sim.demo_jobs`` entry) -> DemoJob.
+
+    EPISODES: "N" per setting, or "Nt" N in total spread evenly over the settings."""
     parts = text.split(":")
     if len(parts) != 4:
         raise ConfigError(f"sim.demo_jobs entry {text!r}: expected TASK:EMBODIMENT:SETTINGS:EPISODES")
@@ -71,18 +77,26 @@ def parse_job(text: str) -> DemoJob:
 
 
 def make_job(task: str, embodiment: str, settings, episodes, where: str = "gen-demos") -> DemoJob:
+    """settings: a ``parse_settings`` string or indices; episodes: int or str, per setting
+    ("10") or in total ("10t")."""
     if embodiment not in EMBODIMENTS:
         raise ConfigError(f"{where}: embodiment {embodiment!r}, expected one of {EMBODIMENTS}")
+    text = str(episodes).strip()
+    total = text.endswith("t")
     try:
         get_task(task)
-        n = int(episodes)
+        n = int(text[:-1] if total else text)
     except ValueError as e:
-        raise ConfigError(f"{where}: {e}") from None
+        raise ConfigError(f"{where}: episodes {episodes!r} / task {task!r}: {e}") from None
     if n <= 0:
-        raise ConfigError(f"{where}: episodes must be > 0, got {episodes}")
+        raise ConfigError(f"{where}: episodes must be > 0, got {episodes!r}")
     if not isinstance(settings, str):
         settings = ",".join(str(int(s)) for s in settings)
-    return DemoJob(task, embodiment, parse_settings(settings, task), n)
+    chosen = parse_settings(settings, task)
+    k = len(chosen)
+    counts = [n // k + (i < n % k) for i in range(k)] if total else [n] * k
+    keep = [(s, c) for s, c in zip(chosen, counts) if c > 0]
+    return DemoJob(task, embodiment, tuple(s for s, _ in keep), tuple(c for _, c in keep))
 
 
 def jobs_from_config(cfg: Config) -> List[DemoJob]:
@@ -95,13 +109,22 @@ def jobs_from_config(cfg: Config) -> List[DemoJob]:
 class DemoGenerator:
     """Expert rollouts and their observations for one (task, embodiment); compiled once."""
 
-    def __init__(self, cfg: Config, task: str, embodiment: str):
+    def __init__(self, cfg: Config, task: str, embodiment: str, env: Env | None = None):
+        """``env``: an existing Env of (task, embodiment) built from ``cfg.sim`` (its compiled
+        rollouts are reused); by default a new one."""
         self.cfg = cfg
-        self.env = Env(cfg.sim, task=task, embodiment=embodiment)
+        self.env = env or Env(cfg.sim, task=task, embodiment=embodiment)
+        if (self.env.task.name, self.env.embodiment.name) != (task, embodiment):
+            raise ValueError(f"env is {self.env.task.name}/{self.env.embodiment.name}, "
+                             f"expected {task}/{embodiment}")
         self.cam = camera.make_camera(cfg.sim.camera, self.env.mj_model, self.env.seg)
-        n = cfg.sim.episode_steps
-        self.rollouts = jax.jit(jax.vmap(lambda k, s: self.env.expert_episode(k, s, n)))
         self.observe = jax.jit(self._observe)  # one compile per length bucket
+
+    def rollouts(self, keys: jax.Array, settings: jax.Array):
+        """Expert episodes of a batch: (final States, Frames (B, episode_steps), Plans)."""
+        states, plans = self.env.batched_expert_start()(keys, settings)
+        final, frames = self.env.batched_plan_rollout(self.cfg.sim.episode_steps)(states, plans)
+        return final, frames, plans
 
     def _observe(self, key: jax.Array, frames: Frame):
         """Clouds (T, N, ...) and Tracks of one episode's frames (leading axis T)."""
@@ -160,20 +183,24 @@ def _job_key(cfg: Config, job: DemoJob) -> jax.Array:
     return jax.random.fold_in(key, EMBODIMENTS.index(job.embodiment))
 
 
-def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True) -> Dict:
-    """Generate ``job`` into ``writer`` (a ``DatasetWriter``); returns per-setting statistics."""
-    gen = DemoGenerator(cfg, job.task, job.embodiment)
-    need = {s: job.episodes for s in job.settings}
+def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True,
+            env: Env | None = None) -> Dict:
+    """Generate ``job`` into ``writer`` (a ``DatasetWriter``); returns per-setting statistics.
+
+    env: reuse this Env (and its compiled rollouts) instead of building one.
+    """
+    gen = DemoGenerator(cfg, job.task, job.embodiment, env=env)
+    need = dict(zip(job.settings, job.counts))
     tries = {s: 0 for s in job.settings}
     wins = {s: 0 for s in job.settings}
-    budget = job.episodes * cfg.sim.max_attempts
-    batch = max(1, min(cfg.sim.batch_size, job.episodes * len(job.settings)))
+    budget = {s: c * cfg.sim.max_attempts for s, c in need.items()}
+    batch = max(1, min(cfg.sim.batch_size, job.episodes))
     base, counter = _job_key(cfg, job), 0
     bar = tqdm(total=sum(need.values()), desc=f"gen-demos {job.task}/{job.embodiment}",
                disable=not progress, file=sys.stderr)
     while True:
-        queue = [s for s in job.settings if need[s] > 0 and tries[s] < budget
-                 for _ in range(min(need[s], budget - tries[s]))]
+        queue = [s for s in job.settings if need[s] > 0 and tries[s] < budget[s]
+                 for _ in range(min(need[s], budget[s] - tries[s]))]
         if not queue:
             break
         queue = (queue * math.ceil(batch / len(queue)))[: max(batch, len(queue))]
@@ -196,8 +223,9 @@ def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True) -> Dict:
     bar.close()
     return {
         "task": job.task, "embodiment": job.embodiment,
-        "settings": {str(s): {"kept": job.episodes - need[s], "rollouts": tries[s],
-                              "success_rate": wins[s] / max(tries[s], 1)} for s in job.settings},
+        "settings": {str(s): {"kept": c - need[s], "rollouts": tries[s],
+                              "success_rate": wins[s] / max(tries[s], 1)}
+                     for s, c in zip(job.settings, job.counts)},
         "complete": all(v == 0 for v in need.values()),
     }
 
@@ -232,6 +260,7 @@ def register(sub) -> None:
     p.add_argument("--task", default=None, help="task name (default: sim.task / sim.demo_jobs)")
     p.add_argument("--settings", default=None, help="'0-3', '0,2', 'all' or 'robot'")
     p.add_argument("--embodiment", default=None, choices=EMBODIMENTS)
-    p.add_argument("--episodes", type=int, default=None, help="kept episodes per setting")
+    p.add_argument("--episodes", default=None,
+                   help="kept episodes per setting ('10') or in total ('10t')")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_main)

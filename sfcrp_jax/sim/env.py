@@ -11,6 +11,7 @@ most ``max_speed``) + gripper command in [0 (open), 1 (closed)]. One control ste
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, Optional, Tuple
 
 import jax
@@ -170,11 +171,29 @@ class Env:
 
         return policy
 
+    def expert_start(self, key: jax.Array, setting: jax.Array) -> Tuple[State, experts.Plan]:
+        """Reset one environment and plan its scripted expert (vmap over ``key``/``setting``)."""
+        k_reset, k_plan = jax.random.split(key)
+        state = self.reset(k_reset, setting)
+        return state, self.expert_plan(k_plan, state)
+
     def expert_episode(self, key: jax.Array, setting: jax.Array, n_steps: int
                        ) -> Tuple[State, Frame, experts.Plan]:
         """Reset + expert rollout of one environment (vmap over ``key``/``setting``)."""
-        k_reset, k_plan = jax.random.split(key)
-        state = self.reset(k_reset, setting)
-        plan = self.expert_plan(k_plan, state)
+        state, plan = self.expert_start(key, setting)
         final, frames = self.rollout(self.expert_policy(), plan, state, n_steps)
         return final, frames, plan
+
+    # ------------------------------------------------------------------ compiled, batched
+    @functools.lru_cache(maxsize=None)
+    def batched_expert_start(self):
+        """jit(vmap(expert_start)): (keys (B,), settings (B,)) -> (States, Plans)."""
+        return jax.jit(jax.vmap(self.expert_start))
+
+    @functools.lru_cache(maxsize=None)
+    def batched_plan_rollout(self, n_steps: int):
+        """jit(vmap): (States (B,), Plans (B,)) -> (final States, Frames (B, n_steps)) of the
+        expert policy following the given plans. Compiled once per (n_steps, B), shared by every
+        caller of this Env (gen-demos, tests, benchmarks)."""
+        policy = self.expert_policy()
+        return jax.jit(jax.vmap(lambda s, p: self.rollout(policy, p, s, n_steps)))
