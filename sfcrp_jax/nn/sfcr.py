@@ -94,7 +94,7 @@ class DecoderLayer(nn.Module):
     def __call__(self, x, memory, self_mask, cross_mask):
         attn = lambda name: nn.MultiHeadDotProductAttention(
             num_heads=self.n_heads, qkv_features=self.d_model, dtype=self.dtype,
-            deterministic=True, name=name)
+            force_fp32_for_softmax=True, deterministic=True, name=name)
         h = nn.LayerNorm(name="ln_self")(x)
         x = x + attn("self_attn")(h, h, mask=self_mask)
         h = nn.LayerNorm(name="ln_cross")(x)
