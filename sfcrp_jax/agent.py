@@ -172,7 +172,8 @@ class SFCrPAgent:
 
     ``agent = SFCrPAgent(flow_fn, plan_fn, cfg)``; ``agent.reset(obs, task_id)``;
     ``action = agent.act(obs)`` each control step. ``from_params`` builds it from trained SFCr
-    and FCrP parameters. The jitted pure core is ``agent.step_fn``.
+    and FCrP parameters, ``from_runs`` from their run directories. The jitted pure core is
+    ``agent.step_fn``; for batched simulation vmap ``make_agent_step(...)`` instead.
     """
 
     def __init__(self, flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig, n_queries: int,
@@ -188,6 +189,20 @@ class SFCrPAgent:
     def from_params(cls, sfcr_params, policy_params, norm, config: Config, seed: int = 0):
         return cls(make_flow_fn(sfcr_params, config), make_plan_fn(policy_params, norm, config),
                    config.fcrp, config.query.max_queries, config.sfcr.horizon, seed)
+
+    @classmethod
+    def from_runs(cls, flow_run, policy_run, seed: int = 0, flow_step: Optional[int] = None,
+                  policy_step: Optional[int] = None) -> "SFCrPAgent":
+        """Load a ``sfcrp train-flow`` and a ``sfcrp train-policy`` run directory (EMA params
+        where kept); the flow model's ``sfcr``/``query`` sections join the policy's config."""
+        from sfcrp_jax.config import replace
+        from sfcrp_jax.policy_train import load_policy
+        from sfcrp_jax.predict_flows import load_flow_model
+
+        flow_cfg, sfcr_params, _ = load_flow_model(flow_run, flow_step)
+        policy_cfg, policy_params, norm = load_policy(policy_run, policy_step)
+        config = replace(policy_cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query)
+        return cls.from_params(sfcr_params, policy_params, norm, config, seed)
 
     def reset(self, obs: AgentObs, task_id: int = 0) -> None:
         self.state = init_state(obs, task_id, self.n_queries, self.flow_horizon, self.cfg)
