@@ -101,7 +101,7 @@ def timed(fn, iters: int, warmup: int) -> dict:
 
 def bench_config(mode, dims, bf16, args):
     cfg, sizes = mode_config(mode, dims, bf16, args.small)
-    dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps)
+    dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps, scan_unroll=args.unroll)
     model = FCrPNet(cfg)
     norm = norm_for(cfg)
     params = jax.jit(lambda b, k: init_params(model, b, k, norm))(
@@ -110,6 +110,7 @@ def bench_config(mode, dims, bf16, args):
     base = dict(mode=mode, dims=list(cfg.down_dims), dtype="bf16" if bf16 else "fp32",
                 horizon=cfg.horizon, obs_states=cfg.n_obs_states, n_points=sizes["n_points"],
                 params_M=round(n_params / 1e6, 2), ddim_steps=args.ddim_steps,
+                unroll=args.unroll,
                 device=jax.devices()[0].device_kind)
     rows = []
     if "act" in args.cases:
@@ -161,6 +162,8 @@ def main() -> None:
     p.add_argument("--act-batches", type=int, nargs="+", default=[1, 256, 1024])
     p.add_argument("--train-batches", type=int, nargs="+", default=[128, 256])
     p.add_argument("--ddim-steps", type=int, default=10)
+    p.add_argument("--unroll", type=int, default=1,
+                   help="lax.scan unroll of the sampler (= --ddim-steps: no device loop)")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--small", action="store_true", help="tiny sizes for a CPU check")
@@ -171,7 +174,8 @@ def main() -> None:
         args.iters, args.warmup = min(args.iters, 3), 1
     for mode in args.modes:
         # the default UNet dims are only ours; DP3's mode is compared at DP3's dims
-        for dims in args.dims if mode == "fcrp" else [d for d in args.dims if d == "dp3"] or ["dp3"]:
+        dims_list = args.dims if mode == "fcrp" else ["dp3"]
+        for dims in dims_list:
             for dt in args.dtypes:
                 bench_config(mode, dims, dt == "bf16", args)
 

@@ -68,9 +68,10 @@ def init_state(obs: AgentObs, task_id, n_queries: int, flow_horizon: int,
                       plan_step=zero, task_id=jnp.asarray(task_id, jnp.int32))
 
 
-def plan_closes_gripper(plan: jax.Array, index: jax.Array, window: int, threshold: float) -> jax.Array:
-    """() bool: the gripper is open at plan[index - 1] and closed somewhere in plan[index:index+window]
-    (indices clipped to the plan)."""
+def plan_closes_gripper(plan: jax.Array, index: jax.Array, window: int,
+                        threshold: float) -> jax.Array:
+    """() bool: the gripper is open at plan[index - 1] and closed somewhere in
+    plan[index:index + window] (indices clipped to the plan)."""
     h = plan.shape[0]
     cmds = plan[jnp.clip(index + jnp.arange(window), 0, h - 1), 3]
     now = plan[jnp.clip(index - 1, 0, h - 1), 3]

@@ -3,7 +3,8 @@
 Names and conventions follow Hugging Face diffusers' ``DDPMScheduler`` / ``DDIMScheduler`` (the
 schedulers Diffusion Policy and DP3 use), so the pieces read the same:
 
-- ``beta_schedule`` in {"linear", "scaled_linear", "squaredcos_cap_v2"}, ``beta_start``/``beta_end``;
+- ``beta_schedule`` in {"linear", "scaled_linear", "squaredcos_cap_v2"}, ``beta_start``,
+  ``beta_end``;
 - ``alphas = 1 - betas``, ``alphas_cumprod = cumprod(alphas)`` (diffusers' ``alpha_prod_t``);
 - ``prediction_type`` in {"epsilon", "sample"}; ``clip_sample`` / ``clip_sample_range`` clip the
   predicted clean sample (``pred_original_sample``);
@@ -106,7 +107,8 @@ def ddim_timesteps(num_train_timesteps: int, num_inference_steps: int,
     elif timestep_spacing == "linspace":
         ts = np.linspace(0, T - 1, n).round()[::-1]
     else:
-        raise ValueError(f"timestep_spacing must be leading|trailing|linspace, got {timestep_spacing!r}")
+        raise ValueError("timestep_spacing must be leading|trailing|linspace, "
+                         f"got {timestep_spacing!r}")
     return ts.astype(np.int32).copy()
 
 
@@ -133,7 +135,8 @@ def _x0_and_eps(model_output, sample, alpha_prod_t, prediction_type):
         x0 = model_output
         eps = (sample - jnp.sqrt(alpha_prod_t) * x0) / jnp.sqrt(1.0 - alpha_prod_t)
     else:
-        raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
+        raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, "
+                         f"got {prediction_type!r}")
     return x0, eps
 
 
@@ -168,7 +171,7 @@ def ddim_step(schedule: Schedule, model_output: jax.Array, t: jax.Array, prev_t:
 def ddpm_step(schedule: Schedule, model_output: jax.Array, t: jax.Array, prev_t: jax.Array,
               sample: jax.Array, noise: jax.Array, *, prediction_type: str = "sample",
               clip_sample: bool = True, clip_sample_range: float = 1.0) -> jax.Array:
-    """One ancestral DDPM update (diffusers' ``DDPMScheduler.step``, ``variance_type="fixed_small"``).
+    """One ancestral DDPM update (diffusers' ``DDPMScheduler.step``, "fixed_small" variance).
 
     Posterior mean of q(x_{prev_t} | x_t, x0_hat) plus ``sqrt(beta_tilde) * noise``, no noise on
     the final step (prev_t < 0, where ``alpha_prod_t_prev = 1``). Shapes as ``ddim_step``.

@@ -64,9 +64,10 @@ def denoising_loss(params, model: FCrPNet, obs: PolicyObs, actions: jax.Array,
 def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
                    schedule: diffusion.Schedule, dcfg: DiffusionConfig) -> jax.Array:
     """(B, H, A) normalised actions: the condition is encoded once, then the sampler of
-    ``dcfg`` runs per observation (vmapped, one key each, so a sample does not depend on what
-    else is in the batch). With ``cfg.bf16`` the float32 params are cast to bfloat16 once
-    (inference only; training keeps float32 master weights)."""
+    ``dcfg`` runs per observation (vmapped; observation i uses ``split(key, B)[i]``, so its
+    actions depend only on itself and that key, never on the other observations). With
+    ``cfg.bf16`` the float32 params are cast to bfloat16 once (inference only; training keeps
+    float32 master weights)."""
     if model.cfg.bf16:  # cast once, not inside every denoising step
         params = jax.tree.map(
             lambda p: p.astype(jnp.bfloat16) if jnp.issubdtype(p.dtype, jnp.floating) else p,

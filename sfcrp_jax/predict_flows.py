@@ -124,7 +124,8 @@ def register(sub) -> None:
     """``sfcrp predict-flows FLOW_RUN DATASET [--step S] [--batch-size B] [--overwrite]``."""
     q = sub.add_parser("predict-flows",
                        help="store SFCr flows of every policy sample frame of a dataset (PF)")
-    q.add_argument("flow_run", help="run directory of `sfcrp train-flow` (config.yaml + checkpoints/)")
+    q.add_argument("flow_run",
+                   help="run directory of `sfcrp train-flow` (config.yaml + checkpoints/)")
     q.add_argument("dataset", help="dataset store directory")
     q.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
     q.add_argument("--batch-size", type=int, default=256, help="frames per vmapped forward pass")

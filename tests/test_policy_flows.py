@@ -74,8 +74,9 @@ def test_stored_flows_equal_the_execution_time_flow_function(predicted):
         np.testing.assert_allclose(start, d["flow_start"][f], atol=1e-6)
         np.testing.assert_allclose(flow, d["flow"][f], atol=1e-5)
         gripper = reader.read(info, "proprio", f, f + 1)[0, 0]
-        inside = np.abs(d["flow_start"][f][d["flow_mask"][f]] - gripper) <= cfg.query.box_half_extent
-        assert inside.all()  # in-box grid queries, as at execution
+        starts = d["flow_start"][f][d["flow_mask"][f]]
+        # in-box grid queries, as at execution
+        assert (np.abs(starts - gripper) <= cfg.query.box_half_extent).all()
 
 
 def test_pf_loader_reads_the_predicted_flows(predicted):

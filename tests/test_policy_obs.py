@@ -1,4 +1,4 @@
-"""FCrP observation builder: crops, centring, translation invariance, execution mask, MP, DP3 mode."""
+"""FCrP observation builder: crops, centring, translation invariance, execution mask, MP, DP3."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -61,7 +61,8 @@ def test_each_state_is_cropped_around_its_own_gripper(build):
     for i in range(3):
         g = np.asarray(s["proprio"][i, 0])
         xyz = np.asarray(s["points"][i, :, :3])
-        inside = np.asarray(s["points_mask"][i]) & np.all(np.abs(xyz - g) <= CFG.crop_half_extent, -1)
+        box = np.all(np.abs(xyz - g) <= CFG.crop_half_extent, -1)
+        inside = np.asarray(s["points_mask"][i]) & box
         got = np.asarray(obs.points[i])[np.asarray(obs.points_mask[i])]
         assert len(got) == min(inside.sum(), P)
         assert np.all(np.abs(got) <= CFG.crop_half_extent + 1e-6)
@@ -100,14 +101,15 @@ def test_mask_point_cloud_zeroes_every_state_with_probability_p():
     obs = jax.jit(lambda b, k: build_batch(b, k, half, train=True))(batch, jax.random.key(1))
     dropped = np.all(np.asarray(obs.points) == 0, axis=(1, 2, 3))
     assert 0.38 < dropped.mean() < 0.62
-    np.testing.assert_array_equal(obs.points_mask, jnp.broadcast_to(obs.points_mask[0], obs.points_mask.shape))
+    assert (np.asarray(obs.points_mask) == np.asarray(obs.points_mask[:1])).all()
 
 
 def test_normaliser_is_applied_after_centring():
     s = _sample(5)
     args = tuple(s[k] for k in ("points", "points_mask", "proprio", "flow_start", "flow",
                                 "flow_mask", "offset"))
-    norm = {k: nz.fit_limits(np.full(3, -0.5), np.full(3, 1.5)) for k in ("points", "proprio", "flow")}
+    norm = {k: nz.fit_limits(np.full(3, -0.5), np.full(3, 1.5))
+            for k in ("points", "proprio", "flow")}
     raw = build_observation(*args, jax.random.key(0), CFG)
     normed = build_observation(*args, jax.random.key(0), CFG, norm)
     np.testing.assert_allclose(normed.proprio, (np.asarray(raw.proprio) + 0.5) - 1.0, atol=1e-6)

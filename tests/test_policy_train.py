@@ -1,4 +1,4 @@
-"""End to end on CPU: `sfcrp train-policy` overfits a tiny dataset; the run reloads for the agent."""
+"""End to end on CPU: `sfcrp train-policy` overfits a tiny dataset; the agent runs the result."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -65,6 +65,12 @@ def test_sampled_actions_land_within_a_centimetre_on_training_observations(train
     assert err["grip_acc"] > 0.95, err
     # the limits were fitted on every training window: demo actions normalise into [-1, 1]
     assert float(jnp.abs(normalized_actions(batch, cfg.fcrp, norm)).max()) <= 1.0 + 1e-5
+    # same key -> same actions; another observation in the batch does not change this one's
+    np.testing.assert_array_equal(act(params, norm, batch, jax.random.PRNGKey(0)), pred)
+    other = dict(batch, points=batch["points"].at[1:].set(batch["points"][0]),
+                 proprio=batch["proprio"].at[1:].add(0.05))
+    np.testing.assert_allclose(act(params, norm, other, jax.random.PRNGKey(0))[0], pred[0],
+                               atol=1e-5)
 
 
 def test_policy_config_errors_name_the_key():
@@ -88,7 +94,10 @@ def test_agent_runs_the_trained_policy_with_sfcr_in_the_loop(trained):
     reader = DatasetReader(store)
     info = reader.episodes[0]
     pts, mask, proprio = (reader.read(info, k) for k in ("points", "points_mask", "proprio"))
-    obs = lambda t: AgentObs(jnp.asarray(pts[t]), jnp.asarray(mask[t]), jnp.asarray(proprio[t]))  # noqa: E731
+
+    def obs(t):
+        return AgentObs(jnp.asarray(pts[t]), jnp.asarray(mask[t]), jnp.asarray(proprio[t]))
+
     agent.reset(obs(0), info.task_id)
     log = []
     for t in range(10):

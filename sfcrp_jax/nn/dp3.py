@@ -31,7 +31,7 @@ class DP3PointEncoder(nn.Module):
 
 
 class MLP(nn.Module):
-    """Dense layers with ReLU between them (none after the last): ``(..., C) -> (..., dims[-1])``."""
+    """Dense layers, ReLU between them (none after the last): ``(..., C) -> (..., dims[-1])``."""
 
     dims: Sequence[int]
     dtype: Any = jnp.float32

@@ -82,7 +82,7 @@ class ConditionalUnet1D(nn.Module):
 
     @nn.compact
     def __call__(self, x, timesteps, global_cond):
-        """x (B, H, Cin) float; timesteps (B,) or () int; global_cond (B, D) -> (B, H, out_channels)."""
+        """x (B, H, Cin); timesteps (B,) or () int; global_cond (B, D) -> (B, H, out_channels)."""
         b, h = x.shape[0], x.shape[1]
         factor = 2 ** (len(self.down_dims) - 1)
         if h % factor:
