@@ -63,6 +63,7 @@ class Task(abc.ABC):
 
 
 _TASKS: Dict[str, Task] = {}
+_DISCOVERED = False
 
 
 def register(task: Task) -> Task:
@@ -76,19 +77,21 @@ def register(task: Task) -> Task:
 
 
 def _discover() -> None:
-    for info in pkgutil.iter_modules(__path__):
-        importlib.import_module(f"{__name__}.{info.name}")
+    """Import every task module once (a module imported directly registers itself earlier)."""
+    global _DISCOVERED
+    if not _DISCOVERED:
+        for info in pkgutil.iter_modules(__path__):
+            importlib.import_module(f"{__name__}.{info.name}")
+        _DISCOVERED = True
 
 
 def get_task(name: str) -> Task:
-    if not _TASKS:
-        _discover()
+    _discover()
     if name not in _TASKS:
         raise ValueError(f"unknown task {name!r}; known tasks: {sorted(_TASKS)}")
     return _TASKS[name]
 
 
 def task_names() -> list[str]:
-    if not _TASKS:
-        _discover()
+    _discover()
     return sorted(_TASKS)
