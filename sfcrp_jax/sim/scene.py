@@ -16,7 +16,7 @@ generated (MJX cost grows with the number of candidate pairs):
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, Sequence
+from typing import Sequence
 
 import mujoco
 import numpy as np
@@ -146,12 +146,3 @@ def build_scene(task: str, embodiment: str, cfg: SimConfig) -> Scene:
     m = spec.compile()
     return Scene(mj_model=m, task=task, embodiment=embodiment, n_pairs=count_collision_pairs(m))
 
-
-def names(m: mujoco.MjModel, obj: mujoco.mjtObj, n: int) -> Dict[str, int]:
-    """name -> id for the ``n`` objects of type ``obj`` (unnamed ones skipped)."""
-    out = {}
-    for i in range(n):
-        nm = mujoco.mj_id2name(m, obj, i)
-        if nm:
-            out[nm] = i
-    return out
