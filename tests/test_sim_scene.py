@@ -132,3 +132,22 @@ def test_demo_jobs_parse():
     assert paper["pick_bowl", "human"].counts == (30,) * 7
     assert all(j.episodes == (10 if e == "robot" else 30) for (t, e), j in paper.items()
                if t != "pick_bowl")
+
+
+def test_gen_demos_command_line_selects_jobs():
+    import argparse
+
+    from sfcrp_jax.sim.demos import jobs_from_args, register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(["gen-demos", "--task", "pick_bowl", "--settings", "0-3",
+                              "--embodiment", "human", "--episodes", "10", "OUT", "sim.seed=3"])
+    cfg = load_config(args.preset, args.overrides)
+    assert args.out == "OUT" and cfg.sim.seed == 3
+    (job,) = jobs_from_args(cfg, args)
+    assert (job.task, job.embodiment, job.settings, job.counts) == ("pick_bowl", "human",
+                                                                    (0, 1, 2, 3), (10,) * 4)
+    args = parser.parse_args(["gen-demos", "--preset", "gen_pick_bowl", "OUT"])
+    jobs = jobs_from_args(load_config(args.preset, args.overrides), args)
+    assert [(j.embodiment, j.episodes) for j in jobs] == [("robot", 40), ("human", 210)]

@@ -238,15 +238,19 @@ def generate(cfg: Config, jobs: Sequence[DemoJob], out: str, progress: bool = Tr
 
 
 # ----------------------------------------------------------------------------- CLI
-def _main(args) -> int:
-    cfg = load_config(args.preset, args.overrides)
+def jobs_from_args(cfg: Config, args) -> List[DemoJob]:
+    """One job from --task/--embodiment/--settings/--episodes when any is given (the others
+    from ``cfg.sim``), else the preset's ``sim.demo_jobs`` (or its single job)."""
     if args.task or args.embodiment or args.settings or args.episodes:
         sim = cfg.sim
-        jobs = [make_job(args.task or sim.task, args.embodiment or sim.embodiment,
+        return [make_job(args.task or sim.task, args.embodiment or sim.embodiment,
                          args.settings or sim.settings, args.episodes or sim.episodes)]
-    else:
-        jobs = jobs_from_config(cfg)
-    stats = generate(cfg, jobs, args.out, progress=not args.quiet)
+    return jobs_from_config(cfg)
+
+
+def _main(args) -> int:
+    cfg = load_config(args.preset, args.overrides)
+    stats = generate(cfg, jobs_from_args(cfg, args), args.out, progress=not args.quiet)
     for s in stats:
         print(json.dumps(s))
     return 0 if all(s["complete"] for s in stats) else 1
