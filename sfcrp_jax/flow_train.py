@@ -25,6 +25,7 @@ from sfcrp_jax import flow
 from sfcrp_jax.config import Config, ConfigError, SFCrConfig
 from sfcrp_jax.nn.sfcr import init_sfcr, sfcr_offsets
 from sfcrp_jax.train import sharding
+from sfcrp_jax.train.checkpoint import Checkpointer
 from sfcrp_jax.train.loop import NonFiniteLossError, run_training
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
 from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
@@ -241,6 +242,12 @@ def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = No
     mesh = mesh if mesh is not None else sharding.make_mesh()
     sharding.check_batch_size(cfg.data.batch_size, mesh)
     workdir = Path(workdir or cfg.flow_train.workdir)
+    # fail before compiling anything when the run directory is taken
+    ckpt = Checkpointer(workdir / "checkpoints", cfg.flow_train.keep_checkpoints)
+    try:
+        ckpt.check_fresh(resume)
+    finally:
+        ckpt.close()
     state, step = build_flow_training(cfg, mesh)
     eval_fn = make_flow_eval(cfg, eval_samples, workdir) if eval_samples is not None else None
     return run_training(cfg=cfg.flow_train, workdir=workdir, state=state, step_fn=step,

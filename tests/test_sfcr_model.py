@@ -74,7 +74,7 @@ def test_grad_wrt_query_positions(params):
     def f(queries):
         return jnp.sum(sfcr_apply(params, cloud, mask, queries, qm, 1, config=CFG)[..., 2])
 
-    g = jax.jit(jax.grad(f))(jnp.asarray(q))
+    g, f = jax.jit(jax.grad(f))(jnp.asarray(q)), jax.jit(f)
     assert g.shape == q.shape and np.all(np.isfinite(g))
     assert np.abs(g[qm]).sum() > 0
     np.testing.assert_array_equal(g[~qm], 0.0)
@@ -129,8 +129,8 @@ def test_group_drop_only_mostly_robot_groups_and_only_in_training(params):
 def test_bf16_compute_close_to_fp32(params):
     cloud, mask, q, qm = make_scene(7)
     cfg16 = SFCrConfig(**{**CFG.__dict__, "bf16": True})
-    a = sfcr_apply(params, cloud, mask, q, qm, 1, config=CFG)
-    b = sfcr_apply(params, cloud, mask, q, qm, 1, config=cfg16)
+    a = jax.jit(partial(sfcr_apply, config=CFG))(params, cloud, mask, q, qm, 1)
+    b = jax.jit(partial(sfcr_apply, config=cfg16))(params, cloud, mask, q, qm, 1)
     assert b.dtype == jnp.float32
     assert jax.tree.leaves(params)[0].dtype == jnp.float32
     np.testing.assert_allclose(b, a, atol=0.05 * float(jnp.abs(a).max()) + 1e-3)

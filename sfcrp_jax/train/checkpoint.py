@@ -63,6 +63,13 @@ class Checkpointer:
             state=ocp.args.StandardRestore(_abstract(template)), data=ocp.args.JsonRestore()))
         return out.state, _decode_data_state(out.data)
 
+    def check_fresh(self, resume: bool) -> None:
+        """Refuse to start a new run over existing checkpoints unless resuming."""
+        if not resume and self.latest_step() is not None:
+            raise FileExistsError(
+                f"{self.directory} already holds checkpoints (latest step {self.latest_step()});"
+                f" resume it (--resume) or choose another run directory")
+
     def wait(self) -> None:
         self._mngr.wait_until_finished()
 

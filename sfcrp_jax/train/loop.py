@@ -61,11 +61,11 @@ def run_training(*, cfg: TrainConfig, workdir: str | Path, state: TrainState, st
         save_config(config, workdir)
     ckpt = Checkpointer(workdir / "checkpoints", cfg.keep_checkpoints, cfg.async_checkpoint)
     state = replicate(state, mesh)
-    if not resume and ckpt.latest_step() is not None:
+    try:
+        ckpt.check_fresh(resume)
+    except FileExistsError:
         ckpt.close()
-        raise FileExistsError(
-            f"{ckpt.directory} already holds checkpoints (latest step {ckpt.latest_step()}); "
-            f"resume it (--resume) or choose another run directory")
+        raise
     if resume and ckpt.latest_step() is not None:
         state, data_state = ckpt.restore(state)
         batches.set_state(data_state)
