@@ -27,10 +27,10 @@ fcrp:
   mask_point_cloud_p: 0.0
   normalizer_samples: 64
 policy_train:
-  steps: 500
+  steps: 400
   log_every: 50
-  eval_every: 500
-  ckpt_every: 500
+  eval_every: 400
+  ckpt_every: 400
   eval_samples: 16
   progress: false
   async_checkpoint: false

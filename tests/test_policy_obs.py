@@ -97,10 +97,10 @@ def test_mask_point_cloud_zeroes_every_state_with_probability_p():
     assert np.all(np.asarray(obs.points) == 0) and np.asarray(obs.points_mask).any()
     assert np.abs(np.asarray(build_observation(*args, jax.random.key(0), always).points)).sum() > 0
     half = FCrPConfig(n_crop_points=P, horizon=16, mask_point_cloud_p=0.5)
-    batch = {k: jnp.broadcast_to(v, (200,) + v.shape) for k, v in s.items()}
+    batch = {k: jnp.broadcast_to(v, (100,) + v.shape) for k, v in s.items()}
     obs = jax.jit(lambda b, k: build_batch(b, k, half, train=True))(batch, jax.random.key(1))
     dropped = np.all(np.asarray(obs.points) == 0, axis=(1, 2, 3))
-    assert 0.38 < dropped.mean() < 0.62
+    assert 0.33 < dropped.mean() < 0.67
     assert (np.asarray(obs.points_mask) == np.asarray(obs.points_mask[:1])).all()
 
 

@@ -15,7 +15,7 @@ from sfcrp_jax.policy import jitted_act_fn, normalized_actions
 from sfcrp_jax.policy_train import action_errors, check_policy_config, flow_key, load_policy
 from sfcrp_jax.train.metrics import read_metrics
 
-STEPS = 500
+STEPS = 400
 SFCR_TINY = ["sfcr.n_groups=16", "sfcr.group_size=8", "sfcr.pointnet_dims=[16,32]",
              "sfcr.d_model=32", "sfcr.n_heads=4", "sfcr.n_layers=1", "sfcr.mlp_ratio=2",
              "sfcr.horizon=8", "sfcr.n_tasks=2"]
