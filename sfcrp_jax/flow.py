@@ -78,17 +78,21 @@ def random_queries(key: jax.Array, track_mask: jnp.ndarray, n_queries: int):
     return _gather_selected(track_mask, u, min(n_queries, track_mask.shape[0]))
 
 
-def box_track_queries(key: jax.Array, starts: jnp.ndarray, track_mask: jnp.ndarray,
-                      gripper: jnp.ndarray, qcfg: QueryConfig):
-    """Tracks whose start lies in the box around the gripper (evaluation's "Box" queries).
+def box_track_queries(starts: jnp.ndarray, track_mask: jnp.ndarray, gripper: jnp.ndarray,
+                      qcfg: QueryConfig):
+    """Evaluation's "Box" queries: tracks chosen as execution chooses its queries.
 
-    starts (M, 3) m, track_mask (M,), gripper (3,) -> idx (Q,) int32, qmask (Q,) with
-    Q = min(max_queries, M).
+    The track starts inside the box around the gripper are grid-sampled (one per occupied
+    ``grid_voxel``, at most ``max_queries``, ``geometry.grid_queries``) and mapped back to their
+    track index. starts (M, 3) m, track_mask (M,), gripper (3,) -> idx (Q,) int32, qmask (Q,)
+    with Q = min(max_queries, M).
     """
     n = min(qcfg.max_queries, starts.shape[0])
-    _, qmask, idx = geometry.crop_box(starts, track_mask, gripper, qcfg.box_half_extent, n,
-                                      key=key)
-    return idx, qmask
+    half = jnp.broadcast_to(jnp.asarray(qcfg.box_half_extent, jnp.float32), (3,))
+    inside = track_mask & jnp.all(jnp.abs(starts - gripper) <= half, axis=-1)
+    queries, qmask = geometry.grid_queries(starts, inside, qcfg.grid_voxel, n)
+    idx, _, _ = geometry.knn(queries, starts, inside, 1)  # grid picks are track starts: exact
+    return idx[:, 0], qmask
 
 
 def box_queries(cloud: jnp.ndarray, mask: jnp.ndarray, gripper: jnp.ndarray, qcfg: QueryConfig,

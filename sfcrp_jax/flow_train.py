@@ -89,13 +89,12 @@ def eval_predictions(params, samples, key, *, config: SFCrConfig, qcfg, n_random
     (S,Q,T,3) abs, valid (S,Q,T))}.
     """
     s = samples["points"].shape[0]
-    k_rand, k_box = jax.random.split(key)
     usable = samples["track_mask"] & jnp.any(samples["track_visible"][:, :, 1:], -1)
     starts = samples["tracks"][:, :, 0]
     idx_r, qm_r = jax.vmap(partial(flow.random_queries, n_queries=n_random))(
-        jax.random.split(k_rand, s), usable)
+        jax.random.split(key, s), usable)
     idx_b, qm_b = jax.vmap(partial(flow.box_track_queries, qcfg=qcfg))(
-        jax.random.split(k_box, s), starts, usable, samples["gripper"])
+        starts, usable, samples["gripper"])
     qm_b = qm_b & samples["has_gripper"][:, None]  # no box without a gripper (human episodes)
 
     def run(idx, qmask):

@@ -69,13 +69,13 @@ def test_random_and_box_queries():
     idx, qm = jax.jit(flow.random_queries, static_argnums=2)(jax.random.PRNGKey(0), usable, 32)
     assert qm.all() and usable[np.asarray(idx)].all() and len(set(np.asarray(idx))) == 32
     grip = np.array([0.1, -0.1, 0.0], np.float32)
-    qcfg = QueryConfig(box_half_extent=0.15, max_queries=64)
-    box = jax.jit(flow.box_track_queries, static_argnums=4)
-    idx, qm = box(jax.random.PRNGKey(0), starts, usable, grip, qcfg)
+    qcfg = QueryConfig(box_half_extent=0.15, grid_voxel=0.06, max_queries=64)
+    idx, qm = jax.jit(flow.box_track_queries, static_argnums=3)(starts, usable, grip, qcfg)
     idx, qm = np.asarray(idx), np.asarray(qm)
     inside = usable & np.all(np.abs(starts - grip) <= 0.15, -1)
-    assert qm.sum() == min(inside.sum(), 64)
-    assert inside[idx[qm]].all()
+    voxels = {tuple(v) for v in np.floor(starts[inside] / 0.06).astype(int)}
+    assert qm.sum() == min(len(voxels), 64) and inside[idx[qm]].all()
+    assert len({tuple(v) for v in np.floor(starts[idx[qm]] / 0.06).astype(int)}) == qm.sum()
     cloud = np.c_[starts, np.zeros((300, 4))].astype(np.float32)
     qcfg = QueryConfig(box_half_extent=0.15, grid_voxel=0.05, max_queries=32)
     q, qmask = jax.jit(flow.box_queries, static_argnums=(3, 4))(cloud, usable, grip, qcfg, 128)
