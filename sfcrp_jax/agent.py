@@ -1,7 +1,9 @@
 """Deploy-time SFCrP runner: flow cadence, skip-near-grasp, flow-state-action alignment.
 
 The core is a pure, jittable ``agent_step(state, obs, key) -> (state, action, info)`` built by
-``make_agent_step(flow_fn, plan_fn, cfg)`` over two model functions:
+``make_agent_step(flow_fn, plan_fn, cfg)`` (one environment) or ``make_batched_agent_step``
+(E environments, models run batched and only at steps where some environment needs them) over
+two model functions:
 
 - ``flow_fn(cloud (N, C), mask (N,), proprio (3, 3), task_id, key) -> (flow_start (Q, 3),
   flow (Q, T, 3), flow_mask (Q,))``: world query starts and displacements predicted at the
@@ -16,7 +18,7 @@ while the offset t - f stays inside the trained range until the next check); the
 every ``n_action`` steps with the newest flow and the offset t - f, the plan being the H actions
 from s_f; the action returned is the plan's entry for step t (absolute gripper target + command).
 Without flow (DP3 baseline) the "flow state" is s_{t - fixed_offset}.
-``SFCrPAgent`` wraps it with trained SFCr / FCrP parameters; vmap ``agent_step`` for many envs.
+``SFCrPAgent`` wraps it with trained SFCr / FCrP parameters.
 """
 from __future__ import annotations
 
@@ -90,49 +92,85 @@ def flow_due(state: AgentState, cfg: FCrPConfig) -> tuple[jax.Array, jax.Array]:
     return due & ~skip, skip
 
 
-def make_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -> Callable:
-    """Pure ``agent_step(state, obs, key) -> (state, action (A,), info)``; jit or vmap it.
+def _where_env(pred: jax.Array, new, old):
+    """Per-environment select of two batched pytrees (pred (E,))."""
+    def pick(a, b):
+        return jnp.where(pred.reshape(pred.shape + (1,) * (a.ndim - 1)), a, b)
+    return jax.tree.map(pick, new, old)
 
-    info: dict of () arrays predicted_flow, skipped_flow, replanned, offset (t - f at this step).
-    """
+
+def _only_where_needed(pred: jax.Array, fn: Callable, states):
+    """``fn(states)`` for the environments where ``pred`` (E,) holds, the others unchanged;
+    nothing is computed when it holds nowhere (the models run only on their cadence)."""
+    return jax.lax.cond(jnp.any(pred), lambda s: _where_env(pred, fn(s), s), lambda s: s, states)
+
+
+def make_batched_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -> Callable:
+    """Pure ``step(states, obs, keys) -> (states, actions (E, A), info)`` for E environments
+    (every leaf with a leading axis E; keys (E,)). The flow model and the policy run, batched
+    over all environments, only at steps where at least one environment needs them, so a
+    synchronised rollout pays for SFCr every ``flow_every`` steps and for FCrP every
+    ``n_action`` steps. info: dict of (E,) arrays predicted_flow, skipped_flow, replanned,
+    offset (t - f at this step)."""
     use_flow = cfg.use_flow
 
-    def agent_step(state: AgentState, obs: AgentObs, key: jax.Array):
-        k_flow, k_plan = jax.random.split(key)
-        prev = jax.tree.map(lambda p, o: jnp.where(state.t == 0, o, p), state.prev, obs)
+    def new_flow(s: AgentState, obs: AgentObs, key):
+        start, flow, fmask = flow_fn(obs.cloud, obs.mask, obs.proprio, s.task_id, key)
+        return s._replace(flow_start=start.astype(s.flow_start.dtype),
+                          flow=flow.astype(s.flow.dtype), flow_mask=fmask, flow_step=s.t,
+                          state_f=obs)
+
+    def new_plan(s: AgentState, prev: AgentObs, obs: AgentObs, key):
+        f = s.state_f
+        raw = dict(points=jnp.stack([f.cloud, prev.cloud, obs.cloud]),
+                   points_mask=jnp.stack([f.mask, prev.mask, obs.mask]),
+                   proprio=jnp.stack([f.proprio, prev.proprio, obs.proprio]),
+                   flow_start=s.flow_start, flow=s.flow, flow_mask=s.flow_mask,
+                   offset=s.t - s.flow_step)
+        return s._replace(plan=plan_fn(raw, key).astype(s.plan.dtype), plan_step=s.flow_step)
+
+    def no_flow_state(s: AgentState, prev: AgentObs, obs: AgentObs):
+        back = jnp.minimum(s.t, max(cfg.fixed_offset, 0))
+        return s._replace(flow_step=(s.t - back).astype(jnp.int32),
+                          state_f=prev if cfg.fixed_offset > 0 else obs)
+
+    def step(states: AgentState, obs: AgentObs, keys: jax.Array):
+        k_flow, k_plan = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
+        prev = _where_env(states.t == 0, obs, states.prev)
         if use_flow:
-            predict, skipped = flow_due(state, cfg)
-
-            def new_flow(s):
-                start, flow, fmask = flow_fn(obs.cloud, obs.mask, obs.proprio, s.task_id, k_flow)
-                return s._replace(flow_start=start.astype(s.flow_start.dtype),
-                                  flow=flow.astype(s.flow.dtype), flow_mask=fmask,
-                                  flow_step=s.t, state_f=obs)
-
-            state = jax.lax.cond(predict, new_flow, lambda s: s, state)
+            predict, skipped = jax.vmap(lambda s: flow_due(s, cfg))(states)
+            states = _only_where_needed(
+                predict, lambda s: jax.vmap(new_flow)(s, obs, k_flow), states)
         else:
-            predict = skipped = jnp.zeros((), bool)
-            back = jnp.minimum(state.t, max(cfg.fixed_offset, 0))
-            state = state._replace(flow_step=(state.t - back).astype(jnp.int32),
-                                   state_f=prev if cfg.fixed_offset > 0 else obs)
-        replan = (state.t % cfg.n_action) == 0
-        offset = state.t - state.flow_step
+            predict = skipped = jnp.zeros(states.t.shape, bool)
+            states = jax.vmap(no_flow_state)(states, prev, obs)
+        replan = (states.t % cfg.n_action) == 0
+        offset = states.t - states.flow_step
+        states = _only_where_needed(
+            replan, lambda s: jax.vmap(new_plan)(s, prev, obs, k_plan), states)
+        index = jnp.clip(states.t - states.plan_step, 0, cfg.horizon - 1)
+        actions = states.plan[jnp.arange(index.shape[0]), index]
+        info = dict(predicted_flow=predict, skipped_flow=skipped, replanned=replan,
+                    offset=offset)
+        return states._replace(t=states.t + 1, prev=obs), actions, info
 
-        def new_plan(s):
-            f = s.state_f
-            raw = dict(points=jnp.stack([f.cloud, prev.cloud, obs.cloud]),
-                       points_mask=jnp.stack([f.mask, prev.mask, obs.mask]),
-                       proprio=jnp.stack([f.proprio, prev.proprio, obs.proprio]),
-                       flow_start=s.flow_start, flow=s.flow, flow_mask=s.flow_mask,
-                       offset=offset)
-            plan = plan_fn(raw, k_plan)
-            return s._replace(plan=plan.astype(s.plan.dtype), plan_step=s.flow_step)
+    return step
 
-        state = jax.lax.cond(replan, new_plan, lambda s: s, state)
-        index = jnp.clip(state.t - state.plan_step, 0, cfg.horizon - 1)
-        action = state.plan[index]
-        info = dict(predicted_flow=predict, skipped_flow=skipped, replanned=replan, offset=offset)
-        return state._replace(t=state.t + 1, prev=obs), action, info
+
+def make_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -> Callable:
+    """Pure ``agent_step(state, obs, key) -> (state, action (A,), info)`` for one environment
+    (``make_batched_agent_step`` with E = 1, so a model runs only at its own steps); jit it.
+    A ``jax.vmap`` of it is correct but runs both models every step (cond becomes select):
+    use ``make_batched_agent_step`` for many environments.
+    """
+    batched = make_batched_agent_step(flow_fn, plan_fn, cfg)
+
+    def agent_step(state: AgentState, obs: AgentObs, key: jax.Array):
+        add = lambda x: jnp.asarray(x)[None]  # noqa: E731
+        states, actions, info = batched(jax.tree.map(add, state), jax.tree.map(add, obs),
+                                        key[None])
+        first = lambda x: x[0]  # noqa: E731
+        return jax.tree.map(first, states), actions[0], jax.tree.map(first, info)
 
     return agent_step
 
@@ -174,7 +212,7 @@ class SFCrPAgent:
     ``agent = SFCrPAgent(flow_fn, plan_fn, cfg)``; ``agent.reset(obs, task_id)``;
     ``action = agent.act(obs)`` each control step. ``from_params`` builds it from trained SFCr
     and FCrP parameters, ``from_runs`` from their run directories. The jitted pure core is
-    ``agent.step_fn``; for batched simulation vmap ``make_agent_step(...)`` instead.
+    ``agent.step_fn``; for batched simulation use ``make_batched_agent_step``.
     """
 
     def __init__(self, flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig, n_queries: int,

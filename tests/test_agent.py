@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sfcrp_jax.agent import AgentObs, init_state, make_agent_step, plan_closes_gripper
+from sfcrp_jax.agent import (AgentObs, init_state, make_agent_step, make_batched_agent_step,
+                             plan_closes_gripper)
 from sfcrp_jax.config import FCrPConfig
 
 Q, T, H, N = 4, 6, 48, 16
@@ -105,15 +106,32 @@ def test_dp3_mode_plans_from_the_previous_state_without_flow():
     assert all(a[0] == t for t, (a, _) in enumerate(rows))
 
 
-def test_vmapped_agents_follow_their_own_schedules(cfg):
-    step = jax.jit(jax.vmap(make_agent_step(fake_flow, make_fake_plan(jnp.inf), cfg)))
-    n = 2
-    stack = lambda x: jax.tree.map(lambda *a: jnp.stack(a), *x)
-    state = stack([init_state(_obs(0), 0, Q, T, cfg)] * n)
-    skips = []
-    for t in range(20):
-        obs = stack([_obs(t), _obs(t + 100)])  # env 1 sees later "steps" written in its obs
-        state, action, info = step(state, obs, jax.random.split(jax.random.key(t), n))
-        skips.append(np.asarray(info["predicted_flow"]))
-        np.testing.assert_array_equal(action[:, 0], [t, t + 100])
-    np.testing.assert_array_equal(np.stack(skips)[:, 0], np.stack(skips)[:, 1])
+def test_batched_agents_match_single_agents_and_models_run_only_when_due(cfg):
+    called = []
+
+    def counting_flow(cloud, mask, proprio, task_id, key):
+        jax.debug.callback(lambda t: called.append(int(t)), proprio[0, 0])
+        return fake_flow(cloud, mask, proprio, task_id, key)
+
+    # env 0 grasps at 20 (skips the flow at 16), env 1 never grasps; env 1 sees "t + 100"
+    plans = [make_fake_plan(20), make_fake_plan(jnp.inf)]
+
+    def plan(raw, key):
+        late = raw["proprio"][2, 0, 0] >= 100
+        return jax.lax.cond(late, plans[1], plans[0], raw, key)
+
+    step = jax.jit(make_batched_agent_step(counting_flow, plan, cfg))
+    stack = lambda x: jax.tree.map(lambda *a: jnp.stack(a), *x)  # noqa: E731
+    states = stack([init_state(_obs(0), 0, Q, T, cfg), init_state(_obs(100), 0, Q, T, cfg)])
+    rows = []
+    for t in range(40):
+        states, actions, info = step(states, stack([_obs(t), _obs(t + 100)]),
+                                     jax.random.split(jax.random.key(t), 2))
+        rows.append((np.asarray(actions), {k: np.asarray(v) for k, v in info.items()}))
+    single = _run(cfg, 20, n_steps=40)
+    for t, (a, info) in enumerate(rows):
+        np.testing.assert_array_equal(a[0], single[t][0])
+        assert a[1][0] == t + 100
+        assert info["predicted_flow"].tolist() == [t in (0, 32), t % 16 == 0]
+    # SFCr ran (for both envs) only at steps where one of them needed a flow
+    assert sorted(set(c % 100 for c in called)) == [0, 16, 32]
