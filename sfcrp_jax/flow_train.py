@@ -110,11 +110,13 @@ def eval_predictions(params, samples, key, *, config: SFCrConfig, qcfg, n_random
     return {"random": run(idx_r, qm_r), "box": run(idx_b, qm_b)}
 
 
-def make_flow_eval(cfg: Config, samples: dict, workdir: Path | str, chunk: int = 16):
+def make_flow_eval(cfg: Config, samples: dict, workdir: Path | str):
     """``eval_fn(state, step)``: ADE/FDE (m, cm) for random and in-box queries on ``samples``
-    (evaluation format, see module doc) and a PNG of the first ``plot_samples`` predictions."""
+    (evaluation format, see module doc) and a PNG of the first ``plot_samples`` predictions.
+    Samples go through the model ``data.batch_size`` at a time."""
     n = len(samples["task_id"])
     tc = cfg.flow_train
+    chunk = cfg.data.batch_size
 
     def eval_fn(state: TrainState, step: int) -> dict:
         params = state.ema_params if tc.ema else state.params

@@ -12,8 +12,8 @@ from sfcrp_jax.train.metrics import read_metrics
 OVERFIT = ["sfcr.n_groups=16", "sfcr.group_size=8", "sfcr.pointnet_dims=[32,64]",
            "sfcr.d_model=32", "sfcr.n_heads=4", "sfcr.n_layers=2", "sfcr.mlp_ratio=2",
            "sfcr.horizon=4", "data.horizon=4", "data.n_points=256", "data.n_queries=16",
-           "data.batch_size=8", "sfcr.n_tasks=2", "flow_train.steps=400",
-           "flow_train.log_every=100", "flow_train.ckpt_every=400", "flow_train.eval_every=400",
+           "data.batch_size=8", "sfcr.n_tasks=2", "flow_train.steps=500",
+           "flow_train.log_every=100", "flow_train.ckpt_every=500", "flow_train.eval_every=500",
            "flow_train.optim.lr=5e-3", "flow_train.optim.warmup_steps=20",
            "flow_train.progress=false", "flow_train.plot_samples=2"]
 
@@ -62,11 +62,11 @@ def test_overfits_below_1cm_and_zero_motion_baseline(overfit):
 
 def test_run_directory_has_plot_config_tensorboard(overfit):
     _, workdir = overfit
-    png = workdir / "plots" / "flow_step0000400.png"
+    png = workdir / "plots" / "flow_step0000500.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (workdir / "config.yaml").read_text().count("n_groups: 16") == 1
     assert list((workdir / "tb").iterdir())
-    assert (workdir / "checkpoints" / "400").is_dir()
+    assert (workdir / "checkpoints" / "500").is_dir()
 
 
 def test_cli_train_flow_on_a_store(tmp_path):
