@@ -153,24 +153,34 @@ def test_single_env_steps_match_batch_and_repeat(robot):
     np.testing.assert_allclose(s.proprio, robot.frames.proprio[i, n], atol=1e-4)
 
 
-def test_gen_demos_job_writes_store(robot, tmp_path):
+def test_gen_demos_keeps_successes_into_store(robot, tmp_path):
     from sfcrp_jax.data.store import DatasetReader, DatasetWriter
-    from sfcrp_jax.sim.demos import make_job, run_job
+    from sfcrp_jax.sim.demos import DemoGenerator, JobProgress, keep_successes, make_job
 
-    # same batch shape and env as the fixture: its compiled rollout is reused
-    cfg = replace(load_config(None, []), **{"sim.batch_size": len(robot.settings),
-                                             "sim.length_bucket": CFG.episode_steps})
+    # the fixture's batch is exactly what gen-demos rolls out (same compiled function)
+    cfg = load_config(None, [])
+    gen = DemoGenerator(cfg, "pick_bowl", "robot", env=robot.env)
     job = make_job("pick_bowl", "robot", "0,6", 1)
+    progress = JobProgress.start(job, cfg.sim.max_attempts)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(robot.settings))
+    pick = np.flatnonzero(np.isin(robot.settings, (0, 6)))
+    pick = np.concatenate([pick[robot.n_good > pick], pick[robot.n_good <= pick]])  # + failures
+    sub = lambda x: jax.tree.map(lambda a: a[pick], x)  # noqa: E731
     with DatasetWriter(tmp_path / "demos") as w:
-        stats = run_job(cfg, job, w, progress=False, env=robot.env)
-    assert stats["complete"] and stats["settings"]["6"]["success_rate"] >= 0.95
+        n = keep_successes(gen, w, progress, keys[pick], robot.settings[pick].tolist(),
+                           sub(robot.frames), sub(robot.plans))
+    stats = progress.summary(job)
+    assert n == 2 and stats["complete"] and stats["settings"]["0"]["rollouts"] == 17
+    assert stats["settings"]["0"]["success_rate"] == pytest.approx(16 / 17)  # 1 closes too high
     r = DatasetReader(tmp_path / "demos")
     assert sorted(e.setting for e in r.episodes) == [0, 6]
     ep = r.load(0)
-    t = CFG.episode_steps
+    t = int(gen.demo_length(np.asarray(robot.plans.duration)[pick[0]]))
+    assert t % cfg.sim.length_bucket == 0 and 50 <= t <= cfg.sim.episode_steps
     assert ep.points.shape == (t, cfg.data.n_points, 7) and ep.action.shape == (t, 4)
     assert ep.proprio.shape == (t, 3, 3) and ep.fps == pytest.approx(1.0 / robot.env.dt)
     assert ep.tracks.shape == (CFG.n_tracks, t, 3)
+    np.testing.assert_allclose(ep.action, robot.frames.action[pick[0], :t])
     seg = ep.points[..., 6][ep.points_mask]
     assert 0 < seg.mean() < 0.5  # the gripper is seen and flagged, the scene dominates
     # tracks on the bowl travel with it to the platform; the static scene stays put

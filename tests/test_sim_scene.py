@@ -151,3 +151,17 @@ def test_gen_demos_command_line_selects_jobs():
     args = parser.parse_args(["gen-demos", "--preset", "gen_pick_bowl", "OUT"])
     jobs = jobs_from_args(load_config(args.preset, args.overrides), args)
     assert [(j.embodiment, j.episodes) for j in jobs] == [("robot", 40), ("human", 210)]
+
+
+def test_gen_demos_rounds_fill_static_batches():
+    from sfcrp_jax.sim.demos import JobProgress, make_job
+
+    job = make_job("pick_bowl", "robot", "0-2", "5t")  # counts (2, 2, 1)
+    p = JobProgress.start(job, max_attempts=2)
+    rounds = p.next_round(batch=4)
+    assert [len(b) for b in rounds] == [4, 4]  # 5 needed, padded to whole batches
+    assert sorted(set(sum(rounds, []))) == [0, 1, 2]
+    p.need.update({0: 0, 1: 0, 2: 1})
+    p.tries.update({0: 4, 1: 4, 2: 2})  # setting 2 used its whole budget (1 x 2)
+    assert p.next_round(batch=4) == []
+    assert not p.summary(job)["complete"] and p.summary(job)["settings"]["0"]["kept"] == 2

@@ -183,6 +183,64 @@ def _job_key(cfg: Config, job: DemoJob) -> jax.Array:
     return jax.random.fold_in(key, EMBODIMENTS.index(job.embodiment))
 
 
+@dataclasses.dataclass
+class JobProgress:
+    """Per-setting bookkeeping of a job: episodes still needed, rollouts run, rollouts won."""
+
+    need: Dict[int, int]
+    budget: Dict[int, int]  # most rollouts a setting may use
+    tries: Dict[int, int] = dataclasses.field(default_factory=dict)
+    wins: Dict[int, int] = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def start(cls, job: DemoJob, max_attempts: int) -> "JobProgress":
+        need = dict(zip(job.settings, job.counts))
+        return cls(need=need, budget={s: c * max_attempts for s, c in need.items()},
+                   tries={s: 0 for s in need}, wins={s: 0 for s in need})
+
+    def next_round(self, batch: int) -> List[List[int]]:
+        """Batches (each exactly ``batch`` settings) of the next round of rollouts: every
+        setting still short gets as many rollouts as it needs (within its budget); the last
+        batch is padded by repeating the round, which gives those settings spare tries."""
+        queue = [s for s, n in self.need.items() if n > 0 and self.tries[s] < self.budget[s]
+                 for _ in range(min(n, self.budget[s] - self.tries[s]))]
+        if not queue:
+            return []
+        queue = queue * math.ceil(batch / len(queue))
+        out = [queue[i:i + batch] for i in range(0, len(queue), batch)]
+        out[-1] += queue[: batch - len(out[-1])]
+        return out
+
+    def summary(self, job: DemoJob) -> Dict:
+        return {
+            "task": job.task, "embodiment": job.embodiment,
+            "settings": {str(s): {"kept": c - self.need[s], "rollouts": self.tries[s],
+                                  "success_rate": self.wins[s] / max(self.tries[s], 1)}
+                         for s, c in zip(job.settings, job.counts)},
+            "complete": all(v == 0 for v in self.need.values()),
+        }
+
+
+def keep_successes(gen: DemoGenerator, writer, progress: JobProgress, keys: jax.Array,
+                   settings: Sequence[int], frames: Frame, plans, bar=None) -> int:
+    """Count a batch of rollouts into ``progress`` and append the successful episodes a setting
+    still needs to ``writer`` (cut to their demo length). Returns the number written."""
+    lengths = gen.demo_length(jax.device_get(plans.duration))
+    ok = np.asarray(frames.success)[np.arange(len(settings)), lengths - 1]
+    written = 0
+    for i, s in enumerate(settings):
+        progress.tries[s] += 1
+        progress.wins[s] += int(ok[i])
+        if ok[i] and progress.need[s] > 0:
+            ep = jax.tree.map(lambda x: x[i, : lengths[i]], frames)
+            writer.append(gen.episode(jax.random.fold_in(keys[i], 1), ep, s))
+            progress.need[s] -= 1
+            written += 1
+            if bar is not None:
+                bar.update(1)
+    return written
+
+
 def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True,
             env: Env | None = None) -> Dict:
     """Generate ``job`` into ``writer`` (a ``DatasetWriter``); returns per-setting statistics.
@@ -190,44 +248,19 @@ def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True,
     env: reuse this Env (and its compiled rollouts) instead of building one.
     """
     gen = DemoGenerator(cfg, job.task, job.embodiment, env=env)
-    need = dict(zip(job.settings, job.counts))
-    tries = {s: 0 for s in job.settings}
-    wins = {s: 0 for s in job.settings}
-    budget = {s: c * cfg.sim.max_attempts for s, c in need.items()}
+    state = JobProgress.start(job, cfg.sim.max_attempts)
     batch = max(1, min(cfg.sim.batch_size, job.episodes))
     base, counter = _job_key(cfg, job), 0
-    bar = tqdm(total=sum(need.values()), desc=f"gen-demos {job.task}/{job.embodiment}",
+    bar = tqdm(total=job.episodes, desc=f"gen-demos {job.task}/{job.embodiment}",
                disable=not progress, file=sys.stderr)
-    while True:
-        queue = [s for s in job.settings if need[s] > 0 and tries[s] < budget[s]
-                 for _ in range(min(need[s], budget[s] - tries[s]))]
-        if not queue:
-            break
-        queue = (queue * math.ceil(batch / len(queue)))[: max(batch, len(queue))]
-        for start in range(0, len(queue), batch):
-            chunk = queue[start:start + batch]
-            chunk += queue[: batch - len(chunk)]  # static batch shape: pad by repeating
+    while rounds := state.next_round(batch):
+        for chunk in rounds:
             keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(counter, counter + batch))
             counter += batch
-            final, frames, plans = gen.rollouts(keys, jnp.asarray(chunk, jnp.int32))
-            lengths = gen.demo_length(jax.device_get(plans.duration))
-            ok = np.asarray(frames.success)[np.arange(batch), lengths - 1]
-            for i, s in enumerate(chunk):
-                tries[s] += 1
-                wins[s] += int(ok[i])
-                if ok[i] and need[s] > 0:
-                    ep = jax.tree.map(lambda x: x[i, : lengths[i]], frames)
-                    writer.append(gen.episode(jax.random.fold_in(keys[i], 1), ep, s))
-                    need[s] -= 1
-                    bar.update(1)
+            _, frames, plans = gen.rollouts(keys, jnp.asarray(chunk, jnp.int32))
+            keep_successes(gen, writer, state, keys, chunk, frames, plans, bar)
     bar.close()
-    return {
-        "task": job.task, "embodiment": job.embodiment,
-        "settings": {str(s): {"kept": c - need[s], "rollouts": tries[s],
-                              "success_rate": wins[s] / max(tries[s], 1)}
-                     for s, c in zip(job.settings, job.counts)},
-        "complete": all(v == 0 for v in need.values()),
-    }
+    return state.summary(job)
 
 
 def generate(cfg: Config, jobs: Sequence[DemoJob], out: str, progress: bool = True) -> List[Dict]:
