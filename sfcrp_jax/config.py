@@ -256,6 +256,21 @@ class SimConfig:
     drawer_armature: float = 0.05  # kg, slide joint armature (stabilises the light drawer)
     drawer_pull: float = 0.12  # m the expert pulls along the slide axis (x [1, 1.15] per episode)
     drawer_hook_offset: float = 0.0  # m added to the hook point along the slide axis (tests: miss)
+    # Fold Cloth (tasks/fold_cloth.py): a chain of hinged thin box panels + a hem the fingers pinch
+    cloth_panels: int = 4  # even: the far half folds onto the near half
+    cloth_length: float = 0.3  # m, near edge to far edge (without the hem)
+    cloth_width: float = 0.1  # m, across the fold (the fingers pinch the hem across it)
+    cloth_thickness: float = 0.008  # m
+    cloth_hem: float = 0.02  # m, length of the hem panel at the far edge
+    cloth_hem_thickness: float = 0.024  # m: a thick (rolled) hem that round fingertips can pinch
+    cloth_density: float = 200.0  # kg/m^3
+    cloth_stiffness: float = 0.001  # N m/rad per hinge (rest: flat)
+    cloth_damping: float = 0.001  # N m s/rad per hinge
+    cloth_armature: float = 5e-5  # kg m^2 per hinge (stabilises the light panels)
+    cloth_fold_threshold: float = 0.03  # m, far-edge corner to its mirrored target (success)
+    cloth_rest_height: float = 0.03  # m, far-edge corners below this = lying (not held up)
+    cloth_lift_height: float = 0.04  # m, hem height = "lifted" (first stage)
+    cloth_place_offset: float = 0.0  # m, release point shift along the cloth (+: to the far edge)
     n_tracks: int = 1024  # ground-truth tracks per episode
     batch_size: int = 64  # environments per jitted rollout
     seed: int = 0

@@ -35,7 +35,8 @@ class Run:
 
 
 def expert_rollouts(task: str, embodiment: str, seed: int, n_per_setting: int,
-                    bad_overrides: dict | None = None, n_bad: int = 0) -> Run:
+                    bad_overrides: dict | None = None, n_bad: int = 0,
+                    compiler_options: dict | None = FAST_COMPILE) -> Run:
     """Batched expert episodes over every setting of ``task``: reset, plan and rollout in one
     compiled function. The last ``n_bad`` envs follow the plans of an expert built with
     ``bad_overrides`` (same physics, same reset states)."""
@@ -58,7 +59,7 @@ def expert_rollouts(task: str, embodiment: str, seed: int, n_per_setting: int,
         return state, final, frames, plan
 
     args = (keys, jnp.asarray(settings), jnp.asarray(is_bad))
-    compiled = jax.jit(jax.vmap(episode)).lower(*args).compile(compiler_options=FAST_COMPILE)
+    compiled = jax.jit(jax.vmap(episode)).lower(*args).compile(compiler_options=compiler_options)
     states, final, frames, plans = compiled(*args)
     assert float(jnp.max(plans.duration)) + CFG.end_margin * env.dt < n_steps * env.dt
     return Run(env, settings, states, final, frames, plans, len(settings) - n_bad)

@@ -4,10 +4,11 @@ MJX's JAX backend has no flex, so the cloth is a chain of ``cfg.cloth_panels`` t
 along its length (local +x, from the near edge to the far edge), each a body hinged to the
 previous one about the cloth's width axis, with the hinge stiffness/damping of the config.
 The hinges lie on the top surface of the shared edges, so a panel folded by 180 degrees lands
-on top of its neighbour. A narrow hem panel at the far edge is what the fingers pinch (across
-the cloth's width); the hinge between hem and cloth lets the cloth turn while the fingers keep
-their orientation. The far panels collide with the near panels (a contact bit of this task,
-``CLOTH_LAYER``), so the folded half rests on the near half instead of sinking through it.
+on top of its neighbour. A narrow, thick hem panel at the far edge is what the fingers pinch
+(across the cloth's width); its limp seam lets the cloth turn while the fingers keep their
+orientation. Each far panel collides with the near panel it is folded onto (explicit contact
+pairs: k with n-1-k, the hem with panel 0), so the folded half rests on the near half instead
+of sinking through it; box-box pairs are what MJX pays most for, so only these exist.
 
 Settings vary the cloth pose (position and yaw); every setting randomises the position by
 +-``cfg.randomisation`` in x and y. Robot demonstrations cover #0-#1, human ones all four.
@@ -30,8 +31,6 @@ from sfcrp_jax.sim.embodiments import get_embodiment
 from sfcrp_jax.sim.scene import EFFECTOR, OBJECT, STATIC
 from sfcrp_jax.sim.tasks import Task, register
 
-# contype bit of this task: near-half panels (contype) touch far-half panels (conaffinity)
-CLOTH_LAYER = 8
 # setting -> (near-edge centre x, y (m), yaw (deg)); the cloth runs along +x rotated by yaw
 # (the fingers close along world y: a yawed hem is pinched at its corners and slips)
 SETTINGS = np.array([
@@ -45,7 +44,7 @@ GRASP_Z = 0.006  # effector height when pinching the hem (fingertips reach 5 mm 
 HOVER_DZ = 0.08
 # carry keyframes on the half circle (deg from the table); at the last the hem is lowered to
 # PLACE_Z and released
-ARC_DEG = (40.0, 80.0, 120.0, 155.0, 180.0)
+ARC_DEG = (60.0, 120.0, 180.0)
 PRESHAPE_GAP = 0.003  # m per side: the fingers first close to just inside the hem's width
 PLACE_Z = 0.03  # hem height when released over the near edge
 RETREAT_Z = 0.18
@@ -63,13 +62,9 @@ class FoldClothIds:
     half_width: float
 
 
-def _bits(k: int, n: int, hem: bool = False) -> dict:
-    """Contact bits of panel ``k`` of ``n``: all rest on the table; near half is a layer
-    support for the far half; only the hem touches the fingers."""
-    near = k < n // 2
-    contype = OBJECT | (CLOTH_LAYER if near else 0)
-    conaffinity = STATIC | (0 if near else CLOTH_LAYER) | (EFFECTOR if hem else 0)
-    return {"contype": contype, "conaffinity": conaffinity}
+def _bits(hem: bool) -> dict:
+    """Contact bits of a panel: all rest on the table, only the hem touches the fingers."""
+    return {"contype": OBJECT, "conaffinity": STATIC | (EFFECTOR if hem else 0)}
 
 
 class FoldCloth(Task):
@@ -107,13 +102,20 @@ class FoldCloth(Task):
                           pos=[lx, 0, hz - 2 * h], size=[lx, hw, hz], density=cfg.cloth_density,
                           friction=fr,
                           material="cloth_hem" if hem else ("cloth", "cloth_alt")[k % 2],
-                          **_bits(k, n, hem))
+                          **_bits(hem))
             parent, pos = body, [2 * lx, 0, 0]
+        # folded layers: far panel k onto near panel n-1-k, the hem onto panel 0 (the middle
+        # pair are parent and child, which MuJoCo never collides)
+        names = [f"cloth_panel_{k}_geom" for k in range(n)] + ["cloth_hem_geom"]
+        for k in range(n // 2 + 1, n + 1):
+            spec.add_pair(geomname1=names[n - 1 - k if k < n else 0], geomname2=names[k],
+                          condim=3, friction=[cfg.friction, cfg.friction, 0.005, 0.0001, 0.0001])
 
     def bind(self, scene) -> FoldClothIds:
         m = scene.mj_model
         n = sum(1 for b in range(m.nbody)
-                if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith("cloth_panel_"))
+                if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "")
+                .startswith("cloth_panel_"))
         panels = [scene.body(f"cloth_panel_{k}") for k in range(n)]
         g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "cloth_panel_0_geom")
         hinges = [f"cloth_panel_{k}_hinge" for k in range(1, n)] + ["cloth_hem_hinge"]
@@ -131,7 +133,8 @@ class FoldCloth(Task):
     # ------------------------------------------------------------------ pure functions
     def reset_qpos(self, key, setting, qpos0, ids, cfg):
         s = jnp.asarray(SETTINGS, jnp.float32)[setting]
-        xy = s[:2] + jax.random.uniform(key, (2,), minval=-cfg.randomisation, maxval=cfg.randomisation)
+        r = cfg.randomisation
+        xy = s[:2] + jax.random.uniform(key, (2,), minval=-r, maxval=r)
         yaw = jnp.deg2rad(s[2])
         quat = jnp.stack([jnp.cos(0.5 * yaw), 0.0 * yaw, 0.0 * yaw, jnp.sin(0.5 * yaw)])
         a = ids.cloth_qpos
@@ -190,8 +193,8 @@ class FoldCloth(Task):
                               carry[:-1], jnp.stack([place, retreat])])
         n_arc = len(ARC_DEG) - 1
         cmd = jnp.array([0.0, 0.0, 0.0, preshape] + [1.0] * (n_arc + 1) + [0.0])
-        dwell = jnp.array([0.0, 0.0, 0.0, ecfg.close_time, ecfg.close_time] + [0.0] * n_arc
-                          + [ecfg.close_time])
+        half = 0.5 * ecfg.close_time
+        dwell = jnp.array([0.0, 0.0, 0.0, half, half] + [0.0] * n_arc + [ecfg.close_time])
         arc = jnp.array([False, True] + [False] * (n_arc + 4))
         return experts.make_plan(k_plan, wp, cmd, dwell, ecfg, arc_moves=arc)
 

@@ -81,9 +81,8 @@ class OpenDrawer(Task):
         spec.add_material(name="handle", rgba=[0.15, 0.15, 0.17, 1.0])
         cab = spec.worldbody.add_body(name="cabinet", pos=[*SETTINGS[0, :2], 0.0])
         cab.add_freejoint(name="cabinet_free")
-        carcass_mass = CABINET_MASS
         add_box(cab, "cabinet_carcass", (-0.5 * DEPTH, 0, 0.5 * HEIGHT),
-                (0.5 * DEPTH, HALF_WIDTH, 0.5 * HEIGHT), "cabinet", "support", mass=carcass_mass,
+                (0.5 * DEPTH, HALF_WIDTH, 0.5 * HEIGHT), "cabinet", "support", mass=CABINET_MASS,
                 friction=fr)
         drawer = cab.add_body(name="drawer", pos=[0, 0, 0])
         drawer.add_joint(name="drawer_slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0],
@@ -92,14 +91,16 @@ class OpenDrawer(Task):
         zb, zt = FRONT_Z
         hw = HALF_WIDTH - 0.01
         m_part = DRAWER_MASS / 5
-        add_box(drawer, "drawer_front", (FRONT_T, 0, 0.5 * (zb + zt)), (FRONT_T, hw, 0.5 * (zt - zb)),
+        add_box(drawer, "drawer_front", (FRONT_T, 0, 0.5 * (zb + zt)),
+                (FRONT_T, hw, 0.5 * (zt - zb)),
                 "drawer", "grasped", mass=m_part, friction=fr)
         # the tray hides inside the carcass while closed; visual only
         tray_h = 0.5 * (zt - zb) - 0.01
         add_box(drawer, "drawer_bottom", (-0.5 * TRAY_DEPTH, 0, zb + 0.004),
                 (0.5 * TRAY_DEPTH, hw - 0.005, 0.004), "drawer", "visual", mass=m_part)
         for sign in (1.0, -1.0):
-            add_box(drawer, f"drawer_side{sign:+.0f}", (-0.5 * TRAY_DEPTH, sign * (hw - 0.01), zb + tray_h),
+            add_box(drawer, f"drawer_side{sign:+.0f}",
+                    (-0.5 * TRAY_DEPTH, sign * (hw - 0.01), zb + tray_h),
                     (0.5 * TRAY_DEPTH, 0.005, tray_h), "drawer", "visual", mass=m_part)
         bx = 2 * FRONT_T + BAR_GAP + BAR_HALF[0]
         add_box(drawer, "drawer_handle_bar", (bx, 0, BAR_Z), BAR_HALF, "handle", "grasped",
@@ -127,7 +128,8 @@ class OpenDrawer(Task):
     # ------------------------------------------------------------------ pure functions
     def reset_qpos(self, key, setting, qpos0, ids, cfg):
         s = jnp.asarray(SETTINGS, jnp.float32)[setting]
-        xy = s[:2] + jax.random.uniform(key, (2,), minval=-cfg.randomisation, maxval=cfg.randomisation)
+        r = cfg.randomisation
+        xy = s[:2] + jax.random.uniform(key, (2,), minval=-r, maxval=r)
         pose = jnp.concatenate([xy, jnp.zeros(1), _yaw_quat(jnp.deg2rad(s[2]))])
         a = ids.cabinet_qpos
         return qpos0.at[a:a + 7].set(pose).at[ids.drawer_qpos].set(0.0)

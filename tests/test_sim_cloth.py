@@ -1,0 +1,131 @@
+"""Fold Cloth on MJX: expert success per embodiment, a pinch above the hem, panel tracks that
+follow their bodies and end folded, the hinged-panel model. One compiled batched rollout per
+embodiment, shared by all tests (the pinch above the hem runs in the robot batch)."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from sfcrp_jax.config import replace
+from sfcrp_jax.sim import tracks
+from sfcrp_jax.sim.scene import build_scene
+from sfcrp_jax.sim.tasks import get_task
+from test_sim_drawer import CFG, expert_rollouts
+
+TASK = get_task("fold_cloth")
+N_PER_SETTING = 3
+TOO_HIGH = 0.04  # m: the fingertips close above the hem
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return expert_rollouts("fold_cloth", "robot", seed=0, n_per_setting=N_PER_SETTING,
+                           bad_overrides={"robot_expert.grasp_height_offset": TOO_HIGH},
+                           n_bad=2, compiler_options=None)
+
+
+@pytest.fixture(scope="module")
+def human():
+    # contact-rich: runs longer than it compiles, so XLA's default optimisation pays off
+    return expert_rollouts("fold_cloth", "human", seed=1, n_per_setting=N_PER_SETTING,
+                           compiler_options=None)
+
+
+def test_robot_expert_folds_the_cloth(robot):
+    good = slice(0, robot.n_good)
+    assert np.asarray(robot.final.success)[good].mean() >= 0.95
+    assert np.asarray(robot.final.lifted)[good].mean() >= 0.95
+
+
+def test_human_expert_folds_the_cloth(human):
+    assert np.asarray(human.final.success).mean() >= 0.90
+    assert np.asarray(human.final.lifted).mean() >= 0.90
+
+
+def test_pinching_above_the_hem_does_not_fold(robot):
+    bad = slice(robot.n_good, None)
+    assert not np.any(np.asarray(robot.final.lifted)[bad])
+    assert not np.any(np.asarray(robot.final.success)[bad])
+    panels = np.asarray(robot.env.ids.panel_body)
+    start = np.asarray(robot.states.data.xpos)[bad][:, panels]
+    end = np.asarray(robot.final.data.xpos)[bad][:, panels]
+    assert np.abs(end - start).max() < 0.01  # the cloth stays where it lay
+
+
+def _panel_points(env, n_per_panel: int = 16):
+    """Body ids (M,) and body-frame points (M, 3) on the top faces of all panels, and the
+    geom id of each point's panel (M,)."""
+    m = env.mj_model
+    rng = np.random.default_rng(0)
+    body, local, geom = [], [], []
+    for b in np.asarray(env.ids.panel_body):
+        g = int(np.flatnonzero(m.geom_bodyid == b)[0])
+        u = rng.uniform(-1, 1, (n_per_panel, 2)) * m.geom_size[g, :2]
+        top = np.concatenate([u, np.full((n_per_panel, 1), m.geom_size[g, 2])], axis=1)
+        body.append(np.full(n_per_panel, b))
+        local.append(m.geom_pos[g] + top)
+        geom.append(np.full(n_per_panel, g))
+    return (np.concatenate(body).astype(np.int32), np.concatenate(local).astype(np.float32),
+            np.concatenate(geom))
+
+
+def test_panel_tracks_follow_their_bodies_and_end_folded(robot, human):
+    for run in (robot, human):
+        env = run.env
+        body, local, geom = _panel_points(env)
+        xpos = jnp.asarray(run.frames.xpos)  # (B, T, nbody, 3)
+        rot = jax.vmap(jax.vmap(tracks.quat_to_mat))(jnp.asarray(run.frames.xquat))
+        pts = np.asarray(jax.vmap(lambda x, r: tracks.carry(jnp.asarray(body), jnp.asarray(local),
+                                                            x, r))(xpos, rot))  # (B, M, T, 3)
+        # in the frame of its panel's geom (as the simulator posed it), every point stays put
+        gpos = np.asarray(run.frames.geom_xpos)[:, :, geom]  # (B, T, M, 3)
+        gmat = np.asarray(run.frames.geom_xmat)[:, :, geom]  # (B, T, M, 3, 3)
+        in_geom = np.einsum("btmji,btmj->bmti", gmat, np.swapaxes(pts, 1, 2) - gpos)
+        m = env.mj_model
+        want = (local - m.geom_pos[geom])[None, :, None]
+        assert np.abs(in_geom - want).max() < 1e-4
+        # folded episodes: the far half lies on the near half, which stayed where it was
+        ok = np.asarray(run.final.success)
+        near0 = np.asarray(run.states.data.xpos)[:, env.ids.panel_body[0]]
+        axis = np.asarray(run.states.data.xmat)[:, env.ids.panel_body[0], :, 0]
+        along = np.einsum("bmk,bk->bm", pts[:, :, -1] - near0[:, None], axis)
+        n = len(env.ids.panel_body)
+        far = np.asarray(env.ids.panel_body)[n // 2:]
+        is_far = np.isin(body, far)
+        half = 0.5 * CFG.cloth_length
+        assert np.all(along[ok][:, is_far] > -0.03) and np.all(along[ok][:, is_far] < half + 0.03)
+        assert np.all(pts[ok][:, is_far, -1, 2] > 0.5 * CFG.cloth_thickness)  # on top
+        moved = np.linalg.norm(pts[ok][:, ~is_far, -1] - pts[ok][:, ~is_far, 0], axis=-1)
+        assert moved.max() < 0.03
+
+
+def test_cloth_model_follows_the_config():
+    n = 6
+    cfg = replace(CFG, cloth_panels=n, cloth_stiffness=0.003, cloth_damping=0.002)
+    sc = build_scene("fold_cloth", "robot", cfg)
+    m = sc.mj_model
+    panels = [sc.body(f"cloth_panel_{k}") for k in range(n)]
+    assert len(set(panels)) == n  # separate bodies, a chain
+    assert [int(m.body_parentid[b]) for b in panels[1:]] == panels[:-1]
+    hinges = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"cloth_panel_{k}_hinge")
+              for k in range(1, n)]
+    assert all(m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE for j in hinges)
+    np.testing.assert_allclose(m.jnt_stiffness[hinges], 0.003)
+    np.testing.assert_allclose(m.dof_damping[m.jnt_dofadr[hinges]], 0.002)
+    assert mujoco.mjtGeom.mjGEOM_CYLINDER not in set(m.geom_type)
+    g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "cloth_panel_0_geom")
+    np.testing.assert_allclose(m.geom_size[g], [cfg.cloth_length / (2 * n), cfg.cloth_width / 2,
+                                                cfg.cloth_thickness / 2])
+    # explicit layer pairs: far panel k on near panel n-1-k (but the middle: parent and
+    # child), the hem on panel 0
+    pairs = {(int(a), int(b)) for a, b in zip(m.pair_geom1, m.pair_geom2)}
+    gid = [int(np.flatnonzero(m.geom_bodyid == b)[0]) for b in panels]
+    hem = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "cloth_hem_geom")
+    assert pairs == {(gid[n - 1 - k], gid[k]) for k in range(n // 2 + 1, n)} | {(gid[0], hem)}
+    # panels + hem on the table, the layer pairs, the two fingers x the hem
+    assert sc.n_pairs == (n + 1) + n // 2 + 2
+    k = CFG.cloth_panels
+    assert build_scene("fold_cloth", "human", CFG).n_pairs == (k + 1) + k // 2 + 2
+    with pytest.raises(ValueError, match="cloth_panels"):
+        build_scene("fold_cloth", "robot", replace(CFG, cloth_panels=5))
