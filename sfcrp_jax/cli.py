@@ -21,6 +21,7 @@ COMMAND_MODULES: list[tuple[str, str]] = [
     ("train-policy", "sfcrp_jax.policy_cli"),
     ("predict-flows", "sfcrp_jax.predict_flows"),
     ("gen-demos", "sfcrp_jax.sim.demos"),
+    ("main", "sfcrp_jax.main_job"),
 ]
 
 

@@ -78,12 +78,24 @@ def knn(queries: Array, points: Array, mask: Array, k: int) -> tuple[Array, Arra
       idx (Q, k) int32 sorted by distance, sqdist (Q, k), valid (Q, k) bool. With fewer than k
       valid points the surplus entries are invalid, repeat the nearest index and have sqdist 0.
     """
+    num = points.shape[0]
+    if k > num:
+        raise ValueError(f"knn: k={k} exceeds the number of points N={num}")
     d2 = _sqdist(queries[:, :3].astype(jnp.float32), points[:, :3].astype(jnp.float32))
     d2 = jnp.where(mask[None, :], d2, _FAR)
-    neg, idx = jax.lax.top_k(-d2, k)
+    rows = jnp.arange(d2.shape[0])
+
+    # k rounds of argmin + knock-out: on an H100 this beat lax.top_k by 1.2-1.4x at
+    # (B=64..256, 256 queries, 4096 points, k=32) (benchmarks/README.md), and on CPU by far more.
+    def pick(dist, _):
+        i = jnp.argmin(dist, axis=1)
+        return dist.at[rows, i].set(jnp.inf), (i, dist[rows, i])
+
+    _, (idx, sq) = jax.lax.scan(pick, d2, None, length=k)
+    idx, sq = idx.T, sq.T
     valid = jnp.arange(k)[None, :] < jnp.sum(mask)
     idx = jnp.where(valid, idx, idx[:, :1]).astype(jnp.int32)
-    sq = jnp.where(valid, -neg, 0.0)
+    sq = jnp.where(valid, sq, 0.0)
     return idx, sq, valid
 
 

@@ -1,0 +1,63 @@
+# `sfcrp main quickstart`: the whole pipeline, small enough for a laptop CPU (~10 min on 2 cores).
+# Pick Bowl: 2 robot demos on each seen setting #0-#3 and 1 human video on each of #0-#6; a tiny
+# SFCr and FCrP trained for a few hundred steps. Same code as the full run (`sfcrp main main`).
+_base_: default
+name: quickstart
+main:
+  workdir: runs/quickstart
+  predict_batch_size: 32
+sim:
+  batch_size: 8
+  n_tracks: 256
+  demo_jobs:
+    - pick_bowl:robot:robot:2
+    - pick_bowl:human:all:1
+data:
+  n_points: 1024
+  n_queries: 16
+  horizon: 8
+  batch_size: 8
+  heldout_robot_episodes: 1
+  read_threads: 1
+query:
+  max_queries: 32
+sfcr:
+  n_groups: 32
+  group_size: 16
+  pointnet_dims: [32, 64]
+  d_model: 64
+  n_heads: 4
+  n_layers: 2
+  mlp_ratio: 2
+  horizon: 8
+fcrp:
+  n_crop_points: 128
+  horizon: 16
+  n_action: 4
+  max_offset: 8
+  down_dims: [64, 128]
+  n_groups: 4
+  point_dims: [16, 32]
+  point_out_dim: 16
+  proprio_dim: 16
+  flow_dim: 16
+  step_embed_dim: 16
+  normalizer_samples: 64
+flow_train:
+  steps: 300
+  log_every: 50
+  eval_every: 300
+  ckpt_every: 150
+  eval_samples: 8
+  optim:
+    lr: 3.0e-3
+    warmup_steps: 20
+policy_train:
+  steps: 300
+  log_every: 50
+  eval_every: 300
+  ckpt_every: 150
+  eval_samples: 8
+  optim:
+    lr: 2.0e-3
+    warmup_steps: 20

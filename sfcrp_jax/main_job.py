@@ -1,0 +1,178 @@
+"""``sfcrp main PRESET [key=value ...]``: the whole SFCrP pipeline on simulated data, one command.
+
+Stages, each the same code path as its own command and each with its own run directory under
+``RUN_DIR`` (default ``main.workdir``):
+
+1. ``demos/``   scripted MJX demonstrations (robot + human) -> dataset store (``gen-demos``)
+2. ``flow/``    SFCr trained on robot + human episodes, ADE/FDE on held-out robot ones (``train-flow``)
+3. predicted flows of the trained SFCr stored in the dataset (``predict-flows``; PF)
+4. ``policy/``  FCrP trained on the robot episodes with those flows (``train-policy``)
+
+A stage whose output is already complete is skipped, so an interrupted run continues where it
+stopped (training stages resume from their last checkpoint). ``RUN_DIR/summary.json`` collects
+the last evaluation metrics of every stage.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Optional
+
+from sfcrp_jax.config import Config, load_config, save_config
+
+
+def _log(msg: str) -> None:
+    print(f"[sfcrp main] {msg}", file=sys.stderr, flush=True)
+
+
+def _last(records: list[dict], split: str) -> dict:
+    """The newest metrics record of ``split`` ("train" or "eval"), or {} if there is none."""
+    return next((r for r in reversed(records) if r.get("split") == split), {})
+
+
+def _training_done(workdir: Path, steps: int) -> bool:
+    from sfcrp_jax.train.metrics import read_metrics
+
+    if not (workdir / "metrics.jsonl").exists():
+        return False
+    return any(r.get("step", -1) >= steps for r in read_metrics(workdir))
+
+
+def _stage_demos(cfg: Config, run_dir: Path, config_path: Path) -> Path:
+    from sfcrp_jax.data.store import DatasetReader, StoreError
+
+    out = run_dir / "demos"
+    done = run_dir / "demos.done.json"
+    if done.exists():
+        _log(f"demos: {out} complete, skipping")
+        return out
+    if out.exists():
+        try:
+            DatasetReader(out)
+        except StoreError:
+            raise SystemExit(f"sfcrp main: {out} exists but is not a dataset store; remove it")
+        # An interrupted generation leaves only complete episodes (atomic appends); start the
+        # stage again in a fresh store rather than guessing which jobs finished.
+        _log(f"demos: {out} is incomplete, regenerating")
+        import shutil
+
+        shutil.rmtree(out)
+    from sfcrp_jax.sim.demos import generate, jobs_from_config
+
+    stats = generate(cfg, jobs_from_config(cfg), str(out), progress=cfg.main.progress)
+    if not all(s["complete"] for s in stats):
+        raise SystemExit(f"sfcrp main: demonstration generation incomplete: {stats}")
+    tmp = done.with_suffix(".tmp")
+    tmp.write_text(json.dumps(stats, indent=1))
+    os.replace(tmp, done)
+    return out
+
+
+def _stage_flow(cfg: Config, demos: Path, run_dir: Path) -> Path:
+    from sfcrp_jax.config import replace
+    from sfcrp_jax.flow_train import dataset_inputs, train_flow
+
+    workdir = run_dir / "flow"
+    if _training_done(workdir, cfg.flow_train.steps):
+        _log(f"flow: {workdir} trained, skipping")
+        return workdir
+    fcfg = replace(cfg, **{"data.path": str(demos), "flow_train.workdir": str(workdir)})
+    batches, held = dataset_inputs(fcfg)
+    train_flow(fcfg, batches, held, workdir=str(workdir),
+               resume=(workdir / "checkpoints").exists())
+    return workdir
+
+
+def _stage_predict(cfg: Config, flow_run: Path, demos: Path) -> str:
+    from sfcrp_jax.data.store import DatasetReader
+    from sfcrp_jax.predict_flows import flow_model_id, predict_flows
+    from sfcrp_jax.train.checkpoint import Checkpointer
+
+    ckpt = Checkpointer(flow_run / "checkpoints", cfg.flow_train.keep_checkpoints, False)
+    try:
+        key = flow_model_id(flow_run, ckpt.latest_step())
+    finally:
+        ckpt.close()
+    reader = DatasetReader(demos)
+    robot = [e for e in reader.episodes if e.embodiment == "robot"]
+    if robot and all(key in reader.derived_keys(e) for e in robot):
+        _log(f"predict-flows: {key} already stored, skipping")
+        return key
+    return predict_flows(flow_run, demos, batch_size=cfg.main.predict_batch_size,
+                         progress=cfg.main.progress)
+
+
+def _stage_policy(config_path: Path, demos: Path, run_dir: Path, flow_id: str,
+                  steps: int) -> Path:
+    from sfcrp_jax import cli
+
+    workdir = run_dir / "policy"
+    if _training_done(workdir, steps):
+        _log(f"policy: {workdir} trained, skipping")
+        return workdir
+    argv = ["train-policy", str(config_path), f"data.path={demos}", f"fcrp.flow_id={flow_id}",
+            "--workdir", str(workdir)]
+    if (workdir / "checkpoints").exists():
+        argv.append("--resume")
+    rc = cli.main(argv)
+    if rc != 0:
+        raise SystemExit(f"sfcrp main: train-policy failed (exit {rc})")
+    return workdir
+
+
+def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
+    """Run every stage for ``cfg`` under ``run_dir``; returns (and writes) the summary."""
+    from sfcrp_jax.train.metrics import read_metrics
+
+    run_dir = Path(run_dir or cfg.main.workdir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_path = save_config(cfg, run_dir)
+    _log(f"run directory {run_dir}")
+    _log("stage 1/4: demonstrations")
+    demos = _stage_demos(cfg, run_dir, config_path)
+    _log("stage 2/4: SFCr flow model")
+    flow_run = _stage_flow(cfg, demos, run_dir)
+    flow_id = ""
+    if cfg.fcrp.use_flow and cfg.fcrp.use_predicted_flow:
+        _log("stage 3/4: predicted flows")
+        flow_id = _stage_predict(cfg, flow_run, demos)
+    else:
+        _log("stage 3/4: skipped (policy trains on ground-truth flow)")
+    _log("stage 4/4: FCrP policy")
+    policy_run = _stage_policy(config_path, demos, run_dir, flow_id, cfg.policy_train.steps)
+
+    demo_stats = json.loads((run_dir / "demos.done.json").read_text())
+    flow_m, pol_m = read_metrics(flow_run), read_metrics(policy_run)
+    summary = {
+        "run_dir": str(run_dir),
+        "demos": demo_stats,
+        "flow": {"train": _last(flow_m, "train"), "eval": _last(flow_m, "eval")},
+        "flow_id": flow_id,
+        "policy": {"train": _last(pol_m, "train"), "eval": _last(pol_m, "eval")},
+    }
+    tmp = run_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=1))
+    os.replace(tmp, run_dir / "summary.json")
+    return summary
+
+
+def _run(args) -> int:
+    from sfcrp_jax.config import replace
+
+    cfg = load_config(args.preset, args.overrides)
+    if args.workdir:
+        cfg = replace(cfg, **{"main.workdir": args.workdir})
+    summary = run_main(cfg)
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def register(sub) -> None:
+    from sfcrp_jax.config_cli import add_config_args
+
+    p = sub.add_parser("main", help="demos -> SFCr -> predicted flows -> FCrP, on simulated data")
+    add_config_args(p)
+    p.add_argument("--workdir", default=None, help="run directory (default main.workdir)")
+    p.set_defaults(func=_run)
