@@ -314,6 +314,15 @@ class PipelineConfig:
 
 
 @dataclass(frozen=True)
+class MainConfig:
+    """The one-command main job (``sfcrp main``): demos -> SFCr -> predicted flows -> FCrP."""
+
+    workdir: str = "runs/main"
+    progress: bool = True
+    predict_batch_size: int = 256  # frames per vmapped SFCr call in predict-flows
+
+
+@dataclass(frozen=True)
 class Config:
     """Root config: every command reads the sections it needs."""
 
@@ -328,6 +337,7 @@ class Config:
         default_factory=lambda: TrainConfig(workdir="runs/policy", ema=True))
     sim: SimConfig = field(default_factory=SimConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    main: MainConfig = field(default_factory=MainConfig)
 
 
 # ----------------------------------------------------------------------------- loading
