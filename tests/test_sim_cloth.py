@@ -11,7 +11,7 @@ from sfcrp_jax.config import replace
 from sfcrp_jax.sim import tracks
 from sfcrp_jax.sim.scene import build_scene
 from sfcrp_jax.sim.tasks import get_task
-from test_sim_drawer import CFG, expert_rollouts
+from test_sim_drawer import CFG, any_faulty_succeeds, expert_rates, expert_rollouts
 
 TASK = get_task("fold_cloth")
 N_PER_SETTING = 3
@@ -33,20 +33,16 @@ def human():
 
 
 def test_robot_expert_folds_the_cloth(robot):
-    good = slice(0, robot.n_good)
-    assert np.asarray(robot.final.success)[good].mean() >= 0.95
-    assert np.asarray(robot.final.lifted)[good].mean() >= 0.95
+    assert min(expert_rates(robot)) >= 0.95  # folded, hem lifted
 
 
 def test_human_expert_folds_the_cloth(human):
-    assert np.asarray(human.final.success).mean() >= 0.90
-    assert np.asarray(human.final.lifted).mean() >= 0.90
+    assert min(expert_rates(human)) >= 0.90
 
 
 def test_pinching_above_the_hem_does_not_fold(robot):
     bad = slice(robot.n_good, None)
-    assert not np.any(np.asarray(robot.final.lifted)[bad])
-    assert not np.any(np.asarray(robot.final.success)[bad])
+    assert not any_faulty_succeeds(robot)
     panels = np.asarray(robot.env.ids.panel_body)
     start = np.asarray(robot.states.data.xpos)[bad][:, panels]
     end = np.asarray(robot.final.data.xpos)[bad][:, panels]

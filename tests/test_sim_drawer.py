@@ -80,24 +80,34 @@ def _opening(r: Run, data) -> np.ndarray:
     return np.asarray(data.qpos)[:, r.env.ids.drawer_qpos]
 
 
+def expert_rates(r: Run) -> tuple:
+    """(success rate, first-stage rate) of the envs that follow the real expert."""
+    good = slice(0, r.n_good)
+    return (float(np.asarray(r.final.success)[good].mean()),
+            float(np.asarray(r.final.lifted)[good].mean()))
+
+
+def any_faulty_succeeds(r: Run) -> bool:
+    """Whether any env of the faulty plans reached the first stage or success."""
+    bad = slice(r.n_good, None)
+    return bool(np.any(np.asarray(r.final.success)[bad]) or np.any(np.asarray(r.final.lifted)[bad]))
+
+
 def test_robot_expert_opens_the_drawer(robot):
     good = slice(0, robot.n_good)
-    assert np.asarray(robot.final.success)[good].mean() >= 0.95
-    assert np.asarray(robot.final.lifted)[good].mean() >= 0.95  # handle hooked
+    assert min(expert_rates(robot)) >= 0.95  # opened, handle hooked
     opening = _opening(robot, robot.final.data)[good]
     assert np.median(opening) > CFG.drawer_open_threshold + 0.01, opening
     assert np.all(opening <= CFG.drawer_travel + 1e-3)
 
 
 def test_human_expert_opens_the_drawer(human):
-    assert np.asarray(human.final.success).mean() >= 0.90
-    assert np.asarray(human.final.lifted).mean() >= 0.90
+    assert min(expert_rates(human)) >= 0.90
 
 
 def test_hook_that_misses_the_handle_does_not_open(robot):
     bad = slice(robot.n_good, None)
-    assert not np.any(np.asarray(robot.final.success)[bad])
-    assert not np.any(np.asarray(robot.final.lifted)[bad])
+    assert not any_faulty_succeeds(robot)
     assert np.all(_opening(robot, robot.final.data)[bad] < 0.01)
 
 
