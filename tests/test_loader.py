@@ -230,6 +230,17 @@ def test_policy_sample_contents(store):
     assert offsets == set(range(FCFG.max_offset))
 
 
+def test_policy_sample_fixed_offset_for_dp3(store):
+    """fcrp.fixed_offset >= 0 draws t = f + offset for every f, the episode ends included."""
+    fcfg = replace(FCFG, fixed_offset=1)
+    info = store.info(0)
+    for f in (0, 3, info.n_frames - 1):
+        smp = policy_sample(store, info, f, np.random.default_rng(f), CFG, fcfg, QCFG)
+        ff, tm1, t = smp["frames"]
+        assert smp["offset"] == 1 and t == ff + 1 and tm1 == ff and t < info.n_frames
+        assert ff == min(f, info.n_frames - 2)
+
+
 def test_policy_loader_predicted_flow(store, tmp_path):
     rng = np.random.default_rng(5)
     frames = np.array([1, 4, 9], np.int32)

@@ -256,11 +256,18 @@ def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
                   dcfg: DataConfig, fcfg: FCrPConfig, qcfg: QueryConfig,
                   flow_key: Optional[str] = None,
                   tables: Optional[EpisodeTables] = None) -> dict[str, np.ndarray]:
-    """The FCrP training sample for flow state ``f`` and a random current state t."""
+    """The FCrP training sample for flow state ``f`` and a random current state t.
+
+    With ``fcfg.fixed_offset >= 0`` (the DP3 baseline) t = f + fixed_offset always, ``f`` being
+    clamped into the episode so that t exists."""
     tab = (tables or EpisodeTables(reader, 0)).get(info)
     n = info.n_frames
-    lo, hi = max(f, 1), min(f + fcfg.max_offset - 1, n - 1)
-    t = int(rng.integers(lo, hi + 1))
+    if fcfg.fixed_offset >= 0:
+        f = int(np.clip(f, max(0, 1 - fcfg.fixed_offset), n - 1 - fcfg.fixed_offset))
+        t = f + fcfg.fixed_offset
+    else:
+        lo, hi = max(f, 1), min(f + fcfg.max_offset - 1, n - 1)
+        t = int(rng.integers(lo, hi + 1))
     states = np.array([f, t - 1, t], np.int32)
     pts = reader.read_frames(info, "points", states)
     pmask = reader.read_frames(info, "points_mask", states)
