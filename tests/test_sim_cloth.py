@@ -11,7 +11,7 @@ from sfcrp_jax.config import replace
 from sfcrp_jax.sim import tracks
 from sfcrp_jax.sim.scene import build_scene
 from sfcrp_jax.sim.tasks import get_task
-from test_sim_drawer import CFG, any_faulty_succeeds, expert_rates, expert_rollouts
+from sim_helpers import CFG, any_faulty_succeeds, expert_rates, expert_rollouts
 
 TASK = get_task("fold_cloth")
 N_PER_SETTING = 3

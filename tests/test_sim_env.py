@@ -1,7 +1,5 @@
 """MJX env + scripted experts on Pick Bowl: success rates, a real failure, determinism,
 batched vs single-env agreement. One compiled batched rollout per embodiment, shared."""
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,22 +8,12 @@ import pytest
 from sfcrp_jax.config import load_config, replace
 from sfcrp_jax.sim.env import Env
 from sfcrp_jax.sim.tasks.pick_bowl import BOWLS, PLATFORM_HALF, PLATFORM_POS
+from sim_helpers import Run
 
 CFG = load_config(None, []).sim
 N_PER_SETTING = 16
 N_SETTINGS = 7
 TOO_HIGH = 0.06  # m: fingers close above the rim
-
-
-@dataclasses.dataclass
-class Run:
-    env: Env
-    settings: np.ndarray
-    states: object  # reset States (batched)
-    final: object
-    frames: object
-    plans: object
-    n_good: int  # the first n_good envs follow the real expert; the rest close too high
 
 
 def _run(embodiment: str, seed: int, n_bad: int) -> Run:
