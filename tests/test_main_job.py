@@ -1,0 +1,57 @@
+"""`sfcrp main` end to end on a tiny simulated run: every stage writes its outputs, the summary
+holds real metrics, and a second invocation resumes by skipping the finished stages."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+OVERRIDES = [
+    "sim.demo_jobs=[pick_bowl:robot:0-1:1,pick_bowl:human:0:1]", "sim.batch_size=2",
+    "sim.n_tracks=128", "data.n_points=512", "data.heldout_robot_episodes=1",
+    "flow_train.steps=10", "flow_train.log_every=5", "flow_train.eval_every=10",
+    "flow_train.ckpt_every=10", "policy_train.steps=10", "policy_train.log_every=5",
+    "policy_train.eval_every=10", "policy_train.ckpt_every=10", "main.progress=false",
+]
+
+
+def _summary(stdout: str) -> dict:
+    # mujoco.mjx prints "Failed to import warp" to stdout when imported; the summary follows
+    return json.loads(stdout[stdout.index("{\n"):])
+
+
+def _main(run_dir):
+    return subprocess.run([sys.executable, "-m", "sfcrp_jax.cli", "main", "quickstart", *OVERRIDES,
+                           "--workdir", str(run_dir)], capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("main")
+    proc = _main(run_dir)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return run_dir, proc
+
+
+def test_every_stage_writes_its_outputs(run):
+    run_dir, proc = run
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary == _summary(proc.stdout)
+    assert [(d["task"], d["embodiment"], d["complete"]) for d in summary["demos"]] == [
+        ("pick_bowl", "robot", True), ("pick_bowl", "human", True)]
+    assert summary["flow"]["eval"]["step"] == 10 and summary["flow"]["eval"]["random_ade_cm"] > 0
+    assert summary["policy"]["train"]["step"] == 10 and summary["policy"]["eval"]["pos_err_cm"] > 0
+    assert summary["flow_id"] == "flow.step10"
+    for sub in ("demos", "flow/checkpoints", "flow/plots", "policy/checkpoints"):
+        assert (run_dir / sub).is_dir(), sub
+    assert (run_dir / "config.yaml").exists() and (run_dir / "policy" / "normalizer.npz").exists()
+
+
+def test_second_run_skips_finished_stages(run):
+    run_dir, _ = run
+    again = _main(run_dir)
+    assert again.returncode == 0, again.stderr[-3000:]
+    for stage in ("demos", "flow", "predict-flows", "policy"):
+        assert f"{stage}:" in again.stderr and "skipping" in again.stderr
+    assert again.stderr.count("skipping") == 4
+    assert _summary(again.stdout)["flow"] == json.loads((run_dir / "summary.json").read_text())["flow"]
