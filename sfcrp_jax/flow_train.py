@@ -312,12 +312,11 @@ def _run(args) -> int:
 
 def register(sub) -> None:
     from sfcrp_jax.config_cli import add_config_args
+    from sfcrp_jax.train.cli_args import add_run_args
 
     p = sub.add_parser("train-flow", help="train the SFCr scene-flow model")
     add_config_args(p)
-    p.add_argument("--resume", action="store_true",
-                   help="continue from the latest checkpoint in the run directory")
-    p.add_argument("--workdir", default=None, help="run directory (default flow_train.workdir)")
+    add_run_args(p, "flow_train")
     p.add_argument("--synthetic", type=int, default=0, metavar="N",
                    help="train on N synthetic rigid-motion scenes instead of the dataset")
     p.set_defaults(func=_run)

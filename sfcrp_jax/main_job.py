@@ -32,15 +32,39 @@ def _last(records: list[dict], split: str) -> dict:
     return next((r for r in reversed(records) if r.get("split") == split), {})
 
 
-def _training_done(workdir: Path, steps: int) -> bool:
-    from sfcrp_jax.train.metrics import read_metrics
+def _latest_checkpoint(workdir: Path, keep: int) -> Optional[int]:
+    from sfcrp_jax.train.checkpoint import Checkpointer
 
-    if not (workdir / "metrics.jsonl").exists():
-        return False
-    return any(r.get("step", -1) >= steps for r in read_metrics(workdir))
+    if not (workdir / "checkpoints").exists():
+        return None
+    ckpt = Checkpointer(workdir / "checkpoints", keep, False)
+    try:
+        return ckpt.latest_step()
+    finally:
+        ckpt.close()
 
 
-def _stage_demos(cfg: Config, run_dir: Path, config_path: Path) -> Path:
+def _stage_train(command: str, section: str, cfg: Config, config_path: Path, workdir: Path,
+                 overrides: list[str]) -> Path:
+    """Run a training command on the saved config; skipped once its final checkpoint exists,
+    resumed from the latest checkpoint otherwise."""
+    from sfcrp_jax import cli
+
+    tc = getattr(cfg, section)
+    latest = _latest_checkpoint(workdir, tc.keep_checkpoints)
+    if latest is not None and latest >= tc.steps:
+        _log(f"{command}: {workdir} trained ({latest} steps), skipping")
+        return workdir
+    argv = [command, str(config_path), *overrides, "--workdir", str(workdir)]
+    if latest is not None:
+        argv.append("--resume")
+    rc = cli.main(argv)
+    if rc != 0:
+        raise SystemExit(f"sfcrp main: {command} failed (exit {rc})")
+    return workdir
+
+
+def _stage_demos(cfg: Config, run_dir: Path) -> Path:
     from sfcrp_jax.data.store import DatasetReader, StoreError
 
     out = run_dir / "demos"
@@ -70,56 +94,19 @@ def _stage_demos(cfg: Config, run_dir: Path, config_path: Path) -> Path:
     return out
 
 
-def _stage_flow(cfg: Config, demos: Path, run_dir: Path) -> Path:
-    from sfcrp_jax.config import replace
-    from sfcrp_jax.flow_train import dataset_inputs, train_flow
-
-    workdir = run_dir / "flow"
-    if _training_done(workdir, cfg.flow_train.steps):
-        _log(f"flow: {workdir} trained, skipping")
-        return workdir
-    fcfg = replace(cfg, **{"data.path": str(demos), "flow_train.workdir": str(workdir)})
-    batches, held = dataset_inputs(fcfg)
-    train_flow(fcfg, batches, held, workdir=str(workdir),
-               resume=(workdir / "checkpoints").exists())
-    return workdir
-
-
 def _stage_predict(cfg: Config, flow_run: Path, demos: Path) -> str:
     from sfcrp_jax.data.store import DatasetReader
+    from sfcrp_jax.data.samples import policy_frames
     from sfcrp_jax.predict_flows import flow_model_id, predict_flows
-    from sfcrp_jax.train.checkpoint import Checkpointer
 
-    ckpt = Checkpointer(flow_run / "checkpoints", cfg.flow_train.keep_checkpoints, False)
-    try:
-        key = flow_model_id(flow_run, ckpt.latest_step())
-    finally:
-        ckpt.close()
+    key = flow_model_id(flow_run, _latest_checkpoint(flow_run, cfg.flow_train.keep_checkpoints))
     reader = DatasetReader(demos)
-    robot = [e for e in reader.episodes if e.embodiment == "robot"]
-    if robot and all(key in reader.derived_keys(e) for e in robot):
+    usable = [e for e in reader.episodes if len(policy_frames(reader, e))]
+    if usable and all(key in reader.derived_keys(e) for e in usable):
         _log(f"predict-flows: {key} already stored, skipping")
         return key
     return predict_flows(flow_run, demos, batch_size=cfg.main.predict_batch_size,
                          progress=cfg.main.progress)
-
-
-def _stage_policy(config_path: Path, demos: Path, run_dir: Path, flow_id: str,
-                  steps: int) -> Path:
-    from sfcrp_jax import cli
-
-    workdir = run_dir / "policy"
-    if _training_done(workdir, steps):
-        _log(f"policy: {workdir} trained, skipping")
-        return workdir
-    argv = ["train-policy", str(config_path), f"data.path={demos}", f"fcrp.flow_id={flow_id}",
-            "--workdir", str(workdir)]
-    if (workdir / "checkpoints").exists():
-        argv.append("--resume")
-    rc = cli.main(argv)
-    if rc != 0:
-        raise SystemExit(f"sfcrp main: train-policy failed (exit {rc})")
-    return workdir
 
 
 def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
@@ -131,9 +118,10 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
     config_path = save_config(cfg, run_dir)
     _log(f"run directory {run_dir}")
     _log("stage 1/4: demonstrations")
-    demos = _stage_demos(cfg, run_dir, config_path)
+    demos = _stage_demos(cfg, run_dir)
     _log("stage 2/4: SFCr flow model")
-    flow_run = _stage_flow(cfg, demos, run_dir)
+    flow_run = _stage_train("train-flow", "flow_train", cfg, config_path, run_dir / "flow",
+                            [f"data.path={demos}"])
     flow_id = ""
     if cfg.fcrp.use_flow and cfg.fcrp.use_predicted_flow:
         _log("stage 3/4: predicted flows")
@@ -141,7 +129,8 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
     else:
         _log("stage 3/4: skipped (policy trains on ground-truth flow)")
     _log("stage 4/4: FCrP policy")
-    policy_run = _stage_policy(config_path, demos, run_dir, flow_id, cfg.policy_train.steps)
+    policy_run = _stage_train("train-policy", "policy_train", cfg, config_path, run_dir / "policy",
+                              [f"data.path={demos}", f"fcrp.flow_id={flow_id}"])
 
     demo_stats = json.loads((run_dir / "demos.done.json").read_text())
     flow_m, pol_m = read_metrics(flow_run), read_metrics(policy_run)

@@ -105,6 +105,8 @@ def predict_flows(flow_run: str | Path, dataset: str | Path, batch_size: int = 2
     predict = make_batched_flow_fn(params, cfg)
     rng = np.random.default_rng(cfg.data.seed)
     for info in tqdm(episodes, desc=f"predict-flows {key}", disable=not progress):
+        if not overwrite and key in reader.derived_keys(info):
+            continue  # written by an earlier, interrupted call: resume after it
         arrays = episode_flows(reader, info, predict, batch_size, cfg.data.n_points, rng)
         reader.write_derived(info, key, arrays, overwrite=overwrite)
     return key
