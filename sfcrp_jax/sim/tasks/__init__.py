@@ -22,6 +22,7 @@ import pkgutil
 from typing import Any, Dict
 
 import jax
+import jax.numpy as jnp
 
 from sfcrp_jax.config import SimConfig
 
@@ -60,6 +61,11 @@ class Task(abc.ABC):
     def expert_waypoints(self, key: jax.Array, data, setting: jax.Array, ids: Any,
                          embodiment: str, cfg: SimConfig):
         """An ``experts.Plan`` of waypoints for ``embodiment`` from the reset state ``data``."""
+
+
+def yaw_quat(yaw: jax.Array) -> jax.Array:
+    """(4,) MuJoCo (w, x, y, z) quaternion of a rotation by ``yaw`` radians about world z."""
+    return jnp.stack([jnp.cos(0.5 * yaw), 0.0 * yaw, 0.0 * yaw, jnp.sin(0.5 * yaw)])
 
 
 _TASKS: Dict[str, Task] = {}

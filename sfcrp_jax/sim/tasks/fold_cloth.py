@@ -29,7 +29,7 @@ from sfcrp_jax.config import SimConfig
 from sfcrp_jax.sim import experts
 from sfcrp_jax.sim.embodiments import get_embodiment
 from sfcrp_jax.sim.scene import EFFECTOR, OBJECT, STATIC
-from sfcrp_jax.sim.tasks import Task, register
+from sfcrp_jax.sim.tasks import Task, register, yaw_quat
 
 # setting -> (near-edge centre x, y (m), yaw (deg)); the cloth runs along +x rotated by yaw
 # (the fingers close along world y: a yawed hem is pinched at its corners and slips)
@@ -135,8 +135,7 @@ class FoldCloth(Task):
         s = jnp.asarray(SETTINGS, jnp.float32)[setting]
         r = cfg.randomisation
         xy = s[:2] + jax.random.uniform(key, (2,), minval=-r, maxval=r)
-        yaw = jnp.deg2rad(s[2])
-        quat = jnp.stack([jnp.cos(0.5 * yaw), 0.0 * yaw, 0.0 * yaw, jnp.sin(0.5 * yaw)])
+        quat = yaw_quat(jnp.deg2rad(s[2]))
         a = ids.cloth_qpos
         z = qpos0[a + 2]
         qpos = qpos0.at[a:a + 7].set(jnp.concatenate([xy, z[None], quat]))

@@ -25,7 +25,7 @@ from sfcrp_jax.config import SimConfig
 from sfcrp_jax.sim import experts
 from sfcrp_jax.sim.embodiments import FINGERS
 from sfcrp_jax.sim.scene import add_box
-from sfcrp_jax.sim.tasks import Task, register
+from sfcrp_jax.sim.tasks import Task, register, yaw_quat
 
 # setting -> (cabinet front x, y (m), yaw (deg)); the front faces +x rotated by yaw
 SETTINGS = np.array([
@@ -62,10 +62,6 @@ class OpenDrawerIds:
     bar_geom: int
     finger_geoms: np.ndarray  # (F,) geoms of both fingers
     effector_body: int
-
-
-def _yaw_quat(yaw: jax.Array) -> jax.Array:
-    return jnp.stack([jnp.cos(0.5 * yaw), 0.0 * yaw, 0.0 * yaw, jnp.sin(0.5 * yaw)])
 
 
 class OpenDrawer(Task):
@@ -130,7 +126,7 @@ class OpenDrawer(Task):
         s = jnp.asarray(SETTINGS, jnp.float32)[setting]
         r = cfg.randomisation
         xy = s[:2] + jax.random.uniform(key, (2,), minval=-r, maxval=r)
-        pose = jnp.concatenate([xy, jnp.zeros(1), _yaw_quat(jnp.deg2rad(s[2]))])
+        pose = jnp.concatenate([xy, jnp.zeros(1), yaw_quat(jnp.deg2rad(s[2]))])
         a = ids.cabinet_qpos
         return qpos0.at[a:a + 7].set(pose).at[ids.drawer_qpos].set(0.0)
 
