@@ -130,14 +130,9 @@ class DemoGenerator:
         """Clouds (T, N, ...) and Tracks of one episode's frames (leading axis T)."""
         cam, m, ccfg = self.cam, self.env.model, self.cfg.sim.camera
         d0 = self.env.reset(key, 0).data  # any data of the model: the poses are replaced
-        k_render, k_cloud, k_tracks = jax.random.split(key, 3)
-        t = frames.xpos.shape[0]
-
-        def one(f: Frame, kr, kc):
-            d = camera.posed(d0, f.geom_xpos, f.geom_xmat, f.xpos, f.xquat)
-            return cloud.frame_to_cloud(cam, camera.render(cam, m, d, kr), self.cfg.data.n_points, kc)
-
-        clouds = jax.vmap(one)(frames, jax.random.split(k_render, t), jax.random.split(k_cloud, t))
+        k_cloud, k_tracks = jax.random.split(key)
+        clouds = cloud.episode_clouds(cam, m, d0, frames.geom_xpos, frames.geom_xmat, frames.xpos,
+                                      frames.xquat, self.cfg.data.n_points, k_cloud)
         tr = tracks.episode_tracks(k_tracks, cam, m, d0, clouds, frames.xpos, frames.xquat,
                                    frames.geom_xpos, frames.geom_xmat, self.cfg.sim.n_tracks,
                                    ccfg.n_query_frames, ccfg.visibility_tol)
