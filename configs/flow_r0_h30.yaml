@@ -1,5 +1,5 @@
 # SFCr from human videos only (R0+H30); evaluated on held-out robot demos (unseen embodiment).
-# max_*_episodes count per task name (data/selection.py groups by task, not by setting).
+# max_*_episodes count per task name, and per setting for data.setting_tasks (Pick Bowl #0-#6).
 _base_: flow_r10_h30
 name: flow_r0_h30
 data:

@@ -1,5 +1,5 @@
 # SFCr data setting R1+H30: 1 robot demo + 30 human videos per task.
-# max_*_episodes count per task name (data/selection.py groups by task, not by setting).
+# max_*_episodes count per task name, and per setting for data.setting_tasks (Pick Bowl #0-#6).
 _base_: flow_r10_h30
 name: flow_r1_h30
 data:

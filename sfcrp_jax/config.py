@@ -47,6 +47,9 @@ class DataConfig:
     human_settings: Tuple[int, ...] = ()
     heldout_robot_episodes: int = 2  # per task, held out for ADE/FDE evaluation
     heldout_settings: Tuple[int, ...] = ()  # 4-fold: hold out every robot episode of these settings
+    # Tasks whose settings count as tasks of their own for the max_*_episodes limits above
+    # (the paper's Pick Bowl #0-#6: "10 robot demos per task" = per setting).
+    setting_tasks: Tuple[str, ...] = ("pick_bowl",)
     batch_size: int = 64
     num_workers: int = 0
     seed: int = 0

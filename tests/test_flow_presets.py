@@ -33,8 +33,13 @@ def test_data_settings(store):
     _, r, h = split(store, "flow_r10_h30")
     assert (r, h) == (12 - held, 24)
     assert split(store, "flow_r10_h0")[1:] == (12 - held, 0)
-    assert split(store, "flow_r1_h9")[1:] == (1, 9)
-    assert split(store, "flow_r1_h30")[1:] == (1, 24)
+    # Pick Bowl settings count as tasks: 1 robot demo on each of #0-#3, up to 9 (here all 4)
+    # human videos on each of #0-#5
+    assert split(store, "flow_r1_h9")[1:] == (4, 24)
+    assert split(store, "flow_r1_h30")[1:] == (4, 24)
+    assert split(store, "flow_r1_h9", "data.max_human_episodes=2")[1:] == (4, 12)
+    # counted per task name instead: 1 robot demo and 9 human videos in all
+    assert split(store, "flow_r1_h9", "data.setting_tasks=[]")[1:] == (1, 9)
     sel, r, h = split(store, "flow_r0_h30")
     assert (r, h) == (0, 24) and len(sel.heldout) == held
 

@@ -273,13 +273,22 @@ def test_select_episodes(tmp_path):
         w.append(synthetic_episode(rng, 3, 8, 2, "robot", 1, "open_drawer"))  # 10
     r = DatasetReader(tmp_path / "ds")
     names = lambda eps: [e.index for e in eps]  # noqa: E731
-    split = select_episodes(r, DataConfig(heldout_robot_episodes=2))
+    by_name = dict(setting_tasks=())  # limits count per task name
+    split = select_episodes(r, DataConfig(heldout_robot_episodes=2, **by_name))
     # per task the last 2 robot episodes (open_drawer has only one) + the one of split "test"
     assert names(split.heldout) == [6, 7, 9, 10]
     assert names(split.train) == [0, 1, 2, 3, 4, 5, 8]
     split = select_episodes(r, DataConfig(tasks=("pick_bowl",), max_robot_episodes=1,
-                                          max_human_episodes=2, heldout_robot_episodes=0))
+                                          max_human_episodes=2, heldout_robot_episodes=0,
+                                          **by_name))
     assert names(split.train) == [0, 2, 5]
+    # default: each Pick Bowl setting is a task of its own for the limits (the paper's "R10 per
+    # task"), the held-out count stays per task name
+    split = select_episodes(r, DataConfig(heldout_robot_episodes=2))
+    assert names(split.heldout) == [6, 7, 9, 10]
+    split = select_episodes(r, DataConfig(tasks=("pick_bowl",), max_robot_episodes=1,
+                                          max_human_episodes=2, heldout_robot_episodes=0))
+    assert names(split.train) == [0, 2, 3, 5, 6, 8]
     split = select_episodes(r, DataConfig(heldout_settings=(1,), human_settings=(0, 2),
                                           tasks=("pick_bowl",)))
     assert names(split.heldout) == [3, 4, 9]

@@ -7,7 +7,10 @@ values; this module turns them into episode lists. Per task, in store order:
   ``split`` is not "train", plus every robot episode of ``heldout_settings`` when that is set,
   else the last ``heldout_robot_episodes``; the first ``max_robot_episodes`` of the rest train.
 - human episodes (optionally only of ``human_settings``) with split "train": the first
-  ``max_human_episodes`` train. Human demos are never held out by setting: covering unseen
+  ``max_human_episodes`` train.
+- for the tasks in ``setting_tasks`` (Pick Bowl: the paper counts each of its settings as a task,
+  "10 robot demonstrations per task") the two ``max_*_episodes`` limits apply per setting; the
+  held-out count stays per task name (an evaluation set, not a data setting). Human demos are never held out by setting: covering unseen
   settings with human video is the point of cross-embodiment training.
 """
 from __future__ import annotations
@@ -31,6 +34,14 @@ def _limit(items: list, n: int) -> list:
     return items if n < 0 else items[:n]
 
 
+def _limit_per(items: list, n: int, per_setting: bool) -> list:
+    """The first ``n`` of ``items`` (all if n < 0), counted per setting when asked."""
+    if not per_setting:
+        return _limit(items, n)
+    settings = sorted({e.setting for e in items})
+    return [e for s in settings for e in _limit([e for e in items if e.setting == s], n)]
+
+
 def select_episodes(reader: "DatasetReader", cfg: DataConfig) -> EpisodeSplit:
     """Training and held-out robot episodes (and training human episodes) of ``reader``."""
     chosen = reader.select(tasks=cfg.tasks or None, embodiments=cfg.embodiments or None)
@@ -51,7 +62,9 @@ def select_episodes(reader: "DatasetReader", cfg: DataConfig) -> EpisodeSplit:
             held, rest = held + rest[len(rest) - k:], rest[:len(rest) - k]
         human = [e for e in eps if e.embodiment == "human" and e.split == "train"
                  and (not cfg.human_settings or e.setting in cfg.human_settings)]
-        train += _limit(rest, cfg.max_robot_episodes) + _limit(human, cfg.max_human_episodes)
+        per_setting = eps[0].task_name in cfg.setting_tasks
+        train += _limit_per(rest, cfg.max_robot_episodes, per_setting)
+        train += _limit_per(human, cfg.max_human_episodes, per_setting)
         heldout += held
     key = lambda e: e.index  # noqa: E731
     return EpisodeSplit(tuple(sorted(train, key=key)), tuple(sorted(heldout, key=key)))
