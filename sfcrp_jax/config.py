@@ -131,6 +131,7 @@ class FCrPConfig:
     normalizer_samples: int = 4096  # training samples the limits are fitted on (-1 = one epoch)
     flow_id: str = ""  # PF: id of the stored predicted flows (the SFCr checkpoint id)
     bf16: bool = False
+    conv_impl: str = "xla"  # UNet convolutions: "xla" (lax conv) | "matmul" (im2col + matmul)
 
 
 @dataclass(frozen=True)

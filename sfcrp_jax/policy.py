@@ -61,17 +61,31 @@ def denoising_loss(params, model: FCrPNet, obs: PolicyObs, actions: jax.Array,
     return loss, {"denoise_mse": loss}
 
 
+def inference_params(params, cfg: FCrPConfig):
+    """The params the sampler computes with: with ``cfg.bf16`` every floating leaf as
+    bfloat16 (leaves that already are bfloat16 are returned as they are, so a caller that
+    casts once, outside its jitted act function, saves reading the float32 weights on every
+    call); without it, ``params`` unchanged."""
+    if not cfg.bf16:
+        return params
+
+    def cast(p):
+        if p.dtype == jnp.bfloat16 or not jnp.issubdtype(p.dtype, jnp.floating):
+            return p
+        return p.astype(jnp.bfloat16)
+
+    return jax.tree.map(cast, params)
+
+
 def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
                    schedule: diffusion.Schedule, dcfg: DiffusionConfig) -> jax.Array:
     """(B, H, A) normalised actions: the condition is encoded once, then the sampler of
     ``dcfg`` runs per observation (vmapped; observation i uses ``split(key, B)[i]``, so its
     actions depend only on itself and that key, never on the other observations). With
-    ``cfg.bf16`` the float32 params are cast to bfloat16 once (inference only; training keeps
-    float32 master weights)."""
-    if model.cfg.bf16:  # cast once, not inside every denoising step
-        params = jax.tree.map(
-            lambda p: p.astype(jnp.bfloat16) if jnp.issubdtype(p.dtype, jnp.floating) else p,
-            params)
+    ``cfg.bf16`` float32 params are cast to bfloat16 once per call, not inside every denoising
+    step (inference only; training keeps float32 master weights); params already cast by
+    ``inference_params`` pass through untouched."""
+    params = inference_params(params, model.cfg)
     variables = {"params": params}
     cond = model.apply(variables, obs, method=FCrPNet.encode)
     shape = (model.cfg.horizon, model.cfg.action_dim)

@@ -16,6 +16,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from sfcrp_jax.nn.conv1d import check_conv_impl, conv, conv_transpose
+
 
 def mish(x: jax.Array) -> jax.Array:
     return x * jnp.tanh(jax.nn.softplus(x))
@@ -36,10 +38,11 @@ class Conv1dBlock(nn.Module):
     kernel_size: int
     n_groups: int = 8
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x):
-        x = nn.Conv(self.features, (self.kernel_size,), padding="SAME", dtype=self.dtype)(x)
+        x = conv(self.conv_impl, self.features, self.kernel_size, dtype=self.dtype)(x)
         x = nn.GroupNorm(num_groups=self.n_groups, dtype=jnp.float32)(x)
         return mish(x)
 
@@ -51,17 +54,19 @@ class ConditionalResidualBlock1D(nn.Module):
     kernel_size: int = 5
     n_groups: int = 8
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x, cond):
         """x (B, L, Cin), cond (B, D) -> (B, L, features)."""
-        out = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype)(x)
+        block = (self.features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl)
+        out = Conv1dBlock(*block)(x)
         film = nn.Dense(2 * self.features, dtype=self.dtype)(mish(cond))
         scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
         out = scale * out + bias
-        out = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype)(out)
+        out = Conv1dBlock(*block)(out)
         if x.shape[-1] != self.features:
-            x = nn.Conv(self.features, (1,), dtype=self.dtype)(x)
+            x = conv(self.conv_impl, self.features, 1, dtype=self.dtype)(x)
         return out + x
 
 
@@ -70,7 +75,8 @@ class ConditionalUnet1D(nn.Module):
 
     Attributes: out_channels (the action dim); down_dims per resolution; kernel_size;
     n_groups (GroupNorm); step_embed_dim (sinusoidal embedding size); dtype: compute dtype
-    (params stay float32).
+    (params stay float32); conv_impl: "xla" (lax convolutions) or "matmul" (im2col + one
+    matmul, ``nn.conv1d``); both give the same parameter tree and the same function.
     """
 
     out_channels: int
@@ -79,6 +85,7 @@ class ConditionalUnet1D(nn.Module):
     n_groups: int = 8
     step_embed_dim: int = 128
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x, timesteps, global_cond):
@@ -88,13 +95,15 @@ class ConditionalUnet1D(nn.Module):
         if h % factor:
             raise ValueError(f"ConditionalUnet1D: horizon {h} must be divisible by {factor} "
                              f"(down_dims={tuple(self.down_dims)})")
+        impl = check_conv_impl(self.conv_impl)
         t = jnp.broadcast_to(jnp.asarray(timesteps), (b,))
         emb = sinusoidal_embedding(t, self.step_embed_dim)
         emb = nn.Dense(4 * self.step_embed_dim, dtype=self.dtype)(emb)
         emb = nn.Dense(self.step_embed_dim, dtype=self.dtype)(mish(emb))
         cond = jnp.concatenate([emb.astype(jnp.float32), global_cond.astype(jnp.float32)], -1)
 
-        block = dict(kernel_size=self.kernel_size, n_groups=self.n_groups, dtype=self.dtype)
+        block = dict(kernel_size=self.kernel_size, n_groups=self.n_groups, dtype=self.dtype,
+                     conv_impl=impl)
         x = x.astype(self.dtype)
         skips = []
         n = len(self.down_dims)
@@ -103,7 +112,7 @@ class ConditionalUnet1D(nn.Module):
             x = ConditionalResidualBlock1D(dim, **block)(x, cond)
             skips.append(x)
             if i < n - 1:
-                x = nn.Conv(dim, (3,), strides=(2,), padding=((1, 1),), dtype=self.dtype)(x)
+                x = conv(impl, dim, 3, strides=2, padding=((1, 1),), dtype=self.dtype)(x)
         mid = self.down_dims[-1]
         x = ConditionalResidualBlock1D(mid, **block)(x, cond)
         x = ConditionalResidualBlock1D(mid, **block)(x, cond)
@@ -112,8 +121,9 @@ class ConditionalUnet1D(nn.Module):
             x = jnp.concatenate([x, skips[i]], axis=-1)
             x = ConditionalResidualBlock1D(self.down_dims[i - 1], **block)(x, cond)
             x = ConditionalResidualBlock1D(self.down_dims[i - 1], **block)(x, cond)
-            x = nn.ConvTranspose(self.down_dims[i - 1], (4,), strides=(2,), padding="SAME",
-                                 dtype=self.dtype)(x)
-        x = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype)(x)
-        x = nn.Conv(self.out_channels, (1,), dtype=self.dtype)(x)
+            # named as flax auto-names nn.ConvTranspose, whichever class computes it
+            x = conv_transpose(impl, self.down_dims[i - 1], 4, 2, dtype=self.dtype,
+                               name=f"ConvTranspose_{n - 1 - i}")(x)
+        x = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, impl)(x)
+        x = conv(impl, self.out_channels, 1, dtype=self.dtype)(x)
         return x.astype(jnp.float32)
