@@ -65,6 +65,11 @@ class DataConfig:
     cache_mib: int = 1024  # per process: decoded tracks/proprio/actions of recent episodes
     prefetch_batches: int = 2  # batches buffered per process
     drop_remainder: bool = True
+    # Device-resident frame table (sfcrp_jax/data/frame_table.py): the clouds of the training
+    # episodes live on the accelerator once and batches carry frame rows instead of clouds.
+    device_frames: str = "auto"  # auto (on when it fits device_frames_max_mib) | on | off
+    device_frames_max_mib: int = 4096  # size limit of the table (points + masks) per device
+    device_frames_read_frames: int = 32  # frames per store read while building the table
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ from sfcrp_jax.config import Config, ConfigError, SFCrConfig
 from sfcrp_jax.nn.sfcr import init_sfcr, sfcr_offsets
 from sfcrp_jax.train import sharding
 from sfcrp_jax.train.checkpoint import Checkpointer
+from sfcrp_jax.train.device_frames import DeviceFrames, jit_step_with_frames, put_frames
 from sfcrp_jax.train.loop import NonFiniteLossError, run_training
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
 from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
@@ -58,8 +59,9 @@ def flow_loss(params, batch, key, *, config: SFCrConfig):
     return loss, {"ade_cm": flow.ade_fde(sums)["ade_cm"]}
 
 
-def build_flow_training(cfg: Config, mesh):
-    """(initial TrainState, jitted step) for ``cfg`` on ``mesh``."""
+def build_flow_training(cfg: Config, mesh, frames: Optional[DeviceFrames] = None):
+    """(initial TrainState, jitted step) for ``cfg`` on ``mesh``; ``frames``: the device frame
+    table when the step's batches carry frame rows (``train.device_frames``)."""
     check_flow_config(cfg)
     tc = cfg.flow_train
     params = init_sfcr(jax.random.PRNGKey(tc.seed), cfg.sfcr, cfg.data.n_points,
@@ -68,6 +70,8 @@ def build_flow_training(cfg: Config, mesh):
     state = create_train_state(params, tx, tc.seed + 1, use_ema=tc.ema)
     step = make_train_step(partial(flow_loss, config=cfg.sfcr), tx, lr_schedule(tc.optim, tc.steps),
                            ema=tc.optim if tc.ema else None)
+    if frames is not None:
+        return state, jit_step_with_frames(step, mesh, frames)
     return state, sharding.jit_step(step, mesh)
 
 
@@ -237,8 +241,10 @@ def grain_batches(samples: list[dict], batch_size: int, seed: int) -> Iterator:
 
 # ----------------------------------------------------------------------------- run + CLI
 def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = None,
-               workdir: Optional[str] = None, resume: bool = False, mesh=None) -> TrainState:
-    """Train SFCr on ``batches`` (host-local numpy batches of ``data.batch_size / processes``)."""
+               workdir: Optional[str] = None, resume: bool = False, mesh=None,
+               frame_table=None) -> TrainState:
+    """Train SFCr on ``batches`` (host-local numpy batches of ``data.batch_size / processes``);
+    ``frame_table``: the ``data.frame_table.FrameTable`` of a loader built with its layout."""
     sharding.maybe_initialize_distributed()
     mesh = mesh if mesh is not None else sharding.make_mesh()
     sharding.check_batch_size(cfg.data.batch_size, mesh)
@@ -249,7 +255,8 @@ def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = No
         ckpt.check_fresh(resume)
     finally:
         ckpt.close()
-    state, step = build_flow_training(cfg, mesh)
+    frames = put_frames(frame_table, mesh) if frame_table is not None else None
+    state, step = build_flow_training(cfg, mesh, frames)
     eval_fn = make_flow_eval(cfg, eval_samples, workdir) if eval_samples is not None else None
     return run_training(cfg=cfg.flow_train, workdir=workdir, state=state, step_fn=step,
                         batches=batches, mesh=mesh, resume=resume, eval_fn=eval_fn, config=cfg,
@@ -257,29 +264,34 @@ def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = No
 
 
 def dataset_inputs(cfg: Config):
-    """(training batch iterator, held-out evaluation samples or None) from ``cfg.data.path``.
+    """(training batch iterator, held-out evaluation samples or None, device frame table or
+    None) from ``cfg.data.path``.
 
     Training uses the store's flow loader on the "train" episodes (each process reads its
     share of the global batch); evaluation uses ``eval_samples`` windows spread evenly over the
     held-out robot episodes (``selection.select_episodes``).
     """
-    from sfcrp_jax.data.loader import flow_loader
+    from sfcrp_jax.data.frame_table import read_frame_table
+    from sfcrp_jax.data.loader import flow_loader, frame_layout
     from sfcrp_jax.data.samples import window_samples
     from sfcrp_jax.data.selection import select_episodes
     from sfcrp_jax.data.store import DatasetReader
 
     reader = DatasetReader(cfg.data.path)
-    batches = iter(flow_loader(reader, cfg.data))
+    layout = frame_layout(reader, cfg.data, "flow")
+    table = (read_frame_table(reader, layout, cfg.data.device_frames_read_frames)
+             if layout is not None else None)
+    batches = iter(flow_loader(reader, cfg.data, layout=layout))
     heldout = list(select_episodes(reader, cfg.data).heldout)
     tc = cfg.flow_train
     if not heldout or tc.eval_samples <= 0:
         print(f"sfcrp train-flow: no held-out robot episodes in {cfg.data.path}; "
               "training without evaluation", file=sys.stderr)
-        return batches, None
+        return batches, None, table
     per_episode = -(-tc.eval_samples // len(heldout))
     held = window_samples(reader, heldout, cfg.data, per_episode, tc.eval_tracks,
                           seed=cfg.data.seed)
-    return batches, held
+    return batches, held, table
 
 
 def _run(args) -> int:
@@ -297,10 +309,11 @@ def _run(args) -> int:
                                 local_batch, cfg.data.seed)
         held = synthetic_flow_scenes(max(cfg.flow_train.eval_samples, 1), cfg.data.n_points,
                                      cfg.data.horizon, cfg.sfcr.n_tasks, seed=cfg.data.seed + 1)
+        table = None
     else:
-        batches, held = dataset_inputs(cfg)
+        batches, held, table = dataset_inputs(cfg)
     try:
-        train_flow(cfg, batches, held, resume=args.resume)
+        train_flow(cfg, batches, held, resume=args.resume, frame_table=table)
     except NonFiniteLossError as e:
         print(f"sfcrp train-flow: {e}", file=sys.stderr)
         return 3

@@ -7,10 +7,13 @@ from pathlib import Path
 
 def policy_data(cfg):
     """(training batch iterator, normaliser-fitting iterator, held-out samples or None, reader,
-    training episodes) for ``cfg`` from the dataset store at ``cfg.data.path``."""
+    training episodes, device frame table or None) for ``cfg`` from the dataset store at
+    ``cfg.data.path``. Only the training iterator uses the frame table (``data.device_frames``).
+    """
     import numpy as np
 
-    from sfcrp_jax.data.loader import policy_loader
+    from sfcrp_jax.data.frame_table import read_frame_table
+    from sfcrp_jax.data.loader import frame_layout, policy_loader
     from sfcrp_jax.data.selection import select_episodes
     from sfcrp_jax.data.store import DatasetReader
     from sfcrp_jax.policy_train import flow_key
@@ -18,7 +21,10 @@ def policy_data(cfg):
     reader = DatasetReader(cfg.data.path)
     key = flow_key(cfg)
     args = (reader, cfg.data, cfg.fcrp, cfg.query)
-    train = iter(policy_loader(*args, flow_key=key))
+    layout = frame_layout(reader, cfg.data, "policy", flow_key=key)
+    table = (read_frame_table(reader, layout, cfg.data.device_frames_read_frames)
+             if layout is not None else None)
+    train = iter(policy_loader(*args, flow_key=key, layout=layout))
     fit = iter(policy_loader(*args, flow_key=key, seed=cfg.data.seed + 1, num_epochs=1,
                              num_workers=0))
     split = select_episodes(reader, cfg.data)
@@ -32,7 +38,8 @@ def policy_data(cfg):
             held = {k: np.asarray(v) for k, v in next(it).items()}
         except StopIteration:  # fewer held-out samples than one evaluation batch
             held = None
-    return train, fit, held, reader, [e for e in split.train if e.embodiment == "robot"]
+    return (train, fit, held, reader, [e for e in split.train if e.embodiment == "robot"],
+            table)
 
 
 def _train(args) -> int:
@@ -47,7 +54,7 @@ def _train(args) -> int:
     if args.workdir:
         cfg = replace(cfg, **{"policy_train.workdir": args.workdir})
     workdir = Path(cfg.policy_train.workdir)
-    train, fit, held, reader, episodes = policy_data(cfg)
+    train, fit, held, reader, episodes, table = policy_data(cfg)
     example = next(fit)
     fixed = cfg.fcrp.fixed_offset
     if fixed >= 0 and np.any(np.asarray(example["offset"]) != fixed):
@@ -62,7 +69,7 @@ def _train(args) -> int:
         norm = fit_normalizer(iter([example]) if n <= len(example["offset"]) else
                               _chain(example, fit), n, cfg, reader, episodes)
     try:
-        train_policy(cfg, train, norm, example, held, resume=args.resume)
+        train_policy(cfg, train, norm, example, held, resume=args.resume, frame_table=table)
     except NonFiniteLossError as e:
         print(f"sfcrp train-policy: {e}", file=sys.stderr)
         return 3

@@ -21,6 +21,7 @@ from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.policy import init_params, jitted_act_fn, make_loss_fn, observe
 from sfcrp_jax.policy_obs import relative_actions
 from sfcrp_jax.train import sharding
+from sfcrp_jax.train.device_frames import DeviceFrames, jit_step_with_frames, put_frames
 from sfcrp_jax.train.loop import run_training
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
 from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
@@ -109,8 +110,12 @@ def fit_normalizer(batches: Iterator, n_samples: int, cfg: Config, reader=None,
 
 
 # ----------------------------------------------------------------------------- state + step
-def build_policy_training(cfg: Config, mesh, example_batch: dict, norm: nz.Normalizer):
-    """(model, initial TrainState with EMA, jitted step) for ``cfg`` on ``mesh``."""
+def build_policy_training(cfg: Config, mesh, example_batch: dict, norm: nz.Normalizer,
+                          frames: Optional[DeviceFrames] = None):
+    """(model, initial TrainState with EMA, jitted step) for ``cfg`` on ``mesh``.
+
+    ``example_batch``: a plain-path batch (clouds); ``frames``: the device frame table when
+    the step's batches carry frame rows (``train.device_frames``)."""
     check_policy_config(cfg)
     tc = cfg.policy_train
     model = FCrPNet(cfg.fcrp)
@@ -121,6 +126,8 @@ def build_policy_training(cfg: Config, mesh, example_batch: dict, norm: nz.Norma
     state = create_train_state(params, tx, tc.seed + 1, use_ema=tc.ema)
     step = make_train_step(make_loss_fn(model, cfg.diffusion, norm), tx,
                            lr_schedule(tc.optim, tc.steps), ema=tc.optim if tc.ema else None)
+    if frames is not None:
+        return model, state, jit_step_with_frames(step, mesh, frames)
     return model, state, sharding.jit_step(step, mesh)
 
 
@@ -162,16 +169,19 @@ def make_policy_eval(cfg: Config, model: FCrPNet, samples: dict, norm: nz.Normal
 
 def train_policy(cfg: Config, batches: Iterator, norm: nz.Normalizer, example_batch: dict,
                  eval_samples: Optional[dict] = None, workdir: Optional[str] = None,
-                 resume: bool = False, mesh=None) -> TrainState:
+                 resume: bool = False, mesh=None, frame_table=None) -> TrainState:
     """Train FCrP on ``batches`` (host-local numpy policy batches); writes the normaliser
-    next to the checkpoints in ``workdir`` (default ``policy_train.workdir``)."""
+    next to the checkpoints in ``workdir`` (default ``policy_train.workdir``).
+    ``frame_table``: the ``data.frame_table.FrameTable`` of a loader built with its layout
+    (batches of frame rows); it is put on the mesh once."""
     sharding.maybe_initialize_distributed()
     mesh = mesh if mesh is not None else sharding.make_mesh()
     sharding.check_batch_size(cfg.data.batch_size, mesh)
     workdir = Path(workdir or cfg.policy_train.workdir)
     if jax.process_index() == 0:
         nz.save(norm, workdir / NORMALIZER_FILE)
-    model, state, step = build_policy_training(cfg, mesh, example_batch, norm)
+    frames = put_frames(frame_table, mesh) if frame_table is not None else None
+    model, state, step = build_policy_training(cfg, mesh, example_batch, norm, frames)
     eval_fn = (make_policy_eval(cfg, model, eval_samples, norm)
                if eval_samples is not None else None)
     return run_training(cfg=cfg.policy_train, workdir=workdir, state=state, step_fn=step,

@@ -15,6 +15,11 @@ checkpoint and ``it.set_state(state)`` on a fresh iterator of the same pipeline 
 seed, workers and processes) continues with exactly the batches that would have come next.
 
 Batches are dicts of numpy arrays with a leading batch axis; layouts are in ``samples``.
+
+Device frames: ``frame_layout(reader, cfg, kind)`` plans the device-resident frame table of the
+loader's episodes from ``cfg.device_frames`` (None = plain path); a loader given the layout
+returns ``frame_rows`` instead of the clouds (same shuffle, randomness and iterator state), and
+``frame_table.read_frame_table`` builds the table the jitted step gathers from.
 """
 from __future__ import annotations
 
@@ -26,34 +31,36 @@ import numpy as np
 
 from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
 from sfcrp_jax.data.episode_cache import EpisodeTables
+from sfcrp_jax.data.frame_table import FrameLayout, plan_frame_table
 from sfcrp_jax.data.samples import (flow_index, flow_sample, policy_index, policy_sample,
                                     sample_nbytes)
 from sfcrp_jax.data.selection import select_episodes
 from sfcrp_jax.data.store import DatasetReader, EpisodeInfo
 
-__all__ = ["flow_loader", "policy_loader", "process_shard", "batch_nbytes"]
+__all__ = ["flow_loader", "policy_loader", "frame_layout", "process_shard", "batch_nbytes"]
 
 
 class _FlowTransform(grain.transforms.RandomMap):
-    def __init__(self, reader: DatasetReader, cfg: DataConfig):
-        self.reader, self.cfg = reader, cfg
+    def __init__(self, reader: DatasetReader, cfg: DataConfig, layout: Optional[FrameLayout]):
+        self.reader, self.cfg, self.layout = reader, cfg, layout
         self.tables = EpisodeTables(reader, cfg.cache_mib)
 
     def random_map(self, row: np.ndarray, rng: np.random.Generator) -> dict:
         return flow_sample(self.reader, self.reader.episodes[int(row[0])], int(row[1]), rng,
-                           self.cfg, self.tables)
+                           self.cfg, self.tables, self.layout)
 
 
 class _PolicyTransform(grain.transforms.RandomMap):
     def __init__(self, reader: DatasetReader, dcfg: DataConfig, fcfg: FCrPConfig,
-                 qcfg: QueryConfig, flow_key: Optional[str]):
+                 qcfg: QueryConfig, flow_key: Optional[str], layout: Optional[FrameLayout]):
         self.reader, self.dcfg, self.fcfg, self.qcfg = reader, dcfg, fcfg, qcfg
-        self.flow_key = flow_key
+        self.flow_key, self.layout = flow_key, layout
         self.tables = EpisodeTables(reader, dcfg.cache_mib)
 
     def random_map(self, row: np.ndarray, rng: np.random.Generator) -> dict:
         return policy_sample(self.reader, self.reader.episodes[int(row[0])], int(row[1]), rng,
-                             self.dcfg, self.fcfg, self.qcfg, self.flow_key, self.tables)
+                             self.dcfg, self.fcfg, self.qcfg, self.flow_key, self.tables,
+                             self.layout)
 
 
 def process_shard() -> tuple[int, int]:
@@ -80,6 +87,38 @@ def _episodes(reader: DatasetReader, cfg: DataConfig,
             raise ValueError(f"episodes must be 'train', 'heldout' or a list, got {episodes!r}")
         return list(getattr(split, episodes))
     return list(episodes)
+
+
+def _rows(reader: DatasetReader, cfg: DataConfig, kind: str,
+          episodes: str | Sequence[EpisodeInfo], flow_key: Optional[str]) -> np.ndarray:
+    eps = _episodes(reader, cfg, episodes)
+    if kind == "flow":
+        return flow_index(eps, cfg)
+    if kind == "policy":
+        key = cfg.predicted_flow_key if flow_key is None else flow_key
+        return policy_index(reader, eps, key or None)
+    raise ValueError(f"kind must be 'flow' or 'policy', got {kind!r}")
+
+
+def frame_layout(store: str | os.PathLike | DatasetReader, cfg: DataConfig, kind: str, *,
+                 flow_key: Optional[str] = None,
+                 episodes: str | Sequence[EpisodeInfo] = "train") -> Optional[FrameLayout]:
+    """Device frame table of the episodes a ``kind`` ("flow"|"policy") loader with the same
+    arguments samples from, per ``cfg.device_frames`` (``frame_table.plan_frame_table``);
+    None = plain path."""
+    reader = _reader(store)
+    rows = _rows(reader, cfg, kind, episodes, flow_key)
+    used = [reader.episodes[int(i)] for i in np.unique(rows[:, 0])]
+    return plan_frame_table(reader, used, cfg)
+
+
+def _check_layout(rows: np.ndarray, layout: Optional[FrameLayout], what: str) -> None:
+    if layout is None or not len(rows):
+        return
+    missing = np.unique(rows[:, 0])[layout.offsets[np.unique(rows[:, 0])] < 0]
+    if missing.size:
+        raise ValueError(f"{what}: episodes {missing.tolist()} are not in the device frame "
+                         "table (build the layout with the loader's own arguments)")
 
 
 def _pipeline(rows: np.ndarray, transform, cfg: DataConfig, *, what: str,
@@ -115,16 +154,19 @@ def flow_loader(store: str | os.PathLike | DatasetReader, cfg: DataConfig, *,
                 episodes: str | Sequence[EpisodeInfo] = "train",
                 batch_size: Optional[int] = None, seed: Optional[int] = None,
                 num_workers: Optional[int] = None, shard: Optional[tuple[int, int]] = None,
-                shuffle: bool = True, num_epochs: Optional[int] = None) -> grain.IterDataset:
+                shuffle: bool = True, num_epochs: Optional[int] = None,
+                layout: Optional[FrameLayout] = None) -> grain.IterDataset:
     """Batches of flow samples; ``batch_size`` (default cfg.batch_size) is the global batch.
 
     ``episodes``: "train" / "heldout" (``selection.select_episodes``) or explicit infos.
     ``shard`` = (index, count), default the JAX process. ``num_epochs=None`` repeats forever;
-    evaluation passes ``shuffle=False, num_epochs=1``.
+    evaluation passes ``shuffle=False, num_epochs=1``. ``layout``: device frame table
+    (``frame_layout``): batches carry ``frame_rows`` instead of points/points_mask.
     """
     reader = _reader(store)
-    rows = flow_index(_episodes(reader, cfg, episodes), cfg)
-    return _pipeline(rows, _FlowTransform(reader, cfg), cfg, what="flow loader",
+    rows = _rows(reader, cfg, "flow", episodes, None)
+    _check_layout(rows, layout, "flow loader")
+    return _pipeline(rows, _FlowTransform(reader, cfg, layout), cfg, what="flow loader",
                      batch_size=batch_size, seed=seed, num_workers=num_workers, shard=shard,
                      shuffle=shuffle, num_epochs=num_epochs)
 
@@ -135,7 +177,8 @@ def policy_loader(store: str | os.PathLike | DatasetReader, cfg: DataConfig,
                   episodes: str | Sequence[EpisodeInfo] = "train",
                   batch_size: Optional[int] = None, seed: Optional[int] = None,
                   num_workers: Optional[int] = None, shard: Optional[tuple[int, int]] = None,
-                  shuffle: bool = True, num_epochs: Optional[int] = None) -> grain.IterDataset:
+                  shuffle: bool = True, num_epochs: Optional[int] = None,
+                  layout: Optional[FrameLayout] = None) -> grain.IterDataset:
     """Batches of policy samples from robot episodes (others are skipped).
 
     ``flow_key``: derived-array key of predicted flows (PF); None = cfg.predicted_flow_key,
@@ -144,8 +187,9 @@ def policy_loader(store: str | os.PathLike | DatasetReader, cfg: DataConfig,
     """
     reader = _reader(store)
     key = cfg.predicted_flow_key if flow_key is None else flow_key
-    rows = policy_index(reader, _episodes(reader, cfg, episodes), key or None)
-    return _pipeline(rows, _PolicyTransform(reader, cfg, fcfg, qcfg, key or None), cfg,
+    rows = _rows(reader, cfg, "policy", episodes, key)
+    _check_layout(rows, layout, "policy loader")
+    return _pipeline(rows, _PolicyTransform(reader, cfg, fcfg, qcfg, key or None, layout), cfg,
                      what="policy loader", batch_size=batch_size, seed=seed,
                      num_workers=num_workers, shard=shard, shuffle=shuffle,
                      num_epochs=num_epochs)

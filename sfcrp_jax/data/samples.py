@@ -29,6 +29,10 @@ the episode end repeating the last frame (the scene is at rest after the demonst
 predicted flow is read from derived arrays (store.PREDICTED_FLOW_LAYOUT) under ``flow_key``.
 Every position stays in the world frame: centring on the gripper happens on the accelerator.
 
+With a device frame table (``frame_table.FrameLayout``) both kinds carry
+  frame_rows int32, () flow / (3,) policy           table rows of the cloud(s)
+instead of points/points_mask; the jitted step gathers them (``train.device_frames``).
+
 Evaluation of the flow model uses ``window_sample(s)``: every track of the window, padded.
 """
 from __future__ import annotations
@@ -40,6 +44,7 @@ import numpy as np
 from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
 from sfcrp_jax.data.episode_cache import EpisodeTable, EpisodeTables
 from sfcrp_jax.data.errors import StoreError
+from sfcrp_jax.data.frame_table import FrameLayout
 from sfcrp_jax.data.store import DatasetReader, EpisodeInfo
 from sfcrp_jax.data.track_motion import MOVING, UNSURE, static_tracks
 
@@ -116,6 +121,21 @@ def select_moving_static(moving: np.ndarray, n_queries: int,
     return np.pad(chosen, (0, n_queries - chosen.size)), np.arange(n_queries) < chosen.size
 
 
+def _clouds(reader: DatasetReader, info: EpisodeInfo, frames, n_points: int,
+            rng: np.random.Generator, layout: Optional[FrameLayout]) -> dict[str, np.ndarray]:
+    """points/points_mask of ``frames`` (an int: one cloud), or their frame-table rows."""
+    if layout is not None:  # fit_points would only pad here: no rng draw to skip
+        return {"frame_rows": layout.rows(info, frames)}
+    many = np.ndim(frames) > 0
+    idx = np.atleast_1d(frames)
+    pts = reader.read_frames(info, "points", idx)
+    pmask = reader.read_frames(info, "points_mask", idx)
+    if not many:
+        pts, pmask = pts[0], pmask[0]
+    pts, pmask = fit_points(pts, pmask, n_points, rng)
+    return {"points": pts, "points_mask": pmask}
+
+
 def _future_frames(f: int, n_frames: int, horizon: int, stride: int):
     frames = f + stride * np.arange(horizon + 1)
     return np.minimum(frames, n_frames - 1), frames <= n_frames - 1
@@ -136,16 +156,16 @@ def _rows(arr: np.ndarray, idx: np.ndarray, mask: np.ndarray,
 
 # ----------------------------------------------------------------------------- samples
 def flow_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random.Generator,
-                cfg: DataConfig, tables: Optional[EpisodeTables] = None) -> dict[str, np.ndarray]:
+                cfg: DataConfig, tables: Optional[EpisodeTables] = None,
+                layout: Optional[FrameLayout] = None) -> dict[str, np.ndarray]:
     """The SFCr training sample at flow-state frame ``f`` (layout in the module docstring).
 
-    ``tables``: the process's episode cache (a throw-away one when None).
+    ``tables``: the process's episode cache (a throw-away one when None); ``layout``: the
+    device frame table (frame_rows instead of the cloud).
     """
     tab = (tables or EpisodeTables(reader, 0)).get(info)
     nq, horizon, thr = cfg.n_queries, cfg.horizon, cfg.static_threshold
-    pts = reader.read_frames(info, "points", [f])[0]
-    pmask = reader.read_frames(info, "points_mask", [f])[0]
-    pts, pmask = fit_points(pts, pmask, cfg.n_points, rng)
+    cloud = _clouds(reader, info, f, cfg.n_points, rng, layout)
     frames, in_range = _future_frames(f, info.n_frames, horizon, cfg.frame_stride)
     cand = np.flatnonzero(tab.visible[:, f])
     motion = tab.motion_class(horizon, cfg.frame_stride, thr)[cand, f]
@@ -163,7 +183,7 @@ def flow_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random
     targets = np.where(tmask[..., None], traj[:, 1:] - traj[:, :1], 0.0).astype(np.float32)
     robot = info.embodiment == "robot" and tab.proprio is not None
     return {
-        "points": pts, "points_mask": pmask,
+        **cloud,
         "query_points": traj[:, 0], "targets": targets, "target_mask": tmask,
         "query_mask": qmask, "query_moving": _rows(moving, idx, qmask),
         "task_id": np.int32(info.task_id), "embodiment": np.int32(EMBODIMENT_IDS[info.embodiment]),
@@ -255,11 +275,12 @@ def _truth_flow(tab: EpisodeTable, f: int, n_frames: int, rng: np.random.Generat
 def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random.Generator,
                   dcfg: DataConfig, fcfg: FCrPConfig, qcfg: QueryConfig,
                   flow_key: Optional[str] = None,
-                  tables: Optional[EpisodeTables] = None) -> dict[str, np.ndarray]:
+                  tables: Optional[EpisodeTables] = None,
+                  layout: Optional[FrameLayout] = None) -> dict[str, np.ndarray]:
     """The FCrP training sample for flow state ``f`` and a random current state t.
 
     With ``fcfg.fixed_offset >= 0`` (the DP3 baseline) t = f + fixed_offset always, ``f`` being
-    clamped into the episode so that t exists."""
+    clamped into the episode so that t exists. ``layout``: as ``flow_sample``."""
     tab = (tables or EpisodeTables(reader, 0)).get(info)
     n = info.n_frames
     if fcfg.fixed_offset >= 0:
@@ -269,9 +290,7 @@ def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
         lo, hi = max(f, 1), min(f + fcfg.max_offset - 1, n - 1)
         t = int(rng.integers(lo, hi + 1))
     states = np.array([f, t - 1, t], np.int32)
-    pts = reader.read_frames(info, "points", states)
-    pmask = reader.read_frames(info, "points_mask", states)
-    pts, pmask = fit_points(pts, pmask, dcfg.n_points, rng)
+    cloud = _clouds(reader, info, states, dcfg.n_points, rng, layout)
     if flow_key:
         start, flow, fmask = _predicted_flow(reader, info, tab, f, flow_key, qcfg.max_queries,
                                              dcfg.horizon)
@@ -279,7 +298,7 @@ def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
         start, flow, fmask = _truth_flow(tab, f, n, rng, dcfg, qcfg)
     act_frames = f + np.arange(fcfg.horizon)
     return {
-        "points": pts, "points_mask": pmask, "proprio": tab.proprio[states],
+        **cloud, "proprio": tab.proprio[states],
         "flow_start": start.astype(np.float32), "flow": flow.astype(np.float32),
         "flow_mask": fmask,
         "action": tab.action[np.minimum(act_frames, n - 1)], "action_mask": act_frames <= n - 1,
