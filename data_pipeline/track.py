@@ -162,13 +162,3 @@ def fill_gaps(xyz: np.ndarray, visible: np.ndarray, max_gap: int) -> tuple[np.nd
     hold = np.where((has_prev | has_next)[..., None], hold, 0.0)
     out = np.where(visible[..., None], xyz, np.where(filled[..., None], a + frac * (b - a), hold))
     return out.astype(np.float32), visible | filled, filled
-
-
-def trajectory_width(xyz: np.ndarray, visible: np.ndarray) -> np.ndarray:
-    """(M,) max pairwise distance between a track's visible positions (metres); 0 if < 2 visible."""
-    width = np.zeros(len(xyz), np.float32)
-    for t in range(xyz.shape[1]):
-        d = np.linalg.norm(xyz - xyz[:, t:t + 1], axis=-1)
-        d = np.where(visible & visible[:, t:t + 1], d, 0.0)
-        width = np.maximum(width, d.max(axis=1))
-    return width

@@ -29,8 +29,9 @@ def trajectory_width(track: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
 
 
 def moving_tracks(tracks: jnp.ndarray, valid: jnp.ndarray, threshold: float) -> jnp.ndarray:
-    """(M, T+1, 3), (M, T+1) -> (M,) bool: trajectory width above ``threshold`` metres."""
-    return jax.vmap(trajectory_width)(tracks, valid) > threshold
+    """(M, T+1, 3), (M, T+1) -> (M,) bool: trajectory width at or above ``threshold`` metres
+    (static = below it, as in ``data.track_motion``)."""
+    return jax.vmap(trajectory_width)(tracks, valid) >= threshold
 
 
 def _rank_within(category: jnp.ndarray, u: jnp.ndarray) -> jnp.ndarray:

@@ -94,3 +94,22 @@ def test_displacement_sums_match_numpy():
     np.testing.assert_allclose(out["ade_cm"], 100 * err[valid].mean(), rtol=1e-5)
     none = flow.ade_fde(flow.displacement_sums(pred, target, np.zeros_like(valid)))
     assert float(none["ade_m"]) == 0.0 and float(none["fde_m"]) == 0.0
+
+
+def test_moving_static_split_agrees_at_the_threshold():
+    """jax (synthetic path) and numpy (store loaders) classify the same tracks the same way,
+    including a width exactly at the threshold (moving) and just below it (static)."""
+    from sfcrp_jax.data.track_motion import (MOVING, STATIC, static_tracks, trajectory_width,
+                                             window_motion)
+
+    thr = 0.5  # exactly representable: widths 0.5 and 0.25 are exact in float32
+    tracks = np.zeros((3, 4, 3), np.float32)
+    tracks[0, 2, 0] = 0.5    # width == threshold
+    tracks[1, 3, 1] = 0.25   # below
+    tracks[2, 1, 2] = 0.75   # above
+    vis = np.ones((3, 4), bool)
+    np.testing.assert_array_equal(trajectory_width(tracks, vis), [0.5, 0.25, 0.75])
+    moving_jax = np.asarray(flow.moving_tracks(jnp.asarray(tracks), jnp.asarray(vis), thr))
+    np.testing.assert_array_equal(moving_jax, [True, False, True])
+    np.testing.assert_array_equal(~static_tracks(tracks, thr), moving_jax)
+    assert window_motion(tracks, 3, 1, thr)[:, 0].tolist() == [MOVING, STATIC, MOVING]

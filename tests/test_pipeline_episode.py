@@ -17,7 +17,7 @@ import pytest
 
 from data_pipeline.preprocess import episode_tracks, preprocess_directory, preprocess_episode, stored_recordings
 from data_pipeline.recording import RecordingError, load_recording
-from data_pipeline.track import trajectory_width
+from sfcrp_jax.data.track_motion import trajectory_width
 from sfcrp_jax import cli
 from sfcrp_jax.config import DataConfig, PipelineConfig
 from sfcrp_jax.data.store import DatasetReader, DatasetWriter
@@ -175,7 +175,7 @@ def test_tracks_match_the_rendered_motion(scene, stored):
     # Moving/static split by trajectory width against the truth (box = moving). LK windows that
     # straddle the box silhouette drag table points along, so the exact match is required away from it.
     full = always & ep.track_visible.all(axis=1)
-    moving = trajectory_width(ep.tracks, ep.track_visible) > DataConfig().static_threshold
+    moving = trajectory_width(ep.tracks, ep.track_visible) >= DataConfig().static_threshold
     assert (moving[full] == on[full]).mean() > 0.97
     edge_dist = np.full(len(on), np.inf)
     for t in range(T):

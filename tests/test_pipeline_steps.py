@@ -12,7 +12,8 @@ import pytest
 from data_pipeline.backproject import backproject, in_box, pixel_rays
 from data_pipeline.recording import RecordingError
 from data_pipeline.segment import box_from_mask, detect_apriltags, grabcut, segment_video
-from data_pipeline.track import fill_gaps, grid_pixels, lift_tracks, lk_track, load_tracks, trajectory_width
+from data_pipeline.track import fill_gaps, grid_pixels, lift_tracks, lk_track, load_tracks
+from sfcrp_jax.data.track_motion import trajectory_width
 from data_pipeline.voxel import sample_fixed, statistical_outliers, voxel_downsample
 from sfcrp_jax.config import PipelineConfig
 

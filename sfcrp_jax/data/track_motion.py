@@ -2,7 +2,8 @@
 
 The width of a trajectory is the largest distance between two of its points over the horizon
 window (the paper's noise-robust motion statistic); a track is static when its width is below
-DataConfig.static_threshold. The window at flow-state frame f holds frames f, f+s, ..., f+T*s
+DataConfig.static_threshold and moving otherwise (width >= threshold, here, in ``flow`` and in
+``data_pipeline``). The window at flow-state frame f holds frames f, f+s, ..., f+T*s
 that lie inside the episode (later ones would repeat the last frame, which leaves the width
 unchanged).
 
@@ -15,6 +16,17 @@ from __future__ import annotations
 import numpy as np
 
 STATIC, MOVING, UNSURE = 0, 1, 2
+
+
+def trajectory_width(tracks: np.ndarray, visible: np.ndarray | None = None) -> np.ndarray:
+    """(M, W, 3), (M, W) bool or None -> (M,) float32: largest distance (m) between two visible
+    points of each track; 0 with fewer than two. ``flow.trajectory_width`` is its jax twin."""
+    vis = np.ones(tracks.shape[:2], bool) if visible is None else np.asarray(visible, bool)
+    width = np.zeros(len(tracks), np.float32)
+    for t in range(tracks.shape[1]):  # W passes of (M, W): no (M, W, W) buffer
+        d = np.linalg.norm(tracks - tracks[:, t:t + 1], axis=-1)
+        width = np.maximum(width, np.where(vis & vis[:, t:t + 1], d, 0.0).max(axis=1))
+    return width
 
 
 def static_tracks(tracks: np.ndarray, threshold: float) -> np.ndarray:
