@@ -21,9 +21,10 @@ _FAR = jnp.float32(1e30)
 
 def _sqdist(a: Array, b: Array) -> Array:
     """(A, 3), (B, 3) -> (A, B) squared distances, computed exactly (no |a|^2 - 2ab + |b|^2
-    cancellation; XLA fuses the broadcast into the reduction)."""
-    d = a[:, None, :] - b[None, :, :]
-    return jnp.sum(d * d, axis=-1)
+    cancellation) and element-wise (no reduction over xyz), so XLA can fuse it into a consumer
+    reduction without materialising the (A, B) array."""
+    d = [a[:, None, c] - b[None, :, c] for c in range(3)]
+    return d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
 
 
 @partial(jax.jit, static_argnames=("n",))
@@ -68,32 +69,125 @@ def farthest_point_sample(
     return idx, valid
 
 
-@partial(jax.jit, static_argnames=("k",))
-def knn(queries: Array, points: Array, mask: Array, k: int) -> tuple[Array, Array, Array]:
-    """k nearest valid neighbours of each query.
+KNN_METHODS = ("fused_min", "fused_lex", "rounds", "top_k")
+# Per backend, the fastest for SFCr's grouping (256 queries x 4096 points, k = 32), measured
+# with benchmarks/knn_variants.py (the dev CPU: fused_min ~3x faster than rounds; the GPU entry
+# awaits the H100 run). All methods give identical results, so this is purely a speed choice.
+KNN_DEFAULT = {"cpu": "fused_min", "gpu": "fused_min"}
 
-    Args:
-      queries: (Q, 3); points: (N, 3+) (xyz used); mask: (N,) bool; k: static, k <= N.
-    Returns:
-      idx (Q, k) int32 sorted by distance, sqdist (Q, k), valid (Q, k) bool. With fewer than k
-      valid points the surplus entries are invalid, repeat the nearest index and have sqdist 0.
+
+def default_knn_method() -> str:
+    """The ``knn`` method used when none is given, for the default backend."""
+    return KNN_DEFAULT.get(jax.default_backend(), "fused_min")
+
+
+def _after_previous(prev, q: Array, p: Array, mask: Array, extra: tuple = ()):
+    """Distances (Q, N) (masked points at _FAR) and whether each point comes after the previous
+    pick ``prev = (sqdist (Q,), idx (Q,))`` in (distance, index) order.
+
+    The optimisation barrier ties the coordinates to the loop state (and to ``extra``), so XLA
+    can neither hoist the distances out of the loop as an invariant nor share one copy between
+    two reductions: either would materialise the (Q, N) array this exists to avoid.
     """
-    num = points.shape[0]
-    if k > num:
-        raise ValueError(f"knn: k={k} exceeds the number of points N={num}")
-    d2 = _sqdist(queries[:, :3].astype(jnp.float32), points[:, :3].astype(jnp.float32))
-    d2 = jnp.where(mask[None, :], d2, _FAR)
+    d_prev, i_prev, q, p, *extra = jax.lax.optimization_barrier((*prev, q, p, *extra))
+    d = jnp.where(mask[None, :], _sqdist(q, p), _FAR)
+    cols = jnp.arange(p.shape[0], dtype=jnp.int32)[None, :]
+    after = (d > d_prev[:, None]) | ((d == d_prev[:, None]) & (cols > i_prev[:, None]))
+    return d, cols, after, extra
+
+
+def _lex_min(a, b):
+    """Lexicographic minimum of (distance, index) pairs."""
+    (da, ia), (db, ib) = a, b
+    take_a = (da < db) | ((da == db) & (ia < ib))
+    return jnp.where(take_a, da, db), jnp.where(take_a, ia, ib)
+
+
+def _knn_fused(q: Array, p: Array, mask: Array, k: int, lex: bool) -> tuple[Array, Array]:
+    """k rounds, each taking the smallest (distance, index) after the previous pick, with the
+    distances recomputed from the coordinates inside every reduction, so nothing of size
+    (Q, N) is carried between rounds; where XLA fuses element-wise producers into reductions
+    (GPU; on CPU only the variadic one) each reduction is one pass over the (N, 3) points.
+
+    ``lex``: one variadic (distance, index) reduction per round; otherwise two plain ones
+    (the smallest eligible distance, then the lowest index at it), cheaper per element.
+    """
+    num = p.shape[0]
+
+    def pick(prev, _):
+        d, cols, after, _ = _after_previous(prev, q, p, mask)
+        if lex:
+            nxt = jax.lax.reduce((jnp.where(after, d, jnp.inf), jnp.where(after, cols, num)),
+                                 (jnp.float32(jnp.inf), jnp.int32(num)), _lex_min, (1,))
+            return nxt, nxt
+        d_next = jnp.min(jnp.where(after, d, jnp.inf), axis=1)
+        d, cols, after, (d_next,) = _after_previous(prev, q, p, mask, (d_next,))
+        i_next = jnp.min(jnp.where(after & (d == d_next[:, None]), cols, num), axis=1)
+        return (d_next, i_next), (d_next, i_next)
+
+    rows = q.shape[0]
+    start = (jnp.full((rows,), -jnp.inf, jnp.float32), jnp.full((rows,), -1, jnp.int32))
+    _, (sq, idx) = jax.lax.scan(pick, start, None, length=k)
+    return idx.T, sq.T
+
+
+def _knn_rounds(q: Array, p: Array, mask: Array, k: int) -> tuple[Array, Array]:
+    """k rounds of argmin + knock-out on the materialised (Q, N) distance matrix."""
+    d2 = jnp.where(mask[None, :], _sqdist(q, p), _FAR)
     rows = jnp.arange(d2.shape[0])
 
-    # k rounds of argmin + knock-out: on an H100 this beat lax.top_k by 1.2-1.4x at
-    # (B=64..256, 256 queries, 4096 points, k=32) (benchmarks/README.md), and on CPU by far more.
     def pick(dist, _):
         i = jnp.argmin(dist, axis=1)
         return dist.at[rows, i].set(jnp.inf), (i, dist[rows, i])
 
     _, (idx, sq) = jax.lax.scan(pick, d2, None, length=k)
-    idx, sq = idx.T, sq.T
-    valid = jnp.arange(k)[None, :] < jnp.sum(mask)
+    return idx.T, sq.T
+
+
+def _knn_top_k(q: Array, p: Array, mask: Array, k: int) -> tuple[Array, Array]:
+    """``lax.top_k`` of the negated (Q, N) distance matrix (ties: lower index first)."""
+    neg, idx = jax.lax.top_k(-jnp.where(mask[None, :], _sqdist(q, p), _FAR), k)
+    return idx, -neg
+
+
+_KNN_IMPLS = {"fused_min": partial(_knn_fused, lex=False),
+              "fused_lex": partial(_knn_fused, lex=True),
+              "rounds": _knn_rounds, "top_k": _knn_top_k}
+
+
+@partial(jax.jit, static_argnames=("k", "method"))
+def knn(
+    queries: Array, points: Array, mask: Array, k: int, method: Optional[str] = None
+) -> tuple[Array, Array, Array]:
+    """k nearest valid neighbours of each query.
+
+    Args:
+      queries: (Q, 3); points: (N, 3+) (xyz used); mask: (N,) bool; k: static, k <= N.
+      method: the algorithm, all with identical results: "fused_min" / "fused_lex" (k rounds
+        that recompute the distances from the coordinates, nothing of size (Q, N) stored; two
+        plain reductions or one (distance, index) reduction per round), "rounds" (k argmin
+        rounds over a materialised (Q, N) distance matrix) or "top_k" (``lax.top_k`` of that
+        matrix). Default: ``default_knn_method()``.
+    Returns:
+      idx (Q, k) int32 sorted by distance, ties by lower index; sqdist (Q, k) in m^2 (its
+      gradient flows to the coordinates, the selection is piecewise constant); valid (Q, k)
+      bool. With fewer than k valid points the surplus entries are invalid, repeat the nearest
+      index and have sqdist 0.
+    """
+    num = points.shape[0]
+    if k > num:
+        raise ValueError(f"knn: k={k} exceeds the number of points N={num}")
+    method = method or default_knn_method()
+    if method not in _KNN_IMPLS:
+        raise ValueError(f"knn: unknown method {method!r} (one of {', '.join(KNN_METHODS)})")
+    q = queries[:, :3].astype(jnp.float32)
+    p = points[:, :3].astype(jnp.float32)
+    idx, sq = _KNN_IMPLS[method](jax.lax.stop_gradient(q), jax.lax.stop_gradient(p), mask, k)
+    # value = the search's own sqdist (bit-identical across methods); gradient = that of the
+    # recomputed distance (the search itself is not differentiated, so it keeps no residuals)
+    redo = jnp.sum((q[:, None, :] - p[idx]) ** 2, axis=-1)
+    sq = sq + (redo - jax.lax.stop_gradient(redo))
+    valid = jnp.broadcast_to(jnp.arange(k)[None, :] < jnp.sum(mask), idx.shape)
     idx = jnp.where(valid, idx, idx[:, :1]).astype(jnp.int32)
     sq = jnp.where(valid, sq, 0.0)
     return idx, sq, valid
