@@ -14,6 +14,13 @@ UNet dims: "default" (256, 512, 1024) and "dp3" (512, 1024, 2048, ~255M params w
 Anchor (H100, torch eager, DP3, horizon 16, 2 obs steps, 512 points, 10 DDIM steps):
 68.7 ms/chunk at batch 1, 79.8 ms at batch 256, train step at batch 256 43.2 ms.
 
+Variants, looped over in one process (each row names them): --conv xla matmul (the UNet's
+convolutions: lax conv or im2col + matmul, FCrPConfig.conv_impl), --unroll 1 10 (lax.scan
+unroll of the sampler; act rows only, train rows carry unroll null). bf16 act rows use params
+cast to bf16 once before timing (params_dtype "bf16"; --no-precast: cast inside every call).
+--trace DIR profiles the smallest-batch act of the first --trace-configs configs into
+DIR/<config>/ and adds the kernel summary of benchmarks/trace_summary.py to that row.
+
   python benchmarks/fcrp.py                       # everything (GPU)
   python benchmarks/fcrp.py --modes dp3 --dims dp3  # the like-for-like rows only
   python benchmarks/fcrp.py --small               # quick CPU check with tiny sizes
@@ -22,18 +29,23 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
+import itertools
 import json
+import os
 import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import trace_summary
 
 from sfcrp_jax import normalizer as nz
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
+from sfcrp_jax.nn.conv1d import CONV_IMPLS
 from sfcrp_jax.nn.fcrp import FCrPNet
-from sfcrp_jax.policy import init_params, make_act_fn, make_loss_fn
+from sfcrp_jax.policy import inference_params, init_params, make_act_fn, make_loss_fn
 from sfcrp_jax.train.optim import make_optimizer
 from sfcrp_jax.train.state import create_train_state, make_train_step
 
@@ -41,13 +53,13 @@ DIMS = {"default": (256, 512, 1024), "dp3": (512, 1024, 2048)}
 ANCHOR_MS = {("act", 1): 68.7, ("act", 256): 79.8, ("train", 256): 43.2}
 
 
-def mode_config(mode: str, dims: str, bf16: bool, small: bool) -> tuple[FCrPConfig, dict]:
-    """(policy config, input sizes) of a benchmark mode."""
+def mode_config(mode: str, dims: str, small: bool) -> tuple[FCrPConfig, dict]:
+    """(policy config, input sizes) of a benchmark mode (fp32, the config's conv impl)."""
     if mode == "fcrp":
-        cfg = FCrPConfig(down_dims=DIMS[dims], bf16=bf16)
+        cfg = FCrPConfig(down_dims=DIMS[dims])
         sizes = dict(n_points=4096, n_queries=128, flow_T=32)
     elif mode == "dp3":
-        cfg = FCrPConfig(down_dims=DIMS[dims], bf16=bf16, local_frame=False, use_flow=False,
+        cfg = FCrPConfig(down_dims=DIMS[dims], local_frame=False, use_flow=False,
                          n_obs_states=2, use_exec_mask=False, fixed_offset=1, horizon=16,
                          mask_point_cloud_p=0.0)
         sizes = dict(n_points=512, n_queries=1, flow_T=1)
@@ -99,58 +111,96 @@ def timed(fn, iters: int, warmup: int) -> dict:
     return {"ms": statistics.median(ts), "ms_min": min(ts)}
 
 
-def bench_config(mode, dims, bf16, args):
-    cfg, sizes = mode_config(mode, dims, bf16, args.small)
-    dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps, scan_unroll=args.unroll)
-    model = FCrPNet(cfg)
-    norm = norm_for(cfg)
-    params = jax.jit(lambda b, k: init_params(model, b, k, norm))(
-        raw_batch(1, cfg, sizes), jax.random.PRNGKey(0))
+def trace_act(fn, n_calls: int, log_dir: str) -> dict:
+    """``n_calls`` calls of a compiled ``fn`` under ``jax.profiler.trace(log_dir)``, then
+    the summary of ``trace_summary``."""
+    with jax.profiler.trace(log_dir, create_perfetto_trace=True):
+        for _ in range(n_calls):
+            jax.block_until_ready(fn())
+    s = trace_summary.summarize(log_dir, top=10, calls=n_calls)
+    return dict(trace_dir=log_dir, trace_source=s["source"], trace_calls=n_calls,
+                kernels_per_call=s["kernels_per_call"], busy_ms_per_call=s["busy_ms_per_call"],
+                wall_ms_per_call=s["wall_ms"] / n_calls, busy_pct_of_wall=s["busy_pct_of_wall"],
+                top=[dict(name=r["name"][:120], count=r["count"], total_ms=round(r["total_ms"], 3),
+                          pct=round(r["pct"], 1)) for r in s["top"]])
+
+
+def emit(row: dict, args) -> None:
+    anchor = ANCHOR_MS.get((row["case"], row["batch"]))
+    if (anchor is not None and row["mode"] == "dp3" and row["dims"] == list(DIMS["dp3"])
+            and not args.small):
+        row["anchor_ms"] = anchor
+        row["speedup_vs_anchor"] = round(anchor / row["ms"], 2)
+    print(json.dumps(row), flush=True)
+
+
+def bench_mode(mode: str, dims: str, args, traced: list) -> None:
+    """Every (dtype, conv impl, unroll) row of one mode and UNet size; the params are
+    initialised once (the same tree for every dtype and conv impl)."""
+    cfg0, sizes = mode_config(mode, dims, args.small)
+    norm = norm_for(cfg0)
+    params = jax.jit(lambda b, k: init_params(FCrPNet(cfg0), b, k, norm))(
+        raw_batch(1, cfg0, sizes), jax.random.PRNGKey(0))
     n_params = sum(x.size for x in jax.tree.leaves(params))
-    base = dict(mode=mode, dims=list(cfg.down_dims), dtype="bf16" if bf16 else "fp32",
-                horizon=cfg.horizon, obs_states=cfg.n_obs_states, n_points=sizes["n_points"],
-                params_M=round(n_params / 1e6, 2), ddim_steps=args.ddim_steps,
-                unroll=args.unroll,
-                device=jax.devices()[0].device_kind)
-    rows = []
-    if "act" in args.cases:
-        act = jax.jit(make_act_fn(model, dcfg))
-        for b in args.act_batches:
-            batch = raw_batch(b, cfg, sizes, seed=b)
-            key = jax.random.PRNGKey(1)
-            t0 = time.perf_counter()
-            jax.block_until_ready(act(params, norm, batch, key))
-            compile_s = time.perf_counter() - t0
-            res = timed(lambda: act(params, norm, batch, key), args.iters, args.warmup)
-            rows.append(dict(base, case="act", batch=b, compile_s=round(compile_s, 1), **res,
-                             chunks_per_s=b / res["ms"] * 1e3))
-    if "train" in args.cases:
-        ocfg = OptimConfig()
-        tx = make_optimizer(ocfg, 10_000)
-        step = jax.jit(make_train_step(make_loss_fn(model, dcfg, norm), tx, ema=ocfg),
-                       donate_argnums=0)
-        for b in args.train_batches:
-            batch = raw_batch(b, cfg, sizes, seed=b)
-            state = create_train_state(jax.tree.map(jnp.copy, params), tx, 0, use_ema=True)
-            t0 = time.perf_counter()
-            state, m = step(state, batch)
-            jax.block_until_ready(m["loss"])
-            compile_s = time.perf_counter() - t0
-            holder = [state]
+    act_batches = {b: raw_batch(b, cfg0, sizes, seed=b) for b in args.act_batches
+                   if "act" in args.cases}
+    for dt, conv in itertools.product(args.dtypes, args.conv):
+        cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv)
+        model = FCrPNet(cfg)
+        base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv,
+                    horizon=cfg.horizon, obs_states=cfg.n_obs_states, n_points=sizes["n_points"],
+                    params_M=round(n_params / 1e6, 2), ddim_steps=args.ddim_steps,
+                    device=jax.devices()[0].device_kind)
+        if "act" in args.cases:
+            # bf16: cast the float32 params once here, as a deployed policy would; the act
+            # function then reads 2-byte weights (with --no-precast it casts on every call)
+            act_params = (jax.jit(lambda p: inference_params(p, cfg))(params)
+                          if args.precast else params)
+            p_dtype = "bf16" if cfg.bf16 and args.precast else "fp32"
+            for unroll in args.unroll:
+                dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps, scan_unroll=unroll)
+                act = jax.jit(make_act_fn(model, dcfg))
+                for b, batch in act_batches.items():
+                    key = jax.random.PRNGKey(1)
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(act(act_params, norm, batch, key))
+                    compile_s = time.perf_counter() - t0
+                    call = functools.partial(act, act_params, norm, batch, key)
+                    res = timed(call, args.iters, args.warmup)
+                    row = dict(base, case="act", batch=b, unroll=unroll, params_dtype=p_dtype,
+                               compile_s=round(compile_s, 1), **res,
+                               chunks_per_s=b / res["ms"] * 1e3)
+                    if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
+                        tag = f"{mode}_{dims}_{dt}_{conv}_u{unroll}_b{b}"
+                        traced.append(tag)
+                        row.update(trace_act(call, args.trace_calls,
+                                             os.path.join(args.trace, tag)))
+                    emit(row, args)
+            del act_params
+        if "train" in args.cases:
+            ocfg = OptimConfig()
+            tx = make_optimizer(ocfg, 10_000)
+            dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps)
+            step = jax.jit(make_train_step(make_loss_fn(model, dcfg, norm), tx, ema=ocfg),
+                           donate_argnums=0)
+            for b in args.train_batches:
+                batch = raw_batch(b, cfg, sizes, seed=b)
+                state = create_train_state(jax.tree.map(jnp.copy, params), tx, 0, use_ema=True)
+                t0 = time.perf_counter()
+                state, m = step(state, batch)
+                jax.block_until_ready(m["loss"])
+                compile_s = time.perf_counter() - t0
+                holder = [state]
 
-            def one():
-                holder[0], m = step(holder[0], batch)
-                return m["loss"]
+                def one():
+                    holder[0], m = step(holder[0], batch)
+                    return m["loss"]
 
-            res = timed(one, args.iters, args.warmup)
-            rows.append(dict(base, case="train", batch=b, compile_s=round(compile_s, 1), **res))
-            del holder, state
-    for row in rows:
-        anchor = ANCHOR_MS.get((row["case"], row["batch"]))
-        if anchor is not None and mode == "dp3" and dims == "dp3" and not args.small:
-            row["anchor_ms"] = anchor
-            row["speedup_vs_anchor"] = round(anchor / row["ms"], 2)
-        print(json.dumps(row), flush=True)
+                res = timed(one, args.iters, args.warmup)
+                # the sampler's unroll plays no part in a train step
+                emit(dict(base, case="train", batch=b, unroll=None, params_dtype="fp32",
+                          compile_s=round(compile_s, 1), **res), args)
+                del holder, state, batch
 
 
 def main() -> None:
@@ -162,8 +212,17 @@ def main() -> None:
     p.add_argument("--act-batches", type=int, nargs="+", default=[1, 256, 1024])
     p.add_argument("--train-batches", type=int, nargs="+", default=[128, 256])
     p.add_argument("--ddim-steps", type=int, default=10)
-    p.add_argument("--unroll", type=int, default=1,
-                   help="lax.scan unroll of the sampler (= --ddim-steps: no device loop)")
+    p.add_argument("--conv", nargs="+", default=[FCrPConfig().conv_impl], choices=CONV_IMPLS,
+                   help="UNet convolution impls to compare (FCrPConfig.conv_impl)")
+    p.add_argument("--unroll", type=int, nargs="+", default=[DiffusionConfig().scan_unroll],
+                   help="lax.scan unrolls of the sampler to compare (= --ddim-steps: no loop)")
+    p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,
+                   help="bf16 act: cast params to bf16 once before timing (row: params_dtype)")
+    p.add_argument("--trace", metavar="DIR",
+                   help="profile the smallest-batch act of the first --trace-configs configs "
+                        "into DIR/<config> (jax.profiler.trace) and add its kernel summary")
+    p.add_argument("--trace-configs", type=int, default=1)
+    p.add_argument("--trace-calls", type=int, default=5, help="act calls in each trace")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--small", action="store_true", help="tiny sizes for a CPU check")
@@ -172,13 +231,11 @@ def main() -> None:
         args.act_batches = [min(b, 8) for b in args.act_batches][:2]
         args.train_batches = [min(b, 8) for b in args.train_batches][:1]
         args.iters, args.warmup = min(args.iters, 3), 1
+    traced: list = []
     for mode in args.modes:
         # the default UNet dims are only ours; DP3's mode is compared at DP3's dims
-        dims_list = args.dims if mode == "fcrp" else ["dp3"]
-        for dims in dims_list:
-            for dt in args.dtypes:
-                bench_config(mode, dims, dt == "bf16", args)
-
+        for dims in (args.dims if mode == "fcrp" else ["dp3"]):
+            bench_mode(mode, dims, args, traced)
 
 if __name__ == "__main__":
     main()
