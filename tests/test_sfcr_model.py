@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from sfcrp_jax.config import SFCrConfig
-from sfcrp_jax.nn.sfcr import (ROBOT_COLOUR, drop_robot_groups, group_cloud, init_sfcr,
-                               segment_cloud, sfcr_apply)
+from sfcrp_jax.nn.sfcr import (ROBOT_COLOUR, drop_robot_groups, group_cloud, group_indices,
+                               init_sfcr, segment_cloud, sfcr_apply, sfcr_offsets)
 
 CFG = SFCrConfig(n_groups=16, group_size=8, pointnet_dims=(16, 32), d_model=32, n_heads=4,
                  n_layers=2, mlp_ratio=2, horizon=4, n_tasks=3)
@@ -134,3 +134,28 @@ def test_bf16_compute_close_to_fp32(params):
     assert b.dtype == jnp.float32
     assert jax.tree.leaves(params)[0].dtype == jnp.float32
     np.testing.assert_allclose(b, a, atol=0.05 * float(jnp.abs(a).max()) + 1e-3)
+
+
+def test_precomputed_group_indices_give_the_same_output(params, apply):
+    """FPS + kNN computed outside (vmapped, once per cloud) and passed in: same offsets and
+    the same gradient w.r.t. the parameters, in training mode with the group drop."""
+    scenes = [make_scene(20 + i) for i in range(2)]
+    cloud, mask, q, qm = (np.stack(x) for x in zip(*scenes))
+    tasks, keys = np.array([0, 2]), jax.random.split(jax.random.PRNGKey(3), 2)
+    idx = jax.jit(jax.vmap(partial(group_indices, config=CFG)))(cloud, mask)
+
+    def loss(p, indices):
+        f = partial(sfcr_offsets, config=CFG, train=True)
+        if indices is None:
+            off = jax.vmap(lambda *a: f(p, *a[:-1], key=a[-1]))(cloud, mask, q, qm, tasks, keys)
+        else:
+            off = jax.vmap(lambda *a: f(p, *a[:-2], key=a[-2], indices=a[-1]))(
+                cloud, mask, q, qm, tasks, keys, indices)
+        return jnp.sum(jnp.abs(off)), off
+
+    (la, a), ga = jax.jit(jax.value_and_grad(loss, has_aux=True), static_argnums=1)(params, None)
+    (lb, b), gb = jax.jit(jax.value_and_grad(loss, has_aux=True))(params, idx)
+    close = partial(np.testing.assert_allclose, rtol=1e-5, atol=1e-6)
+    close(a, b)
+    jax.tree.map(close, ga, gb)
+    close(a[0], sfcr_offsets(params, *scenes[0], 0, config=CFG, train=True, key=keys[0]))

@@ -12,7 +12,7 @@ output of a valid query.
 """
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any, NamedTuple, Optional
 
 import flax.linen as nn
 import jax
@@ -42,8 +42,48 @@ def segment_cloud(cloud: jnp.ndarray, config: SFCrConfig) -> jnp.ndarray:
     return cloud.at[:, 6].set(0.0)
 
 
+class GroupIndices(NamedTuple):
+    """Which points form the group tokens of one cloud (FPS + kNN; integer, no gradient).
+
+    centre_idx (G,) int32 and centre_valid (G,) bool (FPS); nbr_idx (G, K) int32 and
+    nbr_valid (G, K) bool (kNN of each centre, false for invalid centres).
+    """
+
+    centre_idx: jnp.ndarray
+    centre_valid: jnp.ndarray
+    nbr_idx: jnp.ndarray
+    nbr_valid: jnp.ndarray
+
+
+def group_indices(cloud: jnp.ndarray, mask: jnp.ndarray, config: SFCrConfig) -> GroupIndices:
+    """FPS centres and their kNN groups of ``cloud (N, C)`` (xyz m first), ``mask (N,)``.
+
+    Depends on xyz and the mask only, so it can be computed once per cloud outside the
+    differentiated step (``SFCr(..., indices=)``) with the same result as inside.
+    """
+    xyz = cloud[:, :3]
+    idx, valid = geometry.farthest_point_sample(cloud, mask, config.n_groups)
+    nbr, _, nbr_valid = geometry.knn(xyz[idx], xyz, mask, config.group_size)
+    return GroupIndices(idx, valid, nbr, nbr_valid & valid[:, None])
+
+
+def gather_groups(cloud: jnp.ndarray, indices: GroupIndices):
+    """Group tokens' inputs from ``cloud (N, C)`` and its ``GroupIndices``.
+
+    Returns centres (G, 3) m, groups (G, K, C) with xyz relative to the centre, neighbour mask
+    (G, K), group valid (G,), robot fraction (G,) = share of valid neighbours flagged robot/hand.
+    Differentiable in ``cloud``.
+    """
+    centres = cloud[indices.centre_idx, :3]
+    groups = geometry.group(cloud, centres, indices.nbr_idx)
+    nbr_valid = indices.nbr_valid
+    flag = (groups[..., 6] > 0.5) & nbr_valid
+    robot_frac = jnp.sum(flag, -1) / jnp.maximum(jnp.sum(nbr_valid, -1), 1)
+    return centres, groups, nbr_valid, indices.centre_valid, robot_frac
+
+
 def group_cloud(cloud: jnp.ndarray, mask: jnp.ndarray, config: SFCrConfig):
-    """FPS + kNN grouping of one cloud.
+    """FPS + kNN grouping of one cloud: ``gather_groups(cloud, group_indices(...))``.
 
     Args:
       cloud: (N, C) points, xyz in metres first.
@@ -52,15 +92,7 @@ def group_cloud(cloud: jnp.ndarray, mask: jnp.ndarray, config: SFCrConfig):
       centres (G, 3) m, groups (G, K, C) with xyz relative to the centre, neighbour mask (G, K),
       group valid (G,), robot fraction (G,) = share of valid neighbours flagged robot/hand.
     """
-    xyz = cloud[:, :3]
-    idx, valid = geometry.farthest_point_sample(cloud, mask, config.n_groups)
-    centres = xyz[idx]
-    nbr, _, nbr_valid = geometry.knn(centres, xyz, mask, config.group_size)
-    nbr_valid = nbr_valid & valid[:, None]
-    groups = geometry.group(cloud, centres, nbr)
-    flag = (groups[..., 6] > 0.5) & nbr_valid
-    robot_frac = jnp.sum(flag, -1) / jnp.maximum(jnp.sum(nbr_valid, -1), 1)
-    return centres, groups, nbr_valid, valid, robot_frac
+    return gather_groups(cloud, group_indices(cloud, mask, config))
 
 
 def drop_robot_groups(key: jax.Array, valid: jnp.ndarray, robot_frac: jnp.ndarray,
@@ -104,8 +136,10 @@ class DecoderLayer(nn.Module):
 
 
 class SFCr(nn.Module):
-    """``__call__(cloud (N,7), mask (N,), queries (Q,3), qmask (Q,), task_id (), train)``
-    -> offsets (Q, T, 3) float32 in metres from each query's start; zeros for padded queries.
+    """``__call__(cloud (N,7), mask (N,), queries (Q,3), qmask (Q,), task_id (), train,
+    indices)`` -> offsets (Q, T, 3) float32 in metres from each query's start; zeros for
+    padded queries. ``indices``: precomputed ``group_indices(cloud, mask, config)`` (same
+    output, FPS + kNN skipped); None computes them here.
 
     In training with ``group_drop_p > 0`` it needs the ``"group_drop"`` rng.
     """
@@ -113,12 +147,15 @@ class SFCr(nn.Module):
     config: SFCrConfig
 
     @nn.compact
-    def __call__(self, cloud, mask, queries, qmask, task_id, train: bool = False):
+    def __call__(self, cloud, mask, queries, qmask, task_id, train: bool = False,
+                 indices: Optional[GroupIndices] = None):
         cfg = self.config
         dtype = compute_dtype(cfg)
         d = cfg.d_model
         cloud = segment_cloud(cloud.astype(jnp.float32), cfg)
-        centres, groups, nbr_valid, valid, robot_frac = group_cloud(cloud, mask, cfg)
+        if indices is None:
+            indices = group_indices(cloud, mask, cfg)
+        centres, groups, nbr_valid, valid, robot_frac = gather_groups(cloud, indices)
         keep = valid
         if train and cfg.group_drop_p > 0:
             keep = drop_robot_groups(self.make_rng("group_drop"), valid, robot_frac, cfg)
@@ -153,15 +190,18 @@ def init_sfcr(key: jax.Array, config: SFCrConfig, n_points: int, n_queries: int)
 
 
 def sfcr_offsets(params, cloud, mask, queries, qmask, task_id, *, config: SFCrConfig,
-                 train: bool = False, key: Optional[jax.Array] = None) -> jnp.ndarray:
-    """Predicted offsets ``(Q, T, 3)`` from each query start (m); zeros for padded queries."""
+                 train: bool = False, key: Optional[jax.Array] = None,
+                 indices: Optional[GroupIndices] = None) -> jnp.ndarray:
+    """Predicted offsets ``(Q, T, 3)`` from each query start (m); zeros for padded queries.
+    ``indices``: precomputed ``group_indices`` of the cloud (identical result, no FPS/kNN)."""
     rngs = {}
     if train and config.group_drop_p > 0:
         if key is None:
             raise ValueError("sfcr: train=True with group_drop_p > 0 needs an explicit PRNG key")
         rngs = {"group_drop": key}
     return SFCr(config).apply({"params": params}, cloud, mask, queries, qmask,
-                              jnp.asarray(task_id, jnp.int32), train=train, rngs=rngs)
+                              jnp.asarray(task_id, jnp.int32), train=train, indices=indices,
+                              rngs=rngs)
 
 
 def sfcr_apply(params, cloud, mask, queries, qmask, task_id, *, config: SFCrConfig,
