@@ -144,6 +144,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
     n_params = sum(x.size for x in jax.tree.leaves(params))
     act_batches = {b: raw_batch(b, cfg0, sizes, seed=b) for b in args.act_batches
                    if "act" in args.cases}
+    first_out: dict = {}  # (dtype, unroll, batch) -> (conv impl, actions) of the first impl
     for dt, conv in itertools.product(args.dtypes, args.conv):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv)
         model = FCrPNet(cfg)
@@ -163,18 +164,26 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                 for b, batch in act_batches.items():
                     key = jax.random.PRNGKey(1)
                     t0 = time.perf_counter()
-                    jax.block_until_ready(act(act_params, norm, batch, key))
+                    out = jax.block_until_ready(act(act_params, norm, batch, key))
                     compile_s = time.perf_counter() - t0
                     call = functools.partial(act, act_params, norm, batch, key)
                     res = timed(call, args.iters, args.warmup)
                     row = dict(base, case="act", batch=b, unroll=unroll, params_dtype=p_dtype,
                                compile_s=round(compile_s, 1), **res,
                                chunks_per_s=b / res["ms"] * 1e3)
+                    # same params, batch and key: the conv impls must give the same actions
+                    ref = first_out.setdefault((dt, unroll, b), (conv, np.asarray(out)))
+                    if ref[0] != conv:
+                        row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
+                            np.abs(np.asarray(out) - ref[1]).max())
                     if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
                         tag = f"{mode}_{dims}_{dt}_{conv}_u{unroll}_b{b}"
                         traced.append(tag)
-                        row.update(trace_act(call, args.trace_calls,
-                                             os.path.join(args.trace, tag)))
+                        try:  # a profiler failure (no CUPTI, ...) must not lose the row
+                            row.update(trace_act(call, args.trace_calls,
+                                                 os.path.join(args.trace, tag)))
+                        except Exception as e:  # noqa: BLE001
+                            row["trace_error"] = f"{type(e).__name__}: {e}"[:300]
                     emit(row, args)
             del act_params
         if "train" in args.cases:
