@@ -70,6 +70,9 @@ class DataConfig:
     device_frames: str = "auto"  # auto (on when it fits device_frames_max_mib) | on | off
     device_frames_max_mib: int = 4096  # size limit of the table (points + masks) per device
     device_frames_read_frames: int = 32  # frames per store read while building the table
+    # threads per process of a frame-row loader: its work holds the GIL (nothing to decode),
+    # so more threads only add contention
+    device_frames_read_threads: int = 1
 
 
 @dataclass(frozen=True)

@@ -279,8 +279,10 @@ def dataset_inputs(cfg: Config):
 
     reader = DatasetReader(cfg.data.path)
     layout = frame_layout(reader, cfg.data, "flow")
-    table = (read_frame_table(reader, layout, cfg.data.device_frames_read_frames)
-             if layout is not None else None)
+    table = None
+    if layout is not None:
+        print(f"sfcrp train-flow: {layout.describe()}", file=sys.stderr)
+        table = read_frame_table(reader, layout, cfg.data.device_frames_read_frames)
     batches = iter(flow_loader(reader, cfg.data, layout=layout))
     heldout = list(select_episodes(reader, cfg.data).heldout)
     tc = cfg.flow_train

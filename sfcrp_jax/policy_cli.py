@@ -22,8 +22,10 @@ def policy_data(cfg):
     key = flow_key(cfg)
     args = (reader, cfg.data, cfg.fcrp, cfg.query)
     layout = frame_layout(reader, cfg.data, "policy", flow_key=key)
-    table = (read_frame_table(reader, layout, cfg.data.device_frames_read_frames)
-             if layout is not None else None)
+    table = None
+    if layout is not None:
+        print(f"sfcrp train-policy: {layout.describe()}", file=sys.stderr)
+        table = read_frame_table(reader, layout, cfg.data.device_frames_read_frames)
     train = iter(policy_loader(*args, flow_key=key, layout=layout))
     fit = iter(policy_loader(*args, flow_key=key, seed=cfg.data.seed + 1, num_epochs=1,
                              num_workers=0))

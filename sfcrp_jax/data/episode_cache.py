@@ -5,7 +5,8 @@ sample gathers from them (a 33-frame track window is ~3 chunks to decode), while
 clouds are read frame by frame from the store. ``EpisodeTables`` keeps the decoded small arrays
 of recently used episodes, least recently used evicted past ``DataConfig.cache_mib`` (per
 process: each grain worker has its own), together with the per-frame motion class of every
-track (``track_motion.window_motion``) computed once per episode.
+track (``track_motion.window_motion``) and the per-frame visible-in-gripper-box mask of the
+policy's ground-truth flow, computed once per episode.
 """
 from __future__ import annotations
 
@@ -27,12 +28,13 @@ class EpisodeTable:
     proprio: Optional[np.ndarray]  # (T, 3, 3) f32
     action: Optional[np.ndarray]  # (T, A) f32
     motion: dict = field(default_factory=dict)  # (horizon, stride, threshold) -> (M, T) int8
+    in_box: dict = field(default_factory=dict)  # half extent -> (T, M) bool
     derived_frames: dict = field(default_factory=dict)  # derived key -> (F,) frames of its rows
 
     @property
     def nbytes(self) -> int:
         arrays = [self.tracks, self.visible, self.proprio, self.action, *self.motion.values(),
-                  *self.derived_frames.values()]
+                  *self.in_box.values(), *self.derived_frames.values()]
         return sum(a.nbytes for a in arrays if a is not None)
 
     def rows_of(self, reader: DatasetReader, info: EpisodeInfo, key: str) -> np.ndarray:
@@ -40,6 +42,16 @@ class EpisodeTable:
         if key not in self.derived_frames:
             self.derived_frames[key] = reader.read_derived(info, key, "frames")
         return self.derived_frames[key]
+
+    def visible_in_box(self, half_extent) -> np.ndarray:
+        """(T, M) bool: track visible at frame t and inside the box of ``half_extent`` (m)
+        around the gripper centre at t (robot episodes: needs proprio)."""
+        key = tuple(np.atleast_1d(half_extent).tolist())
+        if key not in self.in_box:
+            rel = np.abs(self.tracks - self.proprio[None, :, 0])  # (M, T, 3)
+            inside = np.all(rel <= half_extent, axis=-1) & self.visible
+            self.in_box[key] = np.ascontiguousarray(inside.T)
+        return self.in_box[key]
 
     def motion_class(self, horizon: int, stride: int, threshold: float) -> np.ndarray:
         key = (horizon, stride, threshold)

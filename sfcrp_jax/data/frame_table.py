@@ -11,7 +11,8 @@ Layout: the frames of the chosen episodes in episode order on one flat axis,
   points (F, N, 7) f32, points_mask (F, N) bool   N = DataConfig.n_points, zero padded
   row of (episode e, frame t) = offsets[e] + t    offsets (n_store_episodes,) int64, -1 = absent
 Padding equals ``samples.fit_points`` for stored clouds of at most N points; episodes with more
-points (random subsets per sample) keep the plain path.
+points (random subsets per sample) keep the plain path. Rows are global: with several JAX
+processes every process builds the whole table (it is replicated on every device anyway).
 """
 from __future__ import annotations
 
@@ -39,6 +40,10 @@ class FrameLayout:
     def nbytes(self) -> int:
         """Bytes of points (f32) + points_mask (bool) on each device."""
         return self.n_frames * self.n_points * (POINT_CHANNELS * 4 + 1)
+
+    def describe(self) -> str:
+        return (f"device frame table: {self.n_frames} frames x {self.n_points} points = "
+                f"{self.nbytes / 2**20:.1f} MiB")
 
     def rows(self, info: EpisodeInfo, frames) -> np.ndarray:
         """int32 table rows of ``frames`` (scalar or array) of episode ``info``."""
@@ -79,10 +84,12 @@ def plan_frame_table(reader: DatasetReader, episodes: Sequence[EpisodeInfo],
     mode = cfg.device_frames
     if mode not in MODES:
         raise ConfigError(f"data.device_frames must be one of {'|'.join(MODES)}, got {mode!r}")
-    if cfg.device_frames_max_mib < 0 or cfg.device_frames_read_frames < 1:
-        raise ConfigError("data.device_frames_max_mib must be >= 0 and "
-                          "data.device_frames_read_frames >= 1, got "
-                          f"{cfg.device_frames_max_mib} and {cfg.device_frames_read_frames}")
+    if (cfg.device_frames_max_mib < 0 or cfg.device_frames_read_frames < 1
+            or cfg.device_frames_read_threads < 0):
+        raise ConfigError("data.device_frames_max_mib and data.device_frames_read_threads must "
+                          "be >= 0 and data.device_frames_read_frames >= 1, got "
+                          f"{cfg.device_frames_max_mib}, {cfg.device_frames_read_threads} and "
+                          f"{cfg.device_frames_read_frames}")
     if mode == "off" or not episodes:
         return None
     wide = [e for e in episodes if e.n_points > cfg.n_points]

@@ -121,7 +121,7 @@ def _check_layout(rows: np.ndarray, layout: Optional[FrameLayout], what: str) ->
                          "table (build the layout with the loader's own arguments)")
 
 
-def _pipeline(rows: np.ndarray, transform, cfg: DataConfig, *, what: str,
+def _pipeline(rows: np.ndarray, transform, cfg: DataConfig, *, what: str, frame_rows: bool,
               batch_size: Optional[int], seed: Optional[int], num_workers: Optional[int],
               shard: Optional[tuple[int, int]], shuffle: bool,
               num_epochs: Optional[int]) -> grain.IterDataset:
@@ -142,7 +142,8 @@ def _pipeline(rows: np.ndarray, transform, cfg: DataConfig, *, what: str,
     ds = ds[index::count]
     local = batch // count
     it = ds.to_iter_dataset(grain.ReadOptions(
-        num_threads=cfg.read_threads, prefetch_buffer_size=local * cfg.prefetch_batches))
+        num_threads=cfg.device_frames_read_threads if frame_rows else cfg.read_threads,
+        prefetch_buffer_size=local * cfg.prefetch_batches))
     it = it.batch(local, drop_remainder=cfg.drop_remainder)
     if workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(
@@ -167,6 +168,7 @@ def flow_loader(store: str | os.PathLike | DatasetReader, cfg: DataConfig, *,
     rows = _rows(reader, cfg, "flow", episodes, None)
     _check_layout(rows, layout, "flow loader")
     return _pipeline(rows, _FlowTransform(reader, cfg, layout), cfg, what="flow loader",
+                     frame_rows=layout is not None,
                      batch_size=batch_size, seed=seed, num_workers=num_workers, shard=shard,
                      shuffle=shuffle, num_epochs=num_epochs)
 
@@ -190,6 +192,7 @@ def policy_loader(store: str | os.PathLike | DatasetReader, cfg: DataConfig,
     rows = _rows(reader, cfg, "policy", episodes, key)
     _check_layout(rows, layout, "policy loader")
     return _pipeline(rows, _PolicyTransform(reader, cfg, fcfg, qcfg, key or None, layout), cfg,
-                     what="policy loader", batch_size=batch_size, seed=seed,
+                     what="policy loader", frame_rows=layout is not None,
+                     batch_size=batch_size, seed=seed,
                      num_workers=num_workers, shard=shard, shuffle=shuffle,
                      num_epochs=num_epochs)

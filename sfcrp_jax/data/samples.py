@@ -136,6 +136,12 @@ def _clouds(reader: DatasetReader, info: EpisodeInfo, frames, n_points: int,
     return {"points": pts, "points_mask": pmask}
 
 
+def _displacements(traj: np.ndarray) -> np.ndarray:
+    """(Q, T+1, 3) positions -> (Q, T, 3) F_i - F_0 (explicit repeat: numpy's broadcast over
+    a length-1 axis with 3 channels is ~3x slower)."""
+    return traj[:, 1:] - np.repeat(traj[:, :1], traj.shape[1] - 1, axis=1)
+
+
 def _future_frames(f: int, n_frames: int, horizon: int, stride: int):
     frames = f + stride * np.arange(horizon + 1)
     return np.minimum(frames, n_frames - 1), frames <= n_frames - 1
@@ -145,12 +151,14 @@ def _rows(arr: np.ndarray, idx: np.ndarray, mask: np.ndarray,
           frames: Optional[np.ndarray] = None) -> np.ndarray:
     """``arr[idx]`` (or ``arr[idx][:, frames]``) where ``mask``, zeros elsewhere (idx may be
     anything where not mask)."""
-    if frames is None:
-        out = np.zeros((idx.size,) + arr.shape[1:], arr.dtype)
-        out[mask] = arr[idx[mask]]
-    else:
-        out = np.zeros((idx.size, frames.size) + arr.shape[2:], arr.dtype)
-        out[mask] = arr[idx[mask][:, None], frames[None]]
+    shape = (idx.size,) + (arr.shape[1:] if frames is None else (frames.size,) + arr.shape[2:])
+    if arr.shape[0] == 0 or not mask.any():
+        return np.zeros(shape, arr.dtype)
+    # whole rows first, then the frame axis: ~3x faster than one 2-D fancy index
+    out = arr[np.where(mask, idx, 0)]
+    if frames is not None:
+        out = np.take(out, frames, axis=1)
+    out[~mask] = 0
     return out
 
 
@@ -180,7 +188,7 @@ def flow_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random
     tmask = qmask[:, None] & in_range[None, 1:]
     if cfg.target_visible_only:
         tmask &= _rows(tab.visible, rows, qmask, frames[1:])
-    targets = np.where(tmask[..., None], traj[:, 1:] - traj[:, :1], 0.0).astype(np.float32)
+    targets = np.where(tmask[..., None], _displacements(traj), 0.0).astype(np.float32)
     robot = info.embodiment == "robot" and tab.proprio is not None
     return {
         **cloud,
@@ -264,12 +272,10 @@ def _truth_flow(tab: EpisodeTable, f: int, n_frames: int, rng: np.random.Generat
                 dcfg: DataConfig, qcfg: QueryConfig):
     q = qcfg.max_queries
     frames, _ = _future_frames(f, n_frames, dcfg.horizon, dcfg.frame_stride)
-    gripper = tab.proprio[f, 0]
-    inside = np.all(np.abs(tab.tracks[:, f] - gripper) <= qcfg.box_half_extent, axis=-1)
-    chosen = rng.permutation(np.flatnonzero(tab.visible[:, f] & inside))[:q]
+    chosen = rng.permutation(np.flatnonzero(tab.visible_in_box(qcfg.box_half_extent)[f]))[:q]
     mask = np.arange(q) < chosen.size
     traj = _rows(tab.tracks, np.pad(chosen, (0, q - chosen.size)), mask, frames)
-    return traj[:, 0], traj[:, 1:] - traj[:, :1], mask
+    return traj[:, 0], _displacements(traj), mask
 
 
 def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.random.Generator,
