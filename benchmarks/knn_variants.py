@@ -6,9 +6,10 @@ Variants: the three ``geometry.knn`` methods, which give identical results,
   top_k    ``lax.top_k`` of that matrix
 and, for reference, ``lax.approx_min_k`` of the matrix (recall target 1.0; not exact on ties).
 One JSON line per (variant, batch), with the device kind, the check that the exact methods
-agree with each other, and from the compiled HLO the largest array any while loop carries or
-writes per iteration (``loop_holds_qn``: one of size B x Q x N, i.e. the distance matrix is
-materialised in the loop on this backend).
+agree with each other, and from the compiled HLO whether a while loop carries
+(``loop_carries_qn``) or writes per iteration (``loop_writes_qn``) an array of B x Q x N
+elements, i.e. materialises the distance matrix on this backend (the fused methods should do
+neither where XLA fuses the distances into the reductions).
 
     python benchmarks/knn_variants.py                  # GPU: batches 64 and 256 (~1 min)
     python benchmarks/knn_variants.py --small          # CPU check: batch 2, 1024 points
@@ -37,25 +38,28 @@ def approx_min_k(q, p, m, k):
     return i, v
 
 
-def largest_loop_buffer(hlo: str) -> int:
-    """Elements of the largest array a compiled module's while loops carry or write per
-    iteration (outputs of top-level instructions in loop bodies; fused internals excluded)."""
+def loop_buffers(hlo: str) -> tuple[int, int]:
+    """(elements of the largest array any while loop of a compiled module carries in its
+    state, of the largest one its body writes per iteration): outputs of top-level body
+    instructions, fused internals excluded."""
+
+    def largest(text: str) -> int:
+        dims = re.findall(r"\w+\[([\d,]+)\]", text)
+        return max((math.prod(int(d) for d in ds.split(",")) for ds in dims), default=0)
+
     blocks = {}
     for block in re.split(r"\n(?=\S)", hlo):
         m = re.match(r"(?:ENTRY )?%(\S+) ", block)
         if m:
             blocks[m.group(1)] = block
-    lines = [ln for ln in hlo.splitlines() if " while(" in ln]
+    lines = hlo.splitlines()
+    carried = max((largest(ln.split(" while(")[0]) for ln in lines if " while(" in ln), default=0)
+    written = 0
     for body in re.findall(r"body=%([\w.\-]+)", hlo):
-        lines += blocks.get(body, "").splitlines()[1:]
-    big = 0
-    for ln in lines:
-        if " = " not in ln:
-            continue
-        lhs = ln.split(" = ", 1)[1].split("(", 1)[0] if " while(" not in ln else ln.split(" while(")[0]
-        for dims in re.findall(r"\w+\[([\d,]+)\]", lhs):
-            big = max(big, math.prod(int(d) for d in dims.split(",")))
-    return big
+        for ln in blocks.get(body, "").splitlines()[1:]:
+            if " = " in ln and "parameter(" not in ln and "get-tuple-element(" not in ln:
+                written = max(written, largest(ln.split(" = ", 1)[1].split("(", 1)[0]))
+    return carried, written
 
 
 def variants(k: int) -> dict:
@@ -84,21 +88,22 @@ def main() -> None:
         m = jax.random.uniform(jax.random.PRNGKey(1), (b, n)) < 0.95
         q = p[:, : args.n_queries]
         ref = None
+        qn = b * args.n_queries * n
         for name, f in variants(args.k).items():
             if args.variants and name not in args.variants:
                 continue
             fn = jax.jit(jax.vmap(f))
-            loop_buf = largest_loop_buffer(fn.lower(q, p, m).compile().as_text())
+            carried, written = loop_buffers(fn.lower(q, p, m).compile().as_text())
             ms = time_fn(fn, q, p, m, warmup=2, iters=iters)
             idx = np.asarray(fn(q, p, m)[0])
             same = None
             if name in geo.KNN_METHODS:
                 ref = idx if ref is None else ref
                 same = bool((idx == ref).all())
-            emit(bench="knn_variant", variant=name, default=name == geo.default_knn_method(), batch=b,
-                 n_points=n, n_queries=args.n_queries, k=args.k, ms=round(ms, 3),
-                 same_idx_as_first_exact=same, largest_loop_buffer=loop_buf,
-                 loop_holds_qn=loop_buf >= b * args.n_queries * n, device_kind=kind)
+            emit(bench="knn_variant", variant=name, default=name == geo.default_knn_method(),
+                 batch=b, n_points=n, n_queries=args.n_queries, k=args.k, ms=round(ms, 3),
+                 same_idx_as_first_exact=same, loop_carries_qn=carried >= qn,
+                 loop_writes_qn=written >= qn, device_kind=kind)
 
 
 if __name__ == "__main__":
