@@ -151,7 +151,8 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
         base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv,
                     horizon=cfg.horizon, obs_states=cfg.n_obs_states, n_points=sizes["n_points"],
                     params_M=round(n_params / 1e6, 2), ddim_steps=args.ddim_steps,
-                    device=jax.devices()[0].device_kind)
+                    device=jax.devices()[0].device_kind,
+                    xla_flags=os.environ.get("XLA_FLAGS", ""))
         if "act" in args.cases:
             # bf16: cast the float32 params once here, as a deployed policy would; the act
             # function then reads 2-byte weights (with --no-precast it casts on every call)
