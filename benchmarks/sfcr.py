@@ -51,8 +51,8 @@ from common import emit, time_fn  # noqa: E402
 from sfcrp_jax import flow, geometry  # noqa: E402
 from sfcrp_jax import flow_train as ft  # noqa: E402
 from sfcrp_jax.config import load_config, replace  # noqa: E402
-from sfcrp_jax.nn.sfcr import (group_cloud, group_indices, init_sfcr, sfcr_apply,  # noqa: E402
-                               sfcr_offsets)
+from sfcrp_jax.nn.sfcr import (group_cloud, group_indices, init_sfcr, knn_method,  # noqa: E402
+                               sfcr_apply, sfcr_offsets)
 from sfcrp_jax.train import sharding  # noqa: E402
 
 SMALL = ["sfcr.n_groups=32", "sfcr.group_size=16", "sfcr.pointnet_dims=[32,64]",
@@ -65,6 +65,11 @@ PERFETTO = "perfetto_trace.json.gz"
 
 def device_kind() -> str:
     return jax.devices()[0].device_kind
+
+
+def knn_used(cfg) -> str:
+    """The geometry.knn method the model's grouping runs with under ``cfg``."""
+    return knn_method(cfg.sfcr) or geometry.default_knn_method()
 
 
 def model_flops(cfg, n_queries: int) -> dict:
@@ -152,7 +157,7 @@ def bench_train(cfg, batch_size: int, bf16: bool, iters: int, peak: float,
          model_gflop_per_sample=flops["train"] / 1e9,
          xla_gflop_per_sample=None if cost is None else cost / batch_size / 1e9,
          achieved_tflops=achieved, bf16_peak_tflops=peak, fraction_of_peak=achieved / peak,
-         knn_method=geometry.default_knn_method(), compile_s=compile_s,
+         knn_method=knn_used(cfg), compile_s=compile_s,
          profile=None if profile is None else os.path.join(profile, PERFETTO),
          device_kind=device_kind())
     return {"ms": dt * 1e3, "compile_s": compile_s}
@@ -187,7 +192,7 @@ def bench_tokens(cfg, batch_size: int, iters: int):
     f, compile_s = compile_once(front_end_fns(cfg)["tokens"], *args)
     emit(bench="sfcr_tokens", batch=batch_size, n_points=cfg.data.n_points,
          n_groups=cfg.sfcr.n_groups, group_size=cfg.sfcr.group_size,
-         ms=time_fn(f, *args, iters=iters), knn_method=geometry.default_knn_method(),
+         ms=time_fn(f, *args, iters=iters), knn_method=knn_used(cfg),
          compile_s=compile_s, device_kind=device_kind())
 
 
@@ -234,7 +239,7 @@ def bench_ablation(cfg, batch_size: int, dtypes: list[str], iters: int, peak: fl
             emit(bench="sfcr_ablation", batch=batch_size, dtype=dt, part=name, **r,
                  pct_of_step=100 * r["ms"] / step["ms"],
                  achieved_tflops=None if flops is None else flops / (r["ms"] * 1e-3) / 1e12,
-                 knn_method=geometry.default_knn_method(), device_kind=device_kind())
+                 knn_method=knn_used(cfg), device_kind=device_kind())
 
         emit_part("train_step", step, 3 * fwd)
         for name, fn in front_end_fns(cfg).items():
@@ -267,7 +272,7 @@ def bench_infer(cfg, bf16: bool, n_clouds: int, n_queries: int, iters: int):
     flops = model_flops(cfg, n_queries)["forward"] * n_clouds
     emit(bench="sfcr_infer", clouds=n_clouds, n_queries=n_queries, bf16=bf16,
          n_points=cfg.data.n_points, ms=ms, clouds_per_s=n_clouds / (ms * 1e-3),
-         achieved_tflops=flops / (ms * 1e-3) / 1e12, knn_method=geometry.default_knn_method(),
+         achieved_tflops=flops / (ms * 1e-3) / 1e12, knn_method=knn_used(cfg),
          compile_s=compile_s, device_kind=device_kind())
 
 
@@ -285,8 +290,10 @@ def main() -> None:
     ap.add_argument("--dtypes", nargs="*", choices=tuple(DTYPES), default=list(DTYPES))
     ap.add_argument("--infer-clouds", type=int, nargs="*", default=None,
                     help="inference batch sizes (default 1 1024; small: 1 32)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="config overrides, e.g. sfcr.knn_method=fused_lex")
     args = ap.parse_args()
-    cfg = load_config(None, SMALL if args.small else [])
+    cfg = load_config(None, (SMALL if args.small else []) + args.set)
     batches = args.batches or ((4, 8) if args.small else (64, 256))
     n_mat = 1024 if args.small else 8192
     iters = 3 if args.small else args.iters

@@ -93,6 +93,9 @@ class SFCrConfig:
     group_drop_p: float = 0.5  # drop mostly-robot/hand group tokens in training; 0 for "w/o SG"
     robot_group_fraction: float = 0.5  # a group is "mostly robot/hand" above this fraction
     bf16: bool = False  # bfloat16 matmuls
+    # kNN grouping algorithm: "auto" (the backend's fastest, geometry.default_knn_method) or a
+    # geometry.KNN_METHODS name; all give identical groups
+    knn_method: str = "auto"
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sfcrp_jax.config import SFCrConfig
+from sfcrp_jax.config import ConfigError, SFCrConfig
 from sfcrp_jax.nn.sfcr import (ROBOT_COLOUR, drop_robot_groups, group_cloud, group_indices,
                                init_sfcr, segment_cloud, sfcr_apply, sfcr_offsets)
 
@@ -159,3 +159,15 @@ def test_precomputed_group_indices_give_the_same_output(params, apply):
     close(a, b)
     jax.tree.map(close, ga, gb)
     close(a[0], sfcr_offsets(params, *scenes[0], 0, config=CFG, train=True, key=keys[0]))
+
+
+def test_knn_method_config_gives_the_same_groups_and_is_checked():
+    cloud, mask, _, _ = make_scene(8)
+    base = group_indices(jnp.asarray(cloud), jnp.asarray(mask), CFG)
+    for method in ("rounds", "fused_lex"):
+        other = group_indices(jnp.asarray(cloud), jnp.asarray(mask),
+                              SFCrConfig(**{**CFG.__dict__, "knn_method": method}))
+        jax.tree.map(np.testing.assert_array_equal, base, other)
+    with pytest.raises(ConfigError, match="sfcr.knn_method"):
+        group_indices(jnp.asarray(cloud), jnp.asarray(mask),
+                      SFCrConfig(**{**CFG.__dict__, "knn_method": "sorted"}))

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from sfcrp_jax import geometry
-from sfcrp_jax.config import SFCrConfig
+from sfcrp_jax.config import ConfigError, SFCrConfig
 from sfcrp_jax.nn.pointnet import PointNet
 
 ROBOT_COLOUR = (1.0, 0.0, 1.0)  # the paper's recolouring of robot/hand points
@@ -63,8 +63,19 @@ def group_indices(cloud: jnp.ndarray, mask: jnp.ndarray, config: SFCrConfig) -> 
     """
     xyz = cloud[:, :3]
     idx, valid = geometry.farthest_point_sample(cloud, mask, config.n_groups)
-    nbr, _, nbr_valid = geometry.knn(xyz[idx], xyz, mask, config.group_size)
+    nbr, _, nbr_valid = geometry.knn(xyz[idx], xyz, mask, config.group_size,
+                                     method=knn_method(config))
     return GroupIndices(idx, valid, nbr, nbr_valid & valid[:, None])
+
+
+def knn_method(config: SFCrConfig) -> Optional[str]:
+    """``sfcr.knn_method`` as a ``geometry.knn`` method (None = the backend's default)."""
+    if config.knn_method == "auto":
+        return None
+    if config.knn_method not in geometry.KNN_METHODS:
+        raise ConfigError(f"sfcr.knn_method={config.knn_method!r}: expected 'auto' or one of "
+                          f"{', '.join(geometry.KNN_METHODS)}")
+    return config.knn_method
 
 
 def gather_groups(cloud: jnp.ndarray, indices: GroupIndices):
