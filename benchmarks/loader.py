@@ -9,9 +9,12 @@ Prints one JSON line per case. A CPU benchmark: run it on the host that feeds th
 device-resident frame table of the loader's episodes (``data.frame_table``; ``table_build_s`` to
 read it from the store, ``table_put_s`` to place it on ``jax.devices()[0]``) and the loader sends
 frame rows; ``gather_ms`` is the jitted on-device gather of one batch's clouds from the table.
+``--min-seconds S`` keeps timing each case for S seconds (worker processes buffer batches while
+the first one is awaited; fast cases need a few seconds to show the steady rate).
 
     python benchmarks/loader.py                 # 50 episodes, T=100, N=4096, M=1024, batch 256
     python benchmarks/loader.py --small         # quick check
+    python benchmarks/loader.py --workers 0,4,8,14 --frames-mode plain device --min-seconds 5
 """
 from __future__ import annotations
 
@@ -44,22 +47,28 @@ def build_store(path: str, episodes: int, frames: int, points: int, tracks: int,
     return time.perf_counter() - t0
 
 
-def time_case(make, batches: int) -> dict:
+def time_case(make, batches: int, min_seconds: float) -> dict:
+    """Times at least ``batches`` batches and ``min_seconds`` after the first batch (long
+    enough that batches the workers buffered meanwhile do not inflate the rate)."""
     t0 = time.perf_counter()
     it = iter(make())
     try:
         first = next(it)
         t1, c1 = time.perf_counter(), time.process_time()
-        for _ in range(batches):
+        n = 0
+        while n < batches or time.perf_counter() - t1 < min_seconds:
             next(it)
+            n += 1
         t2, c2 = time.perf_counter(), time.process_time()
+        batches = n
     finally:
         if hasattr(it, "close"):
             it.close()
     bsz = len(first["episode"])
     # CPU of this process (all its threads): with workers = 0 the whole per-sample cost, with
     # workers > 0 only what the consumer pays.
-    return {"first_batch_s": round(t1 - t0, 3), "batches_per_s": round(batches / (t2 - t1), 3),
+    return {"first_batch_s": round(t1 - t0, 3), "timed_batches": batches,
+            "batches_per_s": round(batches / (t2 - t1), 3),
             "samples_per_s": round(batches * bsz / (t2 - t1), 1),
             "main_cpu_ms_per_sample": round((c2 - c1) / (batches * bsz) * 1e3, 3),
             "bytes_per_batch": batch_nbytes(first), "bytes_per_sample": batch_nbytes(first) // bsz,
@@ -111,7 +120,9 @@ def main() -> None:
     p.add_argument("--points", type=int, default=4096)
     p.add_argument("--tracks", type=int, default=1024)
     p.add_argument("--batch", type=int, default=256)
-    p.add_argument("--batches", type=int, default=8, help="timed batches per case")
+    p.add_argument("--batches", type=int, default=8, help="timed batches per case (at least)")
+    p.add_argument("--min-seconds", type=float, default=0.0,
+                   help="time each case for at least this long (steady state with workers)")
     p.add_argument("--compressor", default=DataConfig().compressor, help="codec of a new store")
     p.add_argument("--workers", default="0,1,2")
     p.add_argument("--kinds", default="flow,policy")
@@ -164,7 +175,7 @@ def main() -> None:
                         make = lambda: policy_loader(  # noqa: E731
                             reader, cfg, fcfg, qcfg, num_workers=workers, shard=(0, 1),
                             layout=layout)
-                    case = time_case(make, args.batches)
+                    case = time_case(make, args.batches, args.min_seconds)
                     if frames is not None:
                         case["gather_ms"] = gather_ms(case.pop("example"), frames)
                     case.pop("example", None)
