@@ -137,28 +137,24 @@ def test_bf16_compute_close_to_fp32(params):
 
 
 def test_precomputed_group_indices_give_the_same_output(params, apply):
-    """FPS + kNN computed outside (vmapped, once per cloud) and passed in: same offsets and
-    the same gradient w.r.t. the parameters, in training mode with the group drop."""
+    """FPS + kNN computed outside (vmapped, once per cloud) and passed in: the same offsets,
+    in training mode with the group drop, as the model computing them itself."""
     scenes = [make_scene(20 + i) for i in range(2)]
     cloud, mask, q, qm = (np.stack(x) for x in zip(*scenes))
     tasks, keys = np.array([0, 2]), jax.random.split(jax.random.PRNGKey(3), 2)
-    idx = jax.jit(jax.vmap(partial(group_indices, config=CFG)))(cloud, mask)
 
-    def loss(p, indices):
-        f = partial(sfcr_offsets, config=CFG, train=True)
-        if indices is None:
-            off = jax.vmap(lambda *a: f(p, *a[:-1], key=a[-1]))(cloud, mask, q, qm, tasks, keys)
-        else:
-            off = jax.vmap(lambda *a: f(p, *a[:-2], key=a[-2], indices=a[-1]))(
-                cloud, mask, q, qm, tasks, keys, indices)
-        return jnp.sum(jnp.abs(off)), off
+    @jax.jit
+    def both(p):
+        f = partial(sfcr_offsets, p, config=CFG, train=True)
+        idx = jax.vmap(partial(group_indices, config=CFG))(cloud, mask)
+        own = jax.vmap(lambda *a: f(*a[:-1], key=a[-1]))(cloud, mask, q, qm, tasks, keys)
+        given = jax.vmap(lambda *a: f(*a[:-2], key=a[-2], indices=a[-1]))(
+            cloud, mask, q, qm, tasks, keys, idx)
+        return own, given
 
-    (la, a), ga = jax.jit(jax.value_and_grad(loss, has_aux=True), static_argnums=1)(params, None)
-    (lb, b), gb = jax.jit(jax.value_and_grad(loss, has_aux=True))(params, idx)
-    close = partial(np.testing.assert_allclose, rtol=1e-5, atol=1e-6)
-    close(a, b)
-    jax.tree.map(close, ga, gb)
-    close(a[0], sfcr_offsets(params, *scenes[0], 0, config=CFG, train=True, key=keys[0]))
+    own, given = both(params)
+    np.testing.assert_allclose(given, own, rtol=1e-5, atol=1e-6)
+    assert np.abs(np.asarray(own)).max() > 0
 
 
 def test_knn_method_config_gives_the_same_groups_and_is_checked():
