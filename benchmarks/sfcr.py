@@ -302,6 +302,7 @@ def main() -> None:
     peak = bench_matmul(n_mat, jnp.bfloat16, iters)
     emit(bench="matmul_peak", n=n_mat, bf16_tflops=peak,
          fp32_tflops=bench_matmul(n_mat, jnp.float32, iters), jax_version=jax.__version__,
+         xla_flags=os.environ.get("XLA_FLAGS"),
          device_kind=device_kind(), seconds=time.perf_counter() - t0)
     for b in batches if "tokens" in modes else ():
         bench_tokens(cfg, b, iters)

@@ -1,4 +1,4 @@
-"""The kNN methods of ``geometry.knn`` agree exactly, and the fused ones keep no (Q, N) loop state."""
+"""The kNN methods of geometry.knn agree exactly; the fused ones carry no (Q, N) loop state."""
 import re
 
 import jax
