@@ -96,6 +96,9 @@ class SFCrConfig:
     # kNN grouping algorithm: "auto" (the backend's fastest, geometry.default_knn_method) or a
     # geometry.KNN_METHODS name; all give identical groups
     knn_method: str = "auto"
+    # With data.device_frames: FPS + kNN of every frame-table cloud once at the start of
+    # training (the indices depend on xyz and mask only), not in every step.
+    precompute_groups: bool = True
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ import numpy as np
 
 from sfcrp_jax import flow
 from sfcrp_jax.config import Config, ConfigError, SFCrConfig
-from sfcrp_jax.nn.sfcr import init_sfcr, sfcr_offsets
+from sfcrp_jax.nn.sfcr import GroupIndices, group_indices, init_sfcr, sfcr_offsets
 from sfcrp_jax.train import sharding
 from sfcrp_jax.train.checkpoint import Checkpointer
 from sfcrp_jax.train.device_frames import DeviceFrames, jit_step_with_frames, put_frames
@@ -37,15 +37,28 @@ TRAIN_KEYS = ("points", "points_mask", "query_points", "query_mask", "targets", 
 
 # ----------------------------------------------------------------------------- loss
 def batched_offsets(params, batch, config: SFCrConfig, train: bool = False, key=None):
-    """(B,Nq,T,3) predicted offsets for a batch; one group-drop key per sample when training."""
-    keys = jax.random.split(key, batch["points"].shape[0]) if key is not None else None
-    fn = partial(sfcr_offsets, config=config, train=train)
+    """(B,Nq,T,3) predicted offsets for a batch; one group-drop key per sample when training.
+    A batch with ``groups`` (per-sample ``GroupIndices``, see ``frame_groups``) skips FPS/kNN."""
+    b = batch["points"].shape[0]
+    keys = jax.random.split(key, b) if key is not None else None
+    groups = batch.get("groups")
+
+    def one(cloud, mask, queries, qmask, task_id, k, indices):
+        return sfcr_offsets(params, cloud, mask, queries, qmask, task_id, config=config,
+                            train=train, key=k, indices=indices)
+
     args = (batch["points"], batch["points_mask"], batch["query_points"], batch["query_mask"],
-            batch["task_id"])
-    if keys is None:
-        return jax.vmap(fn, in_axes=(None, 0, 0, 0, 0, 0))(params, *args)
-    return jax.vmap(lambda *a: fn(*a[:-1], key=a[-1]),
-                    in_axes=(None, 0, 0, 0, 0, 0, 0))(params, *args, keys)
+            batch["task_id"], keys, groups)
+    return jax.vmap(one, in_axes=(0, 0, 0, 0, 0, None if keys is None else 0,
+                                  None if groups is None else 0))(*args)
+
+
+def frame_groups(frames: DeviceFrames, config: SFCrConfig, chunk: int = 256) -> GroupIndices:
+    """``GroupIndices`` (F-leading) of every cloud of the device frame table, computed once on
+    the device, ``chunk`` frames at a time (same values as inside the step)."""
+    fn = jax.jit(lambda p, m: jax.lax.map(lambda pm: group_indices(*pm, config), (p, m),
+                                          batch_size=chunk))
+    return fn(frames.points, frames.points_mask)
 
 
 def flow_loss(params, batch, key, *, config: SFCrConfig):
@@ -256,6 +269,8 @@ def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = No
     finally:
         ckpt.close()
     frames = put_frames(frame_table, mesh) if frame_table is not None else None
+    if frames is not None and cfg.sfcr.precompute_groups:
+        frames = frames._replace(groups=frame_groups(frames, cfg.sfcr))
     state, step = build_flow_training(cfg, mesh, frames)
     eval_fn = make_flow_eval(cfg, eval_samples, workdir) if eval_samples is not None else None
     return run_training(cfg=cfg.flow_train, workdir=workdir, state=state, step_fn=step,

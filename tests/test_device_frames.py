@@ -124,7 +124,8 @@ def test_training_on_frame_rows_is_identical(store, mesh):
     """The shared jitted step with the table as an argument (here SFCr's, the cheapest to
     compile; FCrP's goes through the same ``jit_step_with_frames``, end to end in
     test_policy_train) gives the plain path's losses and parameters exactly."""
-    from sfcrp_jax.flow_train import build_flow_training
+    from sfcrp_jax.flow_train import build_flow_training, frame_groups
+    from sfcrp_jax.nn.sfcr import group_indices
 
     cfg = load_config("default", [
         "sfcr.n_groups=8", "sfcr.group_size=8", "sfcr.pointnet_dims=[8,16]", "sfcr.d_model=16",
@@ -134,8 +135,13 @@ def test_training_on_frame_rows_is_identical(store, mesh):
     layout = frame_layout(store, cfg.data, "flow")
     assert layout is not None  # "auto": the table is tiny
     frames = put_frames(read_frame_table(store, layout, 4), mesh)
+    # sfcr.precompute_groups: FPS + kNN once per table frame, the same indices as in the step
+    grouped = frames._replace(groups=frame_groups(frames, cfg.sfcr, chunk=4))
+    direct = jax.vmap(lambda p, m: group_indices(p, m, cfg.sfcr))(frames.points,
+                                                                 frames.points_mask)
+    jax.tree.map(np.testing.assert_array_equal, grouped.groups, direct)
     runs = []
-    for lay, table in ((None, None), (layout, frames)):
+    for lay, table in ((None, None), (layout, frames), (layout, grouped)):
         batches = iter(flow_loader(store, cfg.data, shard=(0, 1), layout=lay))
         state, step = build_flow_training(cfg, mesh, table)
         state = sharding.replicate(state, mesh)
@@ -146,3 +152,6 @@ def test_training_on_frame_rows_is_identical(store, mesh):
         runs.append((losses, jax.device_get(state.params)))
     assert runs[0][0] == runs[1][0] and len(set(runs[0][0])) == 3
     jax.tree.map(np.testing.assert_array_equal, runs[0][1], runs[1][1])
+    np.testing.assert_allclose(runs[2][0], runs[0][0], rtol=1e-6)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
+                 runs[2][1], runs[0][1])

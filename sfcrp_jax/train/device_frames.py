@@ -8,7 +8,7 @@ compile, no table inside the HLO).
 """
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 from jax.sharding import Mesh
@@ -20,10 +20,13 @@ ROWS_KEY = "frame_rows"
 
 
 class DeviceFrames(NamedTuple):
-    """points (F, N, 7) float32 and points_mask (F, N) bool, replicated on every device."""
+    """points (F, N, 7) float32 and points_mask (F, N) bool, replicated on every device;
+    ``groups``: optional per-frame precomputed model inputs (a pytree of (F, ...) arrays, e.g.
+    SFCr's group indices), gathered with the clouds into ``batch["groups"]``."""
 
     points: jax.Array
     points_mask: jax.Array
+    groups: Optional[Any] = None
 
 
 def put_frames(table: FrameTable, mesh: Mesh) -> DeviceFrames:
@@ -42,6 +45,8 @@ def gather_frames(batch: dict, frames: DeviceFrames) -> dict:
     rows = batch[ROWS_KEY]
     out["points"] = frames.points[rows]
     out["points_mask"] = frames.points_mask[rows]
+    if frames.groups is not None:
+        out["groups"] = jax.tree.map(lambda a: a[rows], frames.groups)
     return out
 
 
