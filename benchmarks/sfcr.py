@@ -54,6 +54,7 @@ from sfcrp_jax.config import load_config, replace  # noqa: E402
 from sfcrp_jax.nn.sfcr import (group_cloud, group_indices, init_sfcr, knn_method,  # noqa: E402
                                sfcr_apply, sfcr_offsets)
 from sfcrp_jax.train import sharding  # noqa: E402
+from sfcrp_jax.train.device_frames import ROWS_KEY, DeviceFrames  # noqa: E402
 
 SMALL = ["sfcr.n_groups=32", "sfcr.group_size=16", "sfcr.pointnet_dims=[32,64]",
          "sfcr.d_model=64", "sfcr.n_heads=4", "sfcr.n_layers=2", "sfcr.horizon=8",
@@ -127,13 +128,21 @@ def bench_matmul(n: int, dtype, iters: int) -> float:
 
 
 def bench_train(cfg, batch_size: int, bf16: bool, iters: int, peak: float,
-                profile: str | None) -> dict:
-    """Emit the sfcr_train row; returns {"ms": per step, "compile_s"}."""
+                profile: str | None, pregrouped: bool = False) -> dict:
+    """Emit the sfcr_train row; returns {"ms": per step, "compile_s"}. ``pregrouped``: the
+    batch comes as frame rows of a device frame table whose group indices were computed once
+    (``sfcr.precompute_groups``, what ``train-flow`` does on a table that fits)."""
     cfg = replace(cfg, **{"sfcr.bf16": bf16, "data.batch_size": batch_size})
     mesh = sharding.make_mesh()
-    state, step = ft.build_flow_training(cfg, mesh)
+    host = random_batch(cfg, batch_size, cfg.data.n_queries)
+    frames = None
+    if pregrouped:
+        frames = DeviceFrames(jnp.asarray(host.pop("points")), jnp.asarray(host.pop("points_mask")))
+        frames = frames._replace(groups=ft.frame_groups(frames, cfg.sfcr))
+        host[ROWS_KEY] = np.arange(batch_size, dtype=np.int32)
+    state, step = ft.build_flow_training(cfg, mesh, frames)
     state = sharding.replicate(state, mesh)
-    batch = sharding.shard_batch(random_batch(cfg, batch_size, cfg.data.n_queries), mesh)
+    batch = sharding.shard_batch(host, mesh)
     compiled, compile_s = compile_once(step, state, batch)
     cost = xla_flops(compiled)
 
@@ -157,7 +166,7 @@ def bench_train(cfg, batch_size: int, bf16: bool, iters: int, peak: float,
          model_gflop_per_sample=flops["train"] / 1e9,
          xla_gflop_per_sample=None if cost is None else cost / batch_size / 1e9,
          achieved_tflops=achieved, bf16_peak_tflops=peak, fraction_of_peak=achieved / peak,
-         knn_method=knn_used(cfg), compile_s=compile_s,
+         knn_method=knn_used(cfg), compile_s=compile_s, pregrouped=pregrouped,
          profile=None if profile is None else os.path.join(profile, PERFETTO),
          device_kind=device_kind())
     return {"ms": dt * 1e3, "compile_s": compile_s}
@@ -242,6 +251,9 @@ def bench_ablation(cfg, batch_size: int, dtypes: list[str], iters: int, peak: fl
                  knn_method=knn_used(cfg), device_kind=device_kind())
 
         emit_part("train_step", step, 3 * fwd)
+        emit_part("train_step_pregrouped",
+                  bench_train(c, batch_size, DTYPES[dt], iters, peak, None, pregrouped=True),
+                  3 * fwd)
         for name, fn in front_end_fns(cfg).items():
             front[name] = front.get(name) or measure(fn, *pm)
             emit_part(name, front[name])
