@@ -26,7 +26,7 @@ from sfcrp_jax.config import Config, ConfigError, SFCrConfig
 from sfcrp_jax.nn.sfcr import GroupIndices, group_indices, init_sfcr, sfcr_offsets
 from sfcrp_jax.train import sharding
 from sfcrp_jax.train.checkpoint import Checkpointer
-from sfcrp_jax.train.device_frames import DeviceFrames, jit_step_with_frames, put_frames
+from sfcrp_jax.train.device_frames import DeviceFrames, jit_train_step, put_frames
 from sfcrp_jax.train.loop import NonFiniteLossError, run_training
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
 from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
@@ -83,9 +83,7 @@ def build_flow_training(cfg: Config, mesh, frames: Optional[DeviceFrames] = None
     state = create_train_state(params, tx, tc.seed + 1, use_ema=tc.ema)
     step = make_train_step(partial(flow_loss, config=cfg.sfcr), tx, lr_schedule(tc.optim, tc.steps),
                            ema=tc.optim if tc.ema else None)
-    if frames is not None:
-        return state, jit_step_with_frames(step, mesh, frames)
-    return state, sharding.jit_step(step, mesh)
+    return state, jit_train_step(step, mesh, frames)
 
 
 def check_flow_config(cfg: Config) -> None:
@@ -286,18 +284,13 @@ def dataset_inputs(cfg: Config):
     share of the global batch); evaluation uses ``eval_samples`` windows spread evenly over the
     held-out robot episodes (``selection.select_episodes``).
     """
-    from sfcrp_jax.data.frame_table import read_frame_table
-    from sfcrp_jax.data.loader import flow_loader, frame_layout
+    from sfcrp_jax.data.loader import flow_loader, training_frame_table
     from sfcrp_jax.data.samples import window_samples
     from sfcrp_jax.data.selection import select_episodes
     from sfcrp_jax.data.store import DatasetReader
 
     reader = DatasetReader(cfg.data.path)
-    layout = frame_layout(reader, cfg.data, "flow")
-    table = None
-    if layout is not None:
-        print(f"sfcrp train-flow: {layout.describe()}", file=sys.stderr)
-        table = read_frame_table(reader, layout, cfg.data.device_frames_read_frames)
+    layout, table = training_frame_table(reader, cfg.data, "flow", command="sfcrp train-flow")
     batches = iter(flow_loader(reader, cfg.data, layout=layout))
     heldout = list(select_episodes(reader, cfg.data).heldout)
     tc = cfg.flow_train

@@ -12,8 +12,7 @@ def policy_data(cfg):
     """
     import numpy as np
 
-    from sfcrp_jax.data.frame_table import read_frame_table
-    from sfcrp_jax.data.loader import frame_layout, policy_loader
+    from sfcrp_jax.data.loader import policy_loader, training_frame_table
     from sfcrp_jax.data.selection import select_episodes
     from sfcrp_jax.data.store import DatasetReader
     from sfcrp_jax.policy_train import flow_key
@@ -21,11 +20,8 @@ def policy_data(cfg):
     reader = DatasetReader(cfg.data.path)
     key = flow_key(cfg)
     args = (reader, cfg.data, cfg.fcrp, cfg.query)
-    layout = frame_layout(reader, cfg.data, "policy", flow_key=key)
-    table = None
-    if layout is not None:
-        print(f"sfcrp train-policy: {layout.describe()}", file=sys.stderr)
-        table = read_frame_table(reader, layout, cfg.data.device_frames_read_frames)
+    layout, table = training_frame_table(reader, cfg.data, "policy", flow_key=key,
+                                         command="sfcrp train-policy")
     train = iter(policy_loader(*args, flow_key=key, layout=layout))
     fit = iter(policy_loader(*args, flow_key=key, seed=cfg.data.seed + 1, num_epochs=1,
                              num_workers=0))

@@ -21,7 +21,7 @@ from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.policy import init_params, jitted_act_fn, make_loss_fn, observe
 from sfcrp_jax.policy_obs import relative_actions
 from sfcrp_jax.train import sharding
-from sfcrp_jax.train.device_frames import DeviceFrames, jit_step_with_frames, put_frames
+from sfcrp_jax.train.device_frames import DeviceFrames, jit_train_step, put_frames
 from sfcrp_jax.train.loop import run_training
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
 from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
@@ -126,9 +126,7 @@ def build_policy_training(cfg: Config, mesh, example_batch: dict, norm: nz.Norma
     state = create_train_state(params, tx, tc.seed + 1, use_ema=tc.ema)
     step = make_train_step(make_loss_fn(model, cfg.diffusion, norm), tx,
                            lr_schedule(tc.optim, tc.steps), ema=tc.optim if tc.ema else None)
-    if frames is not None:
-        return model, state, jit_step_with_frames(step, mesh, frames)
-    return model, state, sharding.jit_step(step, mesh)
+    return model, state, jit_train_step(step, mesh, frames)
 
 
 def eval_params(state: TrainState, cfg: Config):

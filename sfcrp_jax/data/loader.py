@@ -24,6 +24,7 @@ returns ``frame_rows`` instead of the clouds (same shuffle, randomness and itera
 from __future__ import annotations
 
 import os
+import sys
 from typing import Optional, Sequence
 
 import grain
@@ -31,13 +32,15 @@ import numpy as np
 
 from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
 from sfcrp_jax.data.episode_cache import EpisodeTables
-from sfcrp_jax.data.frame_table import FrameLayout, plan_frame_table
+from sfcrp_jax.data.frame_table import (FrameLayout, FrameTable, plan_frame_table,
+                                        read_frame_table)
 from sfcrp_jax.data.samples import (flow_index, flow_sample, policy_index, policy_sample,
                                     sample_nbytes)
 from sfcrp_jax.data.selection import select_episodes
 from sfcrp_jax.data.store import DatasetReader, EpisodeInfo
 
-__all__ = ["flow_loader", "policy_loader", "frame_layout", "process_shard", "batch_nbytes"]
+__all__ = ["flow_loader", "policy_loader", "frame_layout", "training_frame_table",
+           "process_shard", "batch_nbytes"]
 
 
 class _FlowTransform(grain.transforms.RandomMap):
@@ -112,10 +115,24 @@ def frame_layout(store: str | os.PathLike | DatasetReader, cfg: DataConfig, kind
     return plan_frame_table(reader, used, cfg)
 
 
+def training_frame_table(reader: DatasetReader, cfg: DataConfig, kind: str, *,
+                         flow_key: Optional[str] = None, command: str
+                         ) -> tuple[Optional[FrameLayout], Optional[FrameTable]]:
+    """(layout, host table) of the device frame table a training ``command`` ("sfcrp
+    train-flow", ...) uses for its "train" ``kind`` loader, or (None, None) for the plain path;
+    says its size on stderr."""
+    layout = frame_layout(reader, cfg, kind, flow_key=flow_key)
+    if layout is None:
+        return None, None
+    print(f"{command}: {layout.describe()}", file=sys.stderr)
+    return layout, read_frame_table(reader, layout, cfg.device_frames_read_frames)
+
+
 def _check_layout(rows: np.ndarray, layout: Optional[FrameLayout], what: str) -> None:
     if layout is None or not len(rows):
         return
-    missing = np.unique(rows[:, 0])[layout.offsets[np.unique(rows[:, 0])] < 0]
+    used = np.unique(rows[:, 0])
+    missing = used[layout.offsets[used] < 0]
     if missing.size:
         raise ValueError(f"{what}: episodes {missing.tolist()} are not in the device frame "
                          "table (build the layout with the loader's own arguments)")

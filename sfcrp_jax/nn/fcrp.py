@@ -18,8 +18,8 @@ from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 class FCrPNet(nn.Module):
     """Flow- and cropped-point-cloud-conditioned denoiser; switches from ``FCrPConfig``:
     ``use_point_cloud`` (w/o PC drops the point encoder), ``use_flow`` (DP3 baseline drops the
-    flow encoder), ``use_exec_mask`` (extra input channel), ``bf16`` (bfloat16 compute), ``conv_impl`` (how the
-    UNet's convolutions are computed; same params either way).
+    flow encoder), ``use_exec_mask`` (extra input channel), ``bf16`` (bfloat16 compute),
+    ``conv_impl`` (how the UNet's convolutions are computed; same params either way).
     """
 
     cfg: FCrPConfig

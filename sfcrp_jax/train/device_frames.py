@@ -14,7 +14,7 @@ import jax
 from jax.sharding import Mesh
 
 from sfcrp_jax.data.frame_table import FrameTable
-from sfcrp_jax.train.sharding import batch_sharded, replicated
+from sfcrp_jax.train.sharding import batch_sharded, jit_step, replicated
 
 ROWS_KEY = "frame_rows"
 
@@ -62,3 +62,11 @@ def jit_step_with_frames(step: Callable, mesh: Mesh, frames: DeviceFrames) -> Ca
         return jitted(state, batch, frames)
 
     return bound
+
+
+def jit_train_step(step: Callable, mesh: Mesh, frames: Optional[DeviceFrames] = None) -> Callable:
+    """``sharding.jit_step`` for plain batches, ``jit_step_with_frames`` when ``frames`` is
+    given (batches of frame rows)."""
+    if frames is None:
+        return jit_step(step, mesh)
+    return jit_step_with_frames(step, mesh, frames)
