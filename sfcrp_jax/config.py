@@ -341,6 +341,21 @@ class MainConfig:
 
 
 @dataclass(frozen=True)
+class EvalConfig:
+    """Closed-loop evaluation in MJX (``sfcrp eval-policy``, the main job's last stage): trials
+    of each (task, setting), batched environments per jitted call, success tables as the paper's."""
+
+    trials: int = 20  # trials per (task, setting), each with its own seed (the paper: 20)
+    batch_size: int = 256  # environments per jitted call; more trials run in several calls
+    episode_steps: int = -1  # control steps per trial; -1 = sim.episode_steps
+    seed: int = 0
+    tasks: Tuple[str, ...] = ()  # empty = the tasks of the robot demo jobs (else sim.task)
+    settings: Tuple[int, ...] = ()  # empty = every setting of each task
+    record: bool = False  # keep per-step actions and proprio of every trial in the output
+    workdir: str = "runs/eval"  # output directory of eval.json
+
+
+@dataclass(frozen=True)
 class Config:
     """Root config: every command reads the sections it needs."""
 
@@ -356,6 +371,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     main: MainConfig = field(default_factory=MainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
 
 # ----------------------------------------------------------------------------- loading
