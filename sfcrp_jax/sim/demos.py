@@ -126,13 +126,20 @@ class DemoGenerator:
         final, frames = self.env.batched_plan_rollout(self.cfg.sim.episode_steps)(states, plans)
         return final, frames, plans
 
+    def clouds(self, key: jax.Array, frames: Frame, d0) -> cloud.Cloud:
+        """Stored clouds (T, N, ...) of one episode's frames (leading axis T): the one place that
+        turns simulator poses into what a policy observes (the closed-loop evaluation observes
+        through it too). d0: any ``mjx.Data`` of the model (its poses are replaced)."""
+        return cloud.episode_clouds(self.cam, self.env.model, d0, frames.geom_xpos,
+                                    frames.geom_xmat, frames.xpos, frames.xquat,
+                                    self.cfg.data.n_points, key)
+
     def _observe(self, key: jax.Array, frames: Frame):
         """Clouds (T, N, ...) and Tracks of one episode's frames (leading axis T)."""
         cam, m, ccfg = self.cam, self.env.model, self.cfg.sim.camera
         d0 = self.env.reset(key, 0).data  # any data of the model: the poses are replaced
         k_cloud, k_tracks = jax.random.split(key)
-        clouds = cloud.episode_clouds(cam, m, d0, frames.geom_xpos, frames.geom_xmat, frames.xpos,
-                                      frames.xquat, self.cfg.data.n_points, k_cloud)
+        clouds = self.clouds(k_cloud, frames, d0)
         tr = tracks.episode_tracks(k_tracks, cam, m, d0, clouds, frames.xpos, frames.xquat,
                                    frames.geom_xpos, frames.geom_xmat, self.cfg.sim.n_tracks,
                                    ccfg.n_query_frames, ccfg.visibility_tol)

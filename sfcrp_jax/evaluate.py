@@ -1,0 +1,281 @@
+"""Batched closed-loop evaluation in MJX: E environments, camera -> cloud -> policy -> step, one jit.
+
+``ClosedLoop(gen, policy).compiled(n_steps)`` is one jitted function of ``(params, keys (E,),
+settings (E,))``: a vmapped reset, then ONE ``lax.scan`` over control steps of
+
+1. observe: each environment's cloud through ``DemoGenerator.clouds`` (the code path the stored
+   demonstrations went through, so a policy sees at evaluation what it was trained on) and its
+   proprio;
+2. act: a batched ``LoopPolicy`` over all E environments at once (the SFCrP agent of
+   ``agent.make_batched_agent_step`` runs its models only on their cadence, over the whole batch);
+3. ``jax.vmap(env.step)``.
+
+It returns an ``Outcome`` per environment (success, first stage, the steps they were first
+reached, the policy's per-step info, optionally actions and proprio). ``run_trials`` feeds any
+number of trials through the same compiled function in fixed-size batches (the last one padded,
+padded rows dropped); ``success_table`` turns the per-trial flags into the paper's Table II
+counts on the host (numpy).
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sfcrp_jax.agent import AgentObs, init_state, make_batched_agent_step, make_flow_fn, make_plan_fn
+from sfcrp_jax.config import Config
+from sfcrp_jax.sim import experts
+
+
+class LoopPolicy(NamedTuple):
+    """A batched policy over E environments. ``params`` (any pytree) is an argument of the
+    compiled loop, not a constant baked into it, so new checkpoints reuse the compilation.
+
+    init(params, states, obs, keys (E,)) -> carry (the reset env ``State`` batch and its
+    ``AgentObs`` batch); step(params, carry, obs, keys (E,)) -> (carry, actions (E, 4) absolute
+    effector target (m) + gripper command, info: dict of (E, ...) arrays, recorded per step).
+    """
+
+    init: Callable
+    step: Callable
+
+
+class Outcome(NamedTuple):
+    """Per environment (leading axis E; per-step fields (E, T, ...)).
+
+    success: solved after the last step; ever_success: solved at some step; first_stage: first
+    stage reached at some step (``State.lifted``); success_step / first_stage_step: control steps
+    taken when first reached (int32, -1 = never); info: the policy's per-step info; actions
+    (E, T, 4) and proprio (E, T, 3, 3) (m) of each step when recorded, else None.
+    """
+
+    success: jax.Array
+    ever_success: jax.Array
+    first_stage: jax.Array
+    success_step: jax.Array
+    first_stage_step: jax.Array
+    info: dict
+    actions: Optional[jax.Array] = None
+    proprio: Optional[jax.Array] = None
+
+
+# ----------------------------------------------------------------------------- policies
+def agent_policy(config: Config, task_id: int) -> LoopPolicy:
+    """The SFCrP agent (or the DP3 baseline: ``fcrp.use_flow=False``) as a ``LoopPolicy``;
+    params = ``agent_params(...)``. ``config``: the policy's config with the flow model's
+    ``sfcr``/``query`` sections (as ``SFCrPAgent.from_runs`` joins them)."""
+    f = config.fcrp
+
+    def init(params, states, obs, keys):
+        return jax.vmap(lambda o: init_state(o, task_id, config.query.max_queries,
+                                             config.sfcr.horizon, f))(obs)
+
+    def step(params, carry, obs, keys):
+        flow_fn = make_flow_fn(params["sfcr"], config) if f.use_flow else None
+        plan_fn = make_plan_fn(params["policy"], params["norm"], config)
+        return make_batched_agent_step(flow_fn, plan_fn, f)(carry, obs, keys)
+
+    return LoopPolicy(init, step)
+
+
+def agent_params(sfcr_params, policy_params, norm) -> dict:
+    """The ``params`` of ``agent_policy`` (sfcr_params may be None without flow)."""
+    return {"sfcr": sfcr_params, "policy": policy_params, "norm": norm}
+
+
+def expert_policy(env) -> LoopPolicy:
+    """The scripted expert of ``env`` in the loop (reference row, tests, benchmarks): carry =
+    (its plan from each reset state, steps taken); params unused (pass None)."""
+    profile = experts.expert_config(env.cfg, env.embodiment.name).profile
+
+    def init(params, states, obs, keys):
+        return jax.vmap(env.expert_plan)(keys, states), jnp.zeros_like(states.t)
+
+    def step(params, carry, obs, keys):
+        plans, t = carry
+        act = jax.vmap(lambda p, s: experts.plan_action(p, (s + 1) * env.dt, profile))(plans, t)
+        return (plans, t + 1), act, {}
+
+    return LoopPolicy(init, step)
+
+
+# ----------------------------------------------------------------------------- the loop
+class ClosedLoop:
+    """Closed-loop episodes of one (task, embodiment) scene under one ``LoopPolicy``.
+
+    gen: the ``sim.demos.DemoGenerator`` of the scene (its env, camera and ``data.n_points``:
+    the observation demos were stored with). render_chunk: environments observed at once
+    (``lax.map``; 0 = all E in one vmap) to bound the per-pixel ray buffers at large E.
+    """
+
+    def __init__(self, gen, policy: LoopPolicy, render_chunk: Optional[int] = None):
+        self.gen, self.env, self.policy = gen, gen.env, policy
+        chunk = gen.cfg.sim.camera.render_chunk if render_chunk is None else render_chunk
+        self.render_chunk = int(chunk)
+
+    def observe(self, states, keys: jax.Array) -> AgentObs:
+        """(E,) AgentObs: clouds (E, N, 7) world, masks (E, N), proprio (E, 3, 3) of ``states``.
+        keys (E,): each environment's cloud key (depth noise and subsampling)."""
+        env, gen = self.env, self.gen
+
+        def one(args):
+            state, key = args
+            frames = jax.tree.map(lambda x: x[None], env.frame(state, jnp.zeros((4,))))
+            c = gen.clouds(key, frames, state.data)
+            return c.points[0], c.mask[0]
+
+        xs = (states, keys)
+        if self.render_chunk > 0:
+            points, mask = jax.lax.map(one, xs, batch_size=self.render_chunk)
+        else:
+            points, mask = jax.vmap(one)(xs)
+        return AgentObs(cloud=points, mask=mask, proprio=states.proprio)
+
+    def episodes(self, params, keys: jax.Array, settings: jax.Array, n_steps: int,
+                 record: bool = False) -> Outcome:
+        """Reset E environments (keys (E,), settings (E,) int32) and run ``n_steps`` control
+        steps of observe -> policy -> step. Pure; jit via ``compiled``."""
+        env, policy = self.env, self.policy
+        split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
+        k_reset, k_init, k_loop = split[:, 0], split[:, 1], split[:, 2]
+        states = jax.vmap(env.reset)(k_reset, settings)
+        step_keys = jax.vmap(lambda k, t: jax.random.split(jax.random.fold_in(k, t)),
+                             in_axes=(0, None))  # (E, 2): observation, policy keys of step t
+        # the policy's init sees the observation of step 0 (same state, same key)
+        carry = policy.init(params, states, self.observe(states, step_keys(k_loop, 0)[:, 0]),
+                            k_init)
+        never = jnp.full(settings.shape, -1, jnp.int32)
+        rec0 = (states.success, never, never)
+
+        def body(c, t):
+            states, carry, (ever, s_step, f_step) = c
+            k = step_keys(k_loop, t)
+            obs = self.observe(states, k[:, 0])
+            carry, actions, info = policy.step(params, carry, obs, k[:, 1])
+            states = jax.vmap(env.step)(states, actions)
+            s_step = jnp.where((s_step < 0) & states.success, states.t, s_step)
+            f_step = jnp.where((f_step < 0) & states.lifted, states.t, f_step)
+            out = (info, actions, states.proprio) if record else (info,)
+            return (states, carry, (ever | states.success, s_step, f_step)), out
+
+        (states, _, (ever, s_step, f_step)), out = jax.lax.scan(
+            body, (states, carry, rec0), jnp.arange(n_steps))
+        per_env = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), out)
+        return Outcome(success=states.success, ever_success=ever, first_stage=states.lifted,
+                       success_step=s_step, first_stage_step=f_step, info=per_env[0],
+                       actions=per_env[1] if record else None,
+                       proprio=per_env[2] if record else None)
+
+    @functools.lru_cache(maxsize=None)
+    def compiled(self, n_steps: int, record: bool = False) -> Callable:
+        """jit(episodes): (params, keys (E,), settings (E,)) -> Outcome; compiled once per
+        (E, n_steps, record) and shared by every caller of this ClosedLoop."""
+        return jax.jit(functools.partial(self.episodes, n_steps=n_steps, record=record))
+
+
+# ----------------------------------------------------------------------------- trials
+def trial_keys(seed: int, task_id: int, settings: Sequence[int], trials: int):
+    """(keys (S*trials,), settings (S*trials,) int32, trial index (S*trials,)): trial j of
+    setting s has the key fold_in(fold_in(fold_in(PRNGKey(seed), task_id), s), j), so its
+    result does not depend on which other trials share its batch."""
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), task_id)
+    s = np.repeat(np.asarray(settings, np.int32), trials)
+    j = np.tile(np.arange(trials, dtype=np.int32), len(settings))
+    keys = jax.vmap(lambda a, b: jax.random.fold_in(jax.random.fold_in(base, a), b))(s, j)
+    return keys, s, j
+
+
+def run_trials(loop: ClosedLoop, params, keys: jax.Array, settings: np.ndarray, n_steps: int,
+               batch: int, record: bool = False, progress=None) -> dict:
+    """Every trial (keys (n,), settings (n,)) through ``loop.compiled(n_steps, record)`` in
+    ceil(n / batch) calls of batch ``min(batch, n)`` (the last call padded by repeating its
+    first trial); returns the ``Outcome`` fields as numpy arrays of the n real trials.
+    progress: optional callable(done_trials) after each call."""
+    n = len(settings)
+    if n == 0:
+        raise ValueError("run_trials: no trials")
+    b = max(1, min(int(batch), n))
+    fn = loop.compiled(int(n_steps), bool(record))
+    parts = []
+    for lo in range(0, n, b):
+        idx = np.arange(lo, lo + b)
+        real = idx < n
+        idx = np.where(real, idx, lo)
+        out = fn(params, keys[idx], jnp.asarray(np.asarray(settings)[idx], jnp.int32))
+        host = jax.tree.map(np.asarray, out._asdict())
+        parts.append(jax.tree.map(lambda x: x[real], host))
+        if progress is not None:
+            progress(int(real.sum()))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+
+
+def success_table(task: str, settings: np.ndarray, results: dict,
+                  seen_settings: Sequence[int]) -> list[dict]:
+    """Rows per setting of one task (numpy, host): trials, successes, success_rate, the paper's
+    parenthesised count (first stage reached but the task not solved), first_stage and its rate
+    (Open Drawer: handle hooked), ever_successes, mean_success_step over successes (or None)."""
+    settings = np.asarray(settings)
+    rows = []
+    for s in np.unique(settings):
+        m = settings == s
+        ok, first = results["success"][m], results["first_stage"][m]
+        steps = results["success_step"][m][results["ever_success"][m]]
+        n = int(m.sum())
+        rows.append({
+            "task": task, "setting": int(s), "seen": int(s) in set(seen_settings), "trials": n,
+            "successes": int(ok.sum()), "success_rate": float(ok.mean()),
+            "first_stage_failures": int((first & ~ok).sum()),
+            "first_stage": int(first.sum()), "first_stage_rate": float(first.mean()),
+            "ever_successes": int(results["ever_success"][m].sum()),
+            "mean_success_step": float(steps.mean()) if steps.size else None,
+        })
+    return rows
+
+
+def summarize(rows: list[dict]) -> dict:
+    """{"rows", "seen_success_rate", "unseen_success_rate"}: the averages of the rows' success
+    rates over settings with robot demonstrations and over the others (None where empty)."""
+    def mean(sel):
+        rates = [r["success_rate"] for r in rows if r["seen"] == sel]
+        return float(np.mean(rates)) if rates else None
+    return {"rows": rows, "seen_success_rate": mean(True), "unseen_success_rate": mean(False)}
+
+
+def format_table(table: dict) -> str:
+    """The table as text: ``successes/trials (+first-stage failures)`` per setting."""
+    lines = [f"{'task':<12} {'setting':>7} {'seen':>5} {'success':>14} {'rate %':>7} "
+             f"{'1st stage %':>11}"]
+    for r in table["rows"]:
+        cell = f"{r['successes']}/{r['trials']}"
+        if r["first_stage_failures"]:
+            cell += f" (+{r['first_stage_failures']})"
+        lines.append(f"{r['task']:<12} {r['setting']:>7} {'yes' if r['seen'] else 'no':>5} "
+                     f"{cell:>14} {100 * r['success_rate']:>7.2f} "
+                     f"{100 * r['first_stage_rate']:>11.2f}")
+    for name in ("seen", "unseen"):
+        v = table[f"{name}_success_rate"]
+        lines.append(f"{name} average success: " + ("-" if v is None else f"{100 * v:.2f} %"))
+    return "\n".join(lines)
+
+
+def random_agent_params(config: Config, key: jax.Array) -> dict:
+    """``agent_params`` of randomly initialised SFCr and FCrP at ``config``'s sizes with an
+    identity normaliser: the closed loop's cost without a trained model (benchmarks, tests)."""
+    from sfcrp_jax import normalizer as nz
+    from sfcrp_jax.nn.fcrp import FCrPNet
+    from sfcrp_jax.nn.sfcr import init_sfcr
+    from sfcrp_jax.policy import init_params
+
+    f, q = config.fcrp, config.query.max_queries
+    k_sfcr, k_fcrp = jax.random.split(key)
+    norm = nz.to_jax(nz.identity({"action": f.action_dim, "points": 3, "proprio": 3, "flow": 3}))
+    raw = {"points": jnp.zeros((1, 3, f.n_crop_points, 7)),
+           "points_mask": jnp.ones((1, 3, f.n_crop_points), bool),
+           "proprio": jnp.zeros((1, 3, 3, 3)), "flow_start": jnp.zeros((1, q, 3)),
+           "flow": jnp.zeros((1, q, config.sfcr.horizon, 3)), "flow_mask": jnp.ones((1, q), bool),
+           "offset": jnp.zeros((1,), jnp.int32)}
+    sfcr = init_sfcr(k_sfcr, config.sfcr, config.data.n_points, q) if f.use_flow else None
+    return agent_params(sfcr, init_params(FCrPNet(f), raw, k_fcrp, norm), norm)
