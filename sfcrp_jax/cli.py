@@ -22,6 +22,7 @@ COMMAND_MODULES: list[tuple[str, str]] = [
     ("predict-flows", "sfcrp_jax.predict_flows"),
     ("gen-demos", "sfcrp_jax.sim.demos"),
     ("main", "sfcrp_jax.main_job"),
+    ("eval-policy", "sfcrp_jax.eval_cli"),
 ]
 
 

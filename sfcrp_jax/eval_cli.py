@@ -1,0 +1,178 @@
+"""``sfcrp eval-policy POLICY_RUN [--flow-run FLOW_RUN] [--out DIR] [key=value ...]``.
+
+Closed-loop success rates of a trained agent in MJX (``sfcrp_jax.evaluate``): ``eval.trials``
+trials of every (task, setting), ``eval.batch_size`` environments per jitted call, the table of
+the paper's Table II (successes, first stage reached but failed, seen / unseen averages) printed
+and written with every trial's row and the resolved config to ``OUT/eval.json`` (atomically).
+The config is the policy run's ``config.yaml`` plus the overrides (e.g. ``eval.trials=5``); with
+flow, the flow run's ``sfcr``/``query`` sections join it as in ``SFCrPAgent.from_runs``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+from sfcrp_jax.config import Config, ConfigError, load_config, replace, to_dict
+
+
+def eval_tasks(cfg: Config) -> list[str]:
+    """``eval.tasks``, else the tasks of the robot demo jobs, else ``sim.task``."""
+    if cfg.eval.tasks:
+        return list(cfg.eval.tasks)
+    from sfcrp_jax.sim.demos import jobs_from_config
+
+    tasks = [j.task for j in jobs_from_config(cfg) if j.embodiment == "robot"]
+    return list(dict.fromkeys(tasks)) or [cfg.sim.task]
+
+
+def eval_settings(cfg: Config, task: str) -> tuple[int, ...]:
+    """``eval.settings`` (checked against the task) or every setting of ``task``."""
+    from sfcrp_jax.sim.tasks import get_task
+
+    n = get_task(task).n_settings
+    settings = tuple(cfg.eval.settings) or tuple(range(n))
+    bad = [s for s in settings if not 0 <= s < n]
+    if bad:
+        raise ConfigError(f"eval.settings {list(settings)}: task {task!r} has settings 0-{n - 1}")
+    return settings
+
+
+def _robot_episodes(cfg: Config):
+    """Robot episodes of the training store (``data.path``), or None when it is not readable."""
+    from sfcrp_jax.data.store import DatasetReader, StoreError
+
+    try:
+        return [e for e in DatasetReader(cfg.data.path).episodes if e.embodiment == "robot"]
+    except (StoreError, FileNotFoundError, OSError):
+        return None
+
+
+def seen_settings(cfg: Config, task: str, episodes) -> tuple[int, ...]:
+    """Settings of ``task`` the policy saw robot demonstrations of (from its store; the task's
+    robot-demo settings when the store is gone). Raises ConfigError when it saw none: the policy
+    was trained on another task."""
+    from sfcrp_jax.sim.tasks import get_task
+
+    if cfg.data.tasks and task not in cfg.data.tasks:
+        raise ConfigError(f"eval task {task!r}: the policy was trained on data.tasks="
+                          f"{list(cfg.data.tasks)}")
+    if episodes is None:
+        return tuple(get_task(task).robot_settings)
+    seen = {e.setting for e in episodes if e.task_name == task}
+    if cfg.data.robot_settings:
+        seen &= set(cfg.data.robot_settings)
+    if not seen:
+        trained = sorted({e.task_name for e in episodes})
+        raise ConfigError(f"eval task {task!r}: the policy's store {cfg.data.path} has no robot "
+                          f"episodes of it (trained on {trained})")
+    return tuple(sorted(seen))
+
+
+def load_agent(policy_run: str | Path, flow_run: Optional[str | Path],
+               overrides: Sequence[str] = ()):
+    """(config, agent params) of a ``train-policy`` run (+ ``train-flow`` run when the policy
+    uses flow); ``overrides`` apply to the policy run's config."""
+    from sfcrp_jax.evaluate import agent_params
+    from sfcrp_jax.policy_train import load_policy
+
+    policy_run = Path(policy_run)
+    if not (policy_run / "config.yaml").exists():
+        raise FileNotFoundError(f"{policy_run}: not a policy run directory (no config.yaml); "
+                                "pass the workdir of `sfcrp train-policy`")
+    cfg = load_config(str(policy_run / "config.yaml"), overrides)
+    _, policy_params, norm = load_policy(policy_run)
+    sfcr_params = None
+    if cfg.fcrp.use_flow:
+        if flow_run is None:
+            raise ConfigError(f"{policy_run}: the policy uses flow (fcrp.use_flow=true); pass the "
+                              "SFCr run with --flow-run")
+        from sfcrp_jax.predict_flows import load_flow_model
+
+        flow_cfg, sfcr_params, _ = load_flow_model(flow_run)
+        if flow_cfg.sfcr.horizon != cfg.data.horizon:
+            raise ConfigError(f"{flow_run}: sfcr.horizon={flow_cfg.sfcr.horizon} but the policy "
+                              f"{policy_run} was trained on flows of data.horizon={cfg.data.horizon}")
+        cfg = replace(cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query)
+    return cfg, agent_params(sfcr_params, policy_params, norm)
+
+
+def evaluate_agent(cfg: Config, params, progress: bool = True) -> dict:
+    """Closed-loop trials of the agent for every task of ``eval_tasks(cfg)``:
+    {"table": summarize(rows), "trials": per-trial rows, "episode_steps"}."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from sfcrp_jax import evaluate as ev
+    from sfcrp_jax.sim.demos import DemoGenerator
+    from sfcrp_jax.sim.tasks import get_task
+
+    e = cfg.eval
+    n_steps = e.episode_steps if e.episode_steps > 0 else cfg.sim.episode_steps
+    episodes = _robot_episodes(cfg)
+    plan = [(t, eval_settings(cfg, t), seen_settings(cfg, t, episodes)) for t in eval_tasks(cfg)]
+    rows, trials = [], []
+    bar = tqdm(total=sum(len(s) for _, s, _ in plan) * e.trials, desc="eval-policy",
+               disable=not progress, file=sys.stderr)
+    for task, settings, seen in plan:
+        task_id = get_task(task).task_id
+        loop = ev.ClosedLoop(DemoGenerator(cfg, task, "robot"), ev.agent_policy(cfg, task_id))
+        keys, s, j = ev.trial_keys(e.seed, task_id, settings, e.trials)
+        res = ev.run_trials(loop, params, keys, s, n_steps, e.batch_size, e.record, bar.update)
+        rows += ev.success_table(task, s, res, seen)
+        counts = {k: np.asarray(v).sum(axis=1) for k, v in res["info"].items()
+                  if np.asarray(v).dtype == bool}
+        for i in range(len(s)):
+            row = {"task": task, "setting": int(s[i]), "trial": int(j[i])}
+            row.update({k: res[k][i].item() for k in ("success", "ever_success", "first_stage",
+                                                       "success_step", "first_stage_step")})
+            row.update({f"n_{k}": int(v[i]) for k, v in counts.items()})
+            if e.record:
+                row.update(actions=res["actions"][i].tolist(), proprio=res["proprio"][i].tolist())
+            trials.append(row)
+    bar.close()
+    return {"table": ev.summarize(rows), "trials": trials, "episode_steps": n_steps}
+
+
+def evaluate_runs(policy_run, flow_run, out: Optional[str | Path] = None,
+                  overrides: Sequence[str] = (), progress: bool = True) -> dict:
+    """Load the runs, evaluate, write ``out/eval.json`` (default ``eval.workdir``; tmp +
+    rename); returns its content (with ``"path"``)."""
+    cfg, params = load_agent(policy_run, flow_run, overrides)
+    result = evaluate_agent(cfg, params, progress)
+    result.update(policy_run=str(policy_run), flow_run=None if flow_run is None else str(flow_run),
+                  config=to_dict(cfg))
+    out = Path(out or cfg.eval.workdir)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "eval.json.tmp"
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, out / "eval.json")
+    return {**result, "path": str(out / "eval.json")}
+
+
+def _run(args) -> int:
+    from sfcrp_jax.evaluate import format_table
+
+    try:
+        result = evaluate_runs(args.policy_run, args.flow_run, args.out, args.overrides,
+                               progress=not args.quiet)
+    except FileNotFoundError as e:
+        print(f"sfcrp eval-policy: {e}", file=sys.stderr)
+        return 2
+    print(format_table(result["table"]))
+    print(f"wrote {result['path']}", file=sys.stderr)
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval-policy", help="closed-loop success rates of a trained agent in MJX")
+    p.add_argument("policy_run", help="workdir of `sfcrp train-policy`")
+    p.add_argument("overrides", nargs="*", metavar="key.sub=value",
+                   help="config overrides on the policy run's config (e.g. eval.trials=5)")
+    p.add_argument("--flow-run", default=None, help="workdir of `sfcrp train-flow` (policies "
+                   "with flow)")
+    p.add_argument("--out", default=None, help="output directory (default eval.workdir)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
