@@ -61,3 +61,6 @@ policy_train:
   optim:
     lr: 2.0e-3
     warmup_steps: 20
+eval:
+  trials: 2  # per Pick Bowl setting #0-#6: 14 closed-loop trials, two jitted calls of 8
+  batch_size: 8

@@ -32,7 +32,10 @@ def eval_settings(cfg: Config, task: str) -> tuple[int, ...]:
     """``eval.settings`` (checked against the task) or every setting of ``task``."""
     from sfcrp_jax.sim.tasks import get_task
 
-    n = get_task(task).n_settings
+    try:
+        n = get_task(task).n_settings
+    except ValueError as e:
+        raise ConfigError(f"eval.tasks: {e}") from None
     settings = tuple(cfg.eval.settings) or tuple(range(n))
     bad = [s for s in settings if not 0 <= s < n]
     if bad:
@@ -71,20 +74,32 @@ def seen_settings(cfg: Config, task: str, episodes) -> tuple[int, ...]:
     return tuple(sorted(seen))
 
 
-def load_agent(policy_run: str | Path, flow_run: Optional[str | Path],
-               overrides: Sequence[str] = ()):
-    """(config, agent params) of a ``train-policy`` run (+ ``train-flow`` run when the policy
-    uses flow); ``overrides`` apply to the policy run's config."""
-    from sfcrp_jax.evaluate import agent_params
-    from sfcrp_jax.policy_train import load_policy
-
+def run_config(policy_run: str | Path, overrides: Sequence[str] = ()) -> Config:
+    """The policy run's ``config.yaml`` with ``overrides``."""
     policy_run = Path(policy_run)
     if not (policy_run / "config.yaml").exists():
         raise FileNotFoundError(f"{policy_run}: not a policy run directory (no config.yaml); "
                                 "pass the workdir of `sfcrp train-policy`")
-    cfg = load_config(str(policy_run / "config.yaml"), overrides)
-    _, policy_params, norm = load_policy(policy_run)
-    sfcr_params = None
+    return load_config(str(policy_run / "config.yaml"), overrides)
+
+
+def eval_plan(cfg: Config) -> list[tuple[str, tuple[int, ...], tuple[int, ...]]]:
+    """(task, settings to evaluate, seen settings) per task; checks them before any loading."""
+    episodes = _robot_episodes(cfg)
+    return [(t, eval_settings(cfg, t), seen_settings(cfg, t, episodes)) for t in eval_tasks(cfg)]
+
+
+def load_agent(policy_run: str | Path, flow_run: Optional[str | Path], cfg: Config):
+    """(config with the flow model's sfcr/query sections, agent params) of a ``train-policy``
+    run (+ the ``train-flow`` run when the policy uses flow); ``cfg``: ``run_config(...)``."""
+    from sfcrp_jax.evaluate import agent_params
+    from sfcrp_jax.policy_train import load_policy
+
+    policy_run = Path(policy_run)
+    ckpts = policy_run / "checkpoints"
+    if not ckpts.is_dir() or not any(ckpts.iterdir()):
+        raise FileNotFoundError(f"{ckpts}: no checkpoint (train the policy first)")
+    sfcr_params = flow_cfg = None
     if cfg.fcrp.use_flow:
         if flow_run is None:
             raise ConfigError(f"{policy_run}: the policy uses flow (fcrp.use_flow=true); pass the "
@@ -95,12 +110,14 @@ def load_agent(policy_run: str | Path, flow_run: Optional[str | Path],
         if flow_cfg.sfcr.horizon != cfg.data.horizon:
             raise ConfigError(f"{flow_run}: sfcr.horizon={flow_cfg.sfcr.horizon} but the policy "
                               f"{policy_run} was trained on flows of data.horizon={cfg.data.horizon}")
+    _, policy_params, norm = load_policy(policy_run)
+    if flow_cfg is not None:
         cfg = replace(cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query)
     return cfg, agent_params(sfcr_params, policy_params, norm)
 
 
-def evaluate_agent(cfg: Config, params, progress: bool = True) -> dict:
-    """Closed-loop trials of the agent for every task of ``eval_tasks(cfg)``:
+def evaluate_agent(cfg: Config, params, plan=None, progress: bool = True) -> dict:
+    """Closed-loop trials of the agent for every task of ``plan`` (default ``eval_plan(cfg)``):
     {"table": summarize(rows), "trials": per-trial rows, "episode_steps"}."""
     import numpy as np
     from tqdm import tqdm
@@ -111,8 +128,7 @@ def evaluate_agent(cfg: Config, params, progress: bool = True) -> dict:
 
     e = cfg.eval
     n_steps = e.episode_steps if e.episode_steps > 0 else cfg.sim.episode_steps
-    episodes = _robot_episodes(cfg)
-    plan = [(t, eval_settings(cfg, t), seen_settings(cfg, t, episodes)) for t in eval_tasks(cfg)]
+    plan = eval_plan(cfg) if plan is None else plan
     rows, trials = [], []
     bar = tqdm(total=sum(len(s) for _, s, _ in plan) * e.trials, desc="eval-policy",
                disable=not progress, file=sys.stderr)
@@ -140,8 +156,10 @@ def evaluate_runs(policy_run, flow_run, out: Optional[str | Path] = None,
                   overrides: Sequence[str] = (), progress: bool = True) -> dict:
     """Load the runs, evaluate, write ``out/eval.json`` (default ``eval.workdir``; tmp +
     rename); returns its content (with ``"path"``)."""
-    cfg, params = load_agent(policy_run, flow_run, overrides)
-    result = evaluate_agent(cfg, params, progress)
+    cfg = run_config(policy_run, overrides)
+    plan = eval_plan(cfg)
+    cfg, params = load_agent(policy_run, flow_run, cfg)
+    result = evaluate_agent(cfg, params, plan, progress)
     result.update(policy_run=str(policy_run), flow_run=None if flow_run is None else str(flow_run),
                   config=to_dict(cfg))
     out = Path(out or cfg.eval.workdir)

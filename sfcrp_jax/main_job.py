@@ -7,10 +7,11 @@ Stages, each the same code path as its own command and each with its own run dir
 2. ``flow/``    SFCr trained on robot + human episodes, ADE/FDE on held-out robot ones (``train-flow``)
 3. predicted flows of the trained SFCr stored in the dataset (``predict-flows``; PF)
 4. ``policy/``  FCrP trained on the robot episodes with those flows (``train-policy``)
+5. ``eval/``    closed-loop success rates of the trained agent in MJX (``eval-policy``)
 
 A stage whose output is already complete is skipped, so an interrupted run continues where it
 stopped (training stages resume from their last checkpoint). ``RUN_DIR/summary.json`` collects
-the last evaluation metrics of every stage.
+the last evaluation metrics of every stage and the closed-loop success table.
 """
 from __future__ import annotations
 
@@ -109,6 +110,22 @@ def _stage_predict(cfg: Config, flow_run: Path, demos: Path) -> str:
                          progress=cfg.main.progress)
 
 
+def _stage_eval(cfg: Config, run_dir: Path, flow_run: Path, policy_run: Path) -> dict:
+    """Closed-loop evaluation of the trained agent (``cfg.eval``); skipped once eval.json exists."""
+    from sfcrp_jax.eval_cli import evaluate_runs
+    from sfcrp_jax.evaluate import format_table
+
+    out = run_dir / "eval"
+    if (out / "eval.json").exists():
+        _log(f"eval: {out / 'eval.json'} exists, skipping")
+        table = json.loads((out / "eval.json").read_text())["table"]
+    else:
+        table = evaluate_runs(policy_run, flow_run if cfg.fcrp.use_flow else None, out,
+                              progress=cfg.main.progress)["table"]
+    _log("closed-loop success\n" + format_table(table))
+    return table
+
+
 def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
     """Run every stage for ``cfg`` under ``run_dir``; returns (and writes) the summary."""
     from sfcrp_jax.train.metrics import read_metrics
@@ -117,20 +134,22 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     config_path = save_config(cfg, run_dir)
     _log(f"run directory {run_dir}")
-    _log("stage 1/4: demonstrations")
+    _log("stage 1/5: demonstrations")
     demos = _stage_demos(cfg, run_dir)
-    _log("stage 2/4: SFCr flow model")
+    _log("stage 2/5: SFCr flow model")
     flow_run = _stage_train("train-flow", "flow_train", cfg, config_path, run_dir / "flow",
                             [f"data.path={demos}"])
     flow_id = ""
     if cfg.fcrp.use_flow and cfg.fcrp.use_predicted_flow:
-        _log("stage 3/4: predicted flows")
+        _log("stage 3/5: predicted flows")
         flow_id = _stage_predict(cfg, flow_run, demos)
     else:
-        _log("stage 3/4: skipped (policy trains on ground-truth flow)")
-    _log("stage 4/4: FCrP policy")
+        _log("stage 3/5: skipped (policy trains on ground-truth flow)")
+    _log("stage 4/5: FCrP policy")
     policy_run = _stage_train("train-policy", "policy_train", cfg, config_path, run_dir / "policy",
                               [f"data.path={demos}", f"fcrp.flow_id={flow_id}"])
+    _log("stage 5/5: closed-loop evaluation")
+    eval_table = _stage_eval(cfg, run_dir, flow_run, policy_run)
 
     demo_stats = json.loads((run_dir / "demos.done.json").read_text())
     flow_m, pol_m = read_metrics(flow_run), read_metrics(policy_run)
@@ -140,6 +159,7 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
         "flow": {"train": _last(flow_m, "train"), "eval": _last(flow_m, "eval")},
         "flow_id": flow_id,
         "policy": {"train": _last(pol_m, "train"), "eval": _last(pol_m, "eval")},
+        "closed_loop": eval_table,
     }
     tmp = run_dir / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1))
@@ -161,7 +181,8 @@ def _run(args) -> int:
 def register(sub) -> None:
     from sfcrp_jax.config_cli import add_config_args
 
-    p = sub.add_parser("main", help="demos -> SFCr -> predicted flows -> FCrP, on simulated data")
+    p = sub.add_parser("main", help="demos -> SFCr -> predicted flows -> FCrP -> closed-loop "
+                                   "evaluation, on simulated data")
     add_config_args(p)
     p.add_argument("--workdir", default=None, help="run directory (default main.workdir)")
     p.set_defaults(func=_run)
