@@ -111,10 +111,14 @@ class ClosedLoop:
     (``lax.map``; 0 = all E in one vmap) to bound the per-pixel ray buffers at large E.
     """
 
-    def __init__(self, gen, policy: LoopPolicy, render_chunk: Optional[int] = None):
+    def __init__(self, gen, policy: LoopPolicy, render_chunk: Optional[int] = None,
+                 compiler_options: Optional[dict] = None):
+        """compiler_options: XLA options of the compiled loop (e.g. a low optimisation level
+        where compiling costs more than running, as in CPU tests)."""
         self.gen, self.env, self.policy = gen, gen.env, policy
         chunk = gen.cfg.sim.camera.render_chunk if render_chunk is None else render_chunk
         self.render_chunk = int(chunk)
+        self.compiler_options = compiler_options
 
     def observe(self, states, keys: jax.Array) -> AgentObs:
         """(E,) AgentObs: clouds (E, N, 7) world, masks (E, N), proprio (E, 3, 3) of ``states``.
@@ -169,11 +173,15 @@ class ClosedLoop:
                        actions=per_env[1] if record else None,
                        proprio=per_env[2] if record else None)
 
-    @functools.lru_cache(maxsize=None)
     def compiled(self, n_steps: int, record: bool = False) -> Callable:
         """jit(episodes): (params, keys (E,), settings (E,)) -> Outcome; compiled once per
         (E, n_steps, record) and shared by every caller of this ClosedLoop."""
-        return jax.jit(functools.partial(self.episodes, n_steps=n_steps, record=record))
+        return self._jitted(int(n_steps), bool(record))
+
+    @functools.lru_cache(maxsize=None)
+    def _jitted(self, n_steps: int, record: bool) -> Callable:
+        return jax.jit(functools.partial(self.episodes, n_steps=n_steps, record=record),
+                       compiler_options=self.compiler_options)
 
 
 # ----------------------------------------------------------------------------- trials
@@ -198,7 +206,7 @@ def run_trials(loop: ClosedLoop, params, keys: jax.Array, settings: np.ndarray, 
     if n == 0:
         raise ValueError("run_trials: no trials")
     b = max(1, min(int(batch), n))
-    fn = loop.compiled(int(n_steps), bool(record))
+    fn = loop.compiled(n_steps, record)
     parts = []
     for lo in range(0, n, b):
         idx = np.arange(lo, lo + b)
@@ -278,4 +286,5 @@ def random_agent_params(config: Config, key: jax.Array) -> dict:
            "flow": jnp.zeros((1, q, config.sfcr.horizon, 3)), "flow_mask": jnp.ones((1, q), bool),
            "offset": jnp.zeros((1,), jnp.int32)}
     sfcr = init_sfcr(k_sfcr, config.sfcr, config.data.n_points, q) if f.use_flow else None
-    return agent_params(sfcr, init_params(FCrPNet(f), raw, k_fcrp, norm), norm)
+    fcrp = jax.jit(lambda k: init_params(FCrPNet(f), raw, k, norm))(k_fcrp)
+    return agent_params(sfcr, fcrp, norm)

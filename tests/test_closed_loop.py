@@ -1,0 +1,210 @@
+"""Closed-loop MJX evaluation (sfcrp_jax.evaluate, sfcrp eval-policy): the scripted expert through
+the generic policy interface succeeds, holding still and lifting without placing fail in their
+own table columns, the observation is the one demos store, padding never changes or adds
+trials, and the real SFCrP agent (tiny random SFCr + FCrP) runs at its cadence, reproducibly.
+
+Small camera and clouds keep compiles short; the scripted policies share ONE compiled loop (the
+policy variant is a per-environment mode in the params, an argument of the compiled function).
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfcrp_jax import cli
+from sfcrp_jax import evaluate as ev
+from sfcrp_jax.config import load_config, replace, save_config
+from sfcrp_jax.sim import experts
+from sfcrp_jax.sim.demos import DemoGenerator
+from sim_helpers import FAST_COMPILE
+
+SMALL = ["sim.camera.width=20", "sim.camera.height=15", "data.n_points=128"]
+CFG = load_config(None, SMALL)
+N_STEPS = CFG.sim.episode_steps
+ORACLE, HOLD, LIFT_ONLY = 0, 1, 2
+
+
+def scripted_policy(env) -> ev.LoopPolicy:
+    """params = mode (E,) int: ORACLE follows the expert's plan (``ev.expert_policy``), HOLD keeps
+    the effector at its start with the gripper open, LIFT_ONLY follows the plan until the bowl is
+    lifted (the first closed-gripper keyframe) and holds it there."""
+    expert = ev.expert_policy(env)
+    profile = experts.expert_config(env.cfg, env.embodiment.name).profile
+
+    def step(mode, carry, obs, keys):
+        (plans, t), oracle, info = expert.step(None, carry, obs, keys)
+        hold = jnp.concatenate([plans.pos[:, 0], jnp.zeros((len(t), 1))], axis=-1)
+        lift_k = jnp.argmax(plans.cmd > 0.5, axis=-1)
+        stop = jnp.take_along_axis(plans.times, lift_k[:, None], axis=-1)[:, 0]
+        lift = jax.vmap(lambda p, s: experts.plan_action(p, s, profile))(
+            plans, jnp.minimum(t * env.dt, stop))
+        pick = lambda m, a: (mode == m)[:, None]  # noqa: E731
+        act = jnp.where(pick(HOLD, hold), hold, jnp.where(pick(LIFT_ONLY, lift), lift, oracle))
+        return (plans, t), act, info
+
+    return ev.LoopPolicy(expert.init, step)
+
+
+@pytest.fixture(scope="module")
+def gen():
+    return DemoGenerator(CFG, "pick_bowl", "robot")
+
+
+@pytest.fixture(scope="module")
+def loop(gen):
+    return ev.ClosedLoop(gen, scripted_policy(gen.env))
+
+
+@pytest.fixture(scope="module")
+def scripted(loop):
+    settings = np.array([0, 1, 2, 3, 0, 1], np.int32)
+    modes = jnp.array([ORACLE] * 4 + [HOLD, LIFT_ONLY])
+    keys = jax.random.split(jax.random.PRNGKey(3), len(settings))
+    out = loop.compiled(N_STEPS)(modes, keys, jnp.asarray(settings))
+    return settings, jax.tree.map(np.asarray, out._asdict())
+
+
+def test_oracle_succeeds_and_table_counts_match_flags(scripted):
+    settings, r = scripted
+    assert r["success"][:4].all() and r["first_stage"][:4].all() and r["ever_success"][:4].all()
+    # first reached at real steps, the bowl lifted before it was placed
+    assert np.all((0 < r["first_stage_step"][:4]) & (r["first_stage_step"][:4] < r["success_step"][:4]))
+    assert np.all(r["success_step"][:4] <= N_STEPS)
+    rows = ev.success_table("pick_bowl", settings, r, seen_settings=(0, 1, 2, 3))
+    for row in rows:
+        m = settings == row["setting"]
+        assert row["trials"] == m.sum()
+        assert row["successes"] == r["success"][m].sum()
+        assert row["first_stage_failures"] == (r["first_stage"][m] & ~r["success"][m]).sum()
+        assert row["first_stage"] == r["first_stage"][m].sum()
+    table = ev.summarize(rows)
+    rates = {row["setting"]: row["success_rate"] for row in rows}
+    assert table["seen_success_rate"] == pytest.approx(np.mean(list(rates.values())))
+    assert table["unseen_success_rate"] is None
+
+
+def test_holding_still_fails_before_the_first_stage(scripted):
+    _, r = scripted
+    assert not r["success"][4] and not r["first_stage"][4] and not r["ever_success"][4]
+    assert r["success_step"][4] == -1 and r["first_stage_step"][4] == -1
+
+
+def test_lifting_without_placing_counts_as_first_stage_failure(scripted):
+    settings, r = scripted
+    assert r["first_stage"][5] and not r["ever_success"][5] and r["first_stage_step"][5] > 0
+    sub = {k: v[4:] for k, v in r.items() if k not in ("info", "actions", "proprio")}
+    rows = ev.success_table("pick_bowl", settings[4:], sub, seen_settings=(0, 1, 2, 3))
+    by = {row["setting"]: row for row in rows}
+    assert by[1]["first_stage_failures"] == 1 and by[1]["successes"] == 0  # lift only
+    assert by[0]["first_stage_failures"] == 0 and by[0]["first_stage"] == 0  # held still
+    assert "(+1)" in ev.format_table(ev.summarize(rows))
+
+
+def test_padding_keeps_per_trial_results_and_counts_only_real_trials(loop, scripted):
+    """The scripted fixture's 6 trials again, as 7 trials in batches of 6 (one full call, one
+    padded with 5 copies): the oracle trials in reversed positions and trial 0 once more in the
+    padded call. The mode is per position, so each trial keeps its mode."""
+    settings, ref = scripted
+    keys = jax.random.split(jax.random.PRNGKey(3), len(settings))
+    order = np.array([3, 2, 1, 0, 4, 5, 0])
+    modes = jnp.array([ORACLE] * 4 + [HOLD, LIFT_ONLY])
+    out = ev.run_trials(loop, modes, keys[order], settings[order], N_STEPS, batch=6)
+    assert out["success"].shape == (7,)
+    for k in ("success", "ever_success", "first_stage", "success_step", "first_stage_step"):
+        np.testing.assert_array_equal(out[k], ref[k][order], err_msg=k)
+    rows = ev.success_table("pick_bowl", settings[order], out, seen_settings=(0, 1, 2, 3))
+    assert [r["trials"] for r in rows] == [3, 2, 1, 1]
+    assert [r["successes"] for r in rows] == [2, 1, 1, 1]  # held still in #0, lifted only in #1
+
+
+def test_observation_is_the_stored_demo_cloud(gen, loop):
+    keys = jax.random.split(jax.random.PRNGKey(11), 2)
+    obs_keys = jax.random.split(jax.random.PRNGKey(12), 2)
+
+    @jax.jit
+    def both(keys, obs_keys):
+        states = jax.vmap(gen.env.reset)(keys, jnp.array([0, 2]))
+        frames = jax.vmap(lambda s: jax.tree.map(lambda x: x[None], gen.env.frame(s, jnp.zeros(4))))(states)
+        demo = jax.vmap(gen.clouds)(obs_keys, frames, states.data)  # as gen-demos stores them
+        return loop.observe(states, obs_keys), demo, frames.proprio
+
+    obs, demo, proprio = both(keys, obs_keys)
+    assert obs.cloud.shape == (2, CFG.data.n_points, 7) and obs.mask.any(axis=1).all()
+    np.testing.assert_array_equal(np.asarray(obs.cloud), np.asarray(demo.points[:, 0]))
+    np.testing.assert_array_equal(np.asarray(obs.mask), np.asarray(demo.mask[:, 0]))
+    np.testing.assert_array_equal(np.asarray(obs.proprio), np.asarray(proprio[:, 0]))
+
+
+# ----------------------------------------------------------------------------- the real agent
+AGENT_CFG = load_config("policy_tiny", SMALL + [
+    "sfcr.n_groups=8", "sfcr.group_size=8", "sfcr.pointnet_dims=[16,32]", "sfcr.d_model=32",
+    "sfcr.n_heads=2", "sfcr.n_layers=1", "sfcr.mlp_ratio=2", "sfcr.horizon=8",
+    "fcrp.flow_every=4", "fcrp.n_action=2", "fcrp.skip_near_grasp=false",
+    "diffusion.num_inference_steps=2"])
+AGENT_STEPS = 9
+
+
+@pytest.fixture(scope="module")
+def agent_runs(gen):
+    params = ev.random_agent_params(AGENT_CFG, jax.random.PRNGKey(0))
+    agent_loop = ev.ClosedLoop(DemoGenerator(AGENT_CFG, "pick_bowl", "robot", env=gen.env),
+                               ev.agent_policy(AGENT_CFG, 0), compiler_options=FAST_COMPILE)
+    fn = agent_loop.compiled(AGENT_STEPS, record=True)
+    a, b = jax.random.split(jax.random.PRNGKey(4), 2)
+
+    def run(keys, settings):
+        return jax.tree.map(np.asarray, fn(params, jnp.stack(keys), jnp.array(settings))._asdict())
+
+    return run([a, b], [0, 0]), run([a, b], [0, 0]), run([b, a], [5, 0])
+
+
+def test_agent_acts_at_its_cadence(agent_runs):
+    r, _, _ = agent_runs
+    assert r["actions"].shape == (2, AGENT_STEPS, 4) and np.isfinite(r["actions"]).all()
+    assert r["proprio"].shape == (2, AGENT_STEPS, 3, 3) and np.isfinite(r["proprio"]).all()
+    t = np.arange(AGENT_STEPS)
+    f = AGENT_CFG.fcrp
+    for e in range(2):
+        np.testing.assert_array_equal(r["info"]["predicted_flow"][e], t % f.flow_every == 0)
+        np.testing.assert_array_equal(r["info"]["replanned"][e], t % f.n_action == 0)
+        np.testing.assert_array_equal(r["info"]["offset"][e], t % f.flow_every)
+    # the effector follows the agent's targets (clipped to the reachable box, speed-limited)
+    moved = np.linalg.norm(r["proprio"][:, -1, 0] - r["proprio"][:, 0, 0], axis=-1)
+    assert np.all(moved > 1e-3)
+
+
+def test_agent_same_key_same_trial_other_key_other_trial(agent_runs):
+    r, again, swapped = agent_runs
+    for k in r:
+        if k != "info":
+            np.testing.assert_array_equal(r[k], again[k], err_msg=k)
+    assert not np.allclose(r["actions"][0], r["actions"][1])  # same setting, other key
+    # a trial depends only on its key and setting, not on its batch position or neighbours
+    np.testing.assert_allclose(swapped["actions"][1], r["actions"][0], rtol=0, atol=1e-5)
+    assert not np.allclose(swapped["actions"][0], r["actions"][1])  # same key, other setting
+
+
+# ----------------------------------------------------------------------------- the CLI
+def _eval(argv, capsys):
+    rc = cli.main(["eval-policy", *map(str, argv)])
+    return rc, capsys.readouterr().err
+
+
+def test_cli_errors_name_the_bad_input(tmp_path, capsys):
+    rc, err = _eval([tmp_path / "nope"], capsys)
+    assert rc == 2 and "nope" in err and "config.yaml" in err
+    run = tmp_path / "policy"
+    save_config(replace(load_config("policy_tiny"), **{"data.path": str(tmp_path / "store")}), run)
+    rc, err = _eval([run], capsys)
+    assert rc == 2 and "checkpoints" in err and "no checkpoint" in err
+    rc, err = _eval([run, "eval.settings=[9]"], capsys)
+    assert rc == 2 and "eval.settings" in err and "0-6" in err
+    rc, err = _eval([run, "eval.tasks=[cook]"], capsys)
+    assert rc == 2 and "cook" in err
+    other = tmp_path / "drawer_policy"
+    save_config(replace(load_config("policy_tiny"), **{"data.tasks": ("open_drawer",)}), other)
+    rc, err = _eval([other, "eval.tasks=[pick_bowl]"], capsys)
+    assert rc == 2 and "pick_bowl" in err and "open_drawer" in err
+    (run / "checkpoints" / "10").mkdir(parents=True)  # policy_tiny conditions on flow
+    rc, err = _eval([run], capsys)
+    assert rc == 2 and "--flow-run" in err
