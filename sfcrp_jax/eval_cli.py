@@ -1,4 +1,4 @@
-"""``sfcrp eval-policy POLICY_RUN [--flow-run FLOW_RUN] [--out DIR] [key=value ...]``.
+"""``sfcrp eval-policy POLICY_RUN [key=value ...] [--flow-run FLOW_RUN] [--out DIR]``.
 
 Closed-loop success rates of a trained agent in MJX (``sfcrp_jax.evaluate``): ``eval.trials``
 trials of every (task, setting), ``eval.batch_size`` environments per jitted call, the table of

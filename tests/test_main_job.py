@@ -1,5 +1,6 @@
-"""`sfcrp main` end to end on a tiny simulated run: every stage writes its outputs, the summary
-holds real metrics, and a second invocation resumes by skipping the finished stages."""
+"""`sfcrp main` end to end on a tiny simulated run: every stage writes its outputs (the closed-loop
+evaluation: two 6-step trials), the summary holds real metrics, and a second invocation resumes
+by skipping the finished stages."""
 import json
 import subprocess
 import sys
@@ -12,6 +13,7 @@ OVERRIDES = [
     "flow_train.steps=10", "flow_train.log_every=5", "flow_train.eval_every=10",
     "flow_train.ckpt_every=10", "policy_train.steps=10", "policy_train.log_every=5",
     "policy_train.eval_every=10", "policy_train.ckpt_every=10", "main.progress=false",
+    "eval.trials=1", "eval.settings=[0,4]", "eval.batch_size=2", "eval.episode_steps=6",
 ]
 
 
@@ -42,6 +44,11 @@ def test_every_stage_writes_its_outputs(run):
     assert summary["flow"]["eval"]["step"] == 10 and summary["flow"]["eval"]["random_ade_cm"] > 0
     assert summary["policy"]["train"]["step"] == 10 and summary["policy"]["eval"]["pos_err_cm"] > 0
     assert summary["flow_id"] == "flow.step10"
+    rows = summary["closed_loop"]["rows"]  # 1 trial of a seen and an unseen setting, 6 steps
+    assert [(r["setting"], r["seen"], r["trials"]) for r in rows] == [(0, True, 1), (4, False, 1)]
+    result = json.loads((run_dir / "eval" / "eval.json").read_text())
+    assert result["table"] == summary["closed_loop"] and result["episode_steps"] == 6
+    assert [t["n_predicted_flow"] for t in result["trials"]] == [1, 1]  # t = 0 (flow_every 16)
     for sub in ("demos", "flow/checkpoints", "flow/plots", "policy/checkpoints"):
         assert (run_dir / sub).is_dir(), sub
     assert (run_dir / "config.yaml").exists() and (run_dir / "policy" / "normalizer.npz").exists()
@@ -51,7 +58,7 @@ def test_second_run_skips_finished_stages(run):
     run_dir, _ = run
     again = _main(run_dir)
     assert again.returncode == 0, again.stderr[-3000:]
-    for stage in ("demos", "flow", "predict-flows", "policy"):
+    for stage in ("demos", "flow", "predict-flows", "policy", "eval"):
         assert f"{stage}:" in again.stderr and "skipping" in again.stderr
-    assert again.stderr.count("skipping") == 4
+    assert again.stderr.count("skipping") == 5
     assert _summary(again.stdout)["flow"] == json.loads((run_dir / "summary.json").read_text())["flow"]
