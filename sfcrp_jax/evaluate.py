@@ -28,6 +28,7 @@ import numpy as np
 from sfcrp_jax.agent import AgentObs, init_state, make_batched_agent_step, make_flow_fn, make_plan_fn
 from sfcrp_jax.config import Config
 from sfcrp_jax.sim import experts
+from sfcrp_jax.sim.env import ACTION_DIM
 
 
 class LoopPolicy(NamedTuple):
@@ -127,7 +128,7 @@ class ClosedLoop:
 
         def one(args):
             state, key = args
-            frames = jax.tree.map(lambda x: x[None], env.frame(state, jnp.zeros((4,))))
+            frames = jax.tree.map(lambda x: x[None], env.frame(state, jnp.zeros((ACTION_DIM,))))
             c = gen.clouds(key, frames, state.data)
             return c.points[0], c.mask[0]
 
