@@ -126,9 +126,12 @@ def test_observation_is_the_stored_demo_cloud(gen, loop):
         states = jax.vmap(gen.env.reset)(keys, jnp.array([0, 2]))
         frames = jax.vmap(lambda s: jax.tree.map(lambda x: x[None], gen.env.frame(s, jnp.zeros(4))))(states)
         demo = jax.vmap(gen.clouds)(obs_keys, frames, states.data)  # as gen-demos stores them
-        return loop.observe(states, obs_keys), demo, frames.proprio
+        chunked = ev.ClosedLoop(gen, loop.policy, render_chunk=1).observe(states, obs_keys)
+        return loop.observe(states, obs_keys), demo, frames.proprio, chunked
 
-    obs, demo, proprio = both(keys, obs_keys)
+    obs, demo, proprio, chunked = both(keys, obs_keys)
+    for a, b in zip(obs, chunked):  # lax.map over chunks of environments: the same clouds
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert obs.cloud.shape == (2, CFG.data.n_points, 7) and obs.mask.any(axis=1).all()
     np.testing.assert_array_equal(np.asarray(obs.cloud), np.asarray(demo.points[:, 0]))
     np.testing.assert_array_equal(np.asarray(obs.mask), np.asarray(demo.mask[:, 0]))
