@@ -26,6 +26,7 @@ Each mode fits one GPU call (see benchmarks/README.md for the timings):
 
     python benchmarks/sfcr.py --only ablation --batches 256 --dtypes bf16 fp32 --profile DIR
     python benchmarks/sfcr.py --only train --batches 64 256 --dtypes bf16
+    python benchmarks/sfcr.py --only train --pregrouped --batches 256 --dtypes bf16 --profile DIR
     python benchmarks/sfcr.py --only infer --dtypes bf16 fp32
     python benchmarks/sfcr.py --only tokens --batches 64 256
     python benchmarks/sfcr.py --small --only tokens ablation train infer    # CPU check
@@ -302,6 +303,9 @@ def main() -> None:
     ap.add_argument("--dtypes", nargs="*", choices=tuple(DTYPES), default=list(DTYPES))
     ap.add_argument("--infer-clouds", type=int, nargs="*", default=None,
                     help="inference batch sizes (default 1 1024; small: 1 32)")
+    ap.add_argument("--pregrouped", action="store_true",
+                    help="train mode times (and profiles) the step on precomputed group "
+                         "indices, as train-flow runs it on the frame table")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="config overrides, e.g. sfcr.knn_method=fused_lex")
     args = ap.parse_args()
@@ -325,7 +329,7 @@ def main() -> None:
         for b in batches:
             prof = args.profile if (dt == "bf16" and b == batches[-1]
                                     and "ablation" not in modes) else None
-            bench_train(cfg, b, DTYPES[dt], iters, peak, prof)
+            bench_train(cfg, b, DTYPES[dt], iters, peak, prof, pregrouped=args.pregrouped)
     for dt in args.dtypes if "infer" in modes else ():
         for n in args.infer_clouds or ((1, 32) if args.small else (1, 1024)):
             bench_infer(cfg, DTYPES[dt], n, 128, iters * 5 if n == 1 else iters)
