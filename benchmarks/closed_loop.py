@@ -35,7 +35,7 @@ from common import emit, time_fn  # noqa: E402
 from sfcrp_jax import evaluate as ev  # noqa: E402
 from sfcrp_jax.config import load_config  # noqa: E402
 from sfcrp_jax.sim.demos import DemoGenerator  # noqa: E402
-from sfcrp_jax.sim.tasks import get_task  # noqa: E402
+from sfcrp_jax.sim.tasks import episode_steps, get_task  # noqa: E402
 
 CASES = ("physics_camera", "agent")
 
@@ -61,7 +61,8 @@ def main() -> None:
                     help="CPU check: quickstart model sizes, batch 2, 8 steps, 1 rep")
     ap.add_argument("--batch", type=int, nargs="+", help="environments per call (default 256 "
                     "1024 4096)")
-    ap.add_argument("--steps", type=int, help="control steps per episode (default sim.episode_steps)")
+    ap.add_argument("--steps", type=int, help="control steps per episode (default: the task's "
+                    "episode length, sim.tasks.episode_steps)")
     ap.add_argument("--reps", type=int, default=2, help="timed repetitions (median)")
     ap.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
     ap.add_argument("--no-flow", action="store_true", help="agent without SFCr (DP3 baseline)")
@@ -72,10 +73,10 @@ def main() -> None:
     overrides = list(a.overrides) + (["fcrp.use_flow=false"] if a.no_flow else [])
     cfg = load_config(preset, overrides)
     batches = a.batch or ([2] if a.small else [256, 1024, 4096])
-    n_steps = a.steps or (8 if a.small else cfg.sim.episode_steps)
     reps = 1 if a.small else a.reps
 
     task = get_task(cfg.sim.task)
+    n_steps = episode_steps(cfg.sim, task, override=a.steps or (8 if a.small else 0))
     gen = DemoGenerator(cfg, task.name, "robot")
     settings = list(cfg.eval.settings or range(task.n_settings))
     f, s = cfg.fcrp, cfg.sfcr

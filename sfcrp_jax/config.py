@@ -251,7 +251,9 @@ class SimConfig:
     embodiment: str = "robot"
     episodes: int = 10  # kept (successful) episodes per setting written by gen-demos
     max_attempts: int = 4  # gen-demos gives up on a setting after episodes * max_attempts rollouts
-    episode_steps: int = 90  # control steps per rollout (a demo is cut where the expert ends)
+    # control steps per rollout (a demo is cut where the expert ends); 0 = each task's own
+    # length, its *_episode_time below (sim.tasks.episode_steps resolves it)
+    episode_steps: int = 0
     end_margin: int = 5  # control steps kept after the expert's last waypoint
     length_bucket: int = 10  # demo lengths are rounded up to a multiple of this (few compiles)
     # gen-demos job list, each "TASK:EMBODIMENT:SETTINGS:EPISODES" with SETTINGS "0-3", "0,2",
@@ -269,6 +271,10 @@ class SimConfig:
     effector_max: Tuple[float, float, float] = (0.85, 0.45, 0.4)
     home_noise: float = 0.02  # m, uniform half-range of the effector start position
     lift_height: float = 0.05  # m above the resting height = "lifted" (first stage)
+    # per-task episode lengths (s): the slowest expert plan over settings and embodiments + >= 10 %,
+    # rounded up to whole seconds (whole length_buckets at 10 Hz); the slack lets a learned
+    # policy be slower than the expert. Measured: benchmarks/expert_durations.py
+    bowl_episode_time: float = 10.0  # Pick Bowl: expert plans end by 9.0 s
     # Open Drawer (tasks/open_drawer.py)
     drawer_open_threshold: float = 0.08  # m the drawer must be open for success
     drawer_move_threshold: float = 0.005  # m open = "started to move" (first stage: hooked)
@@ -277,6 +283,7 @@ class SimConfig:
     drawer_armature: float = 0.05  # kg, slide joint armature (stabilises the light drawer)
     drawer_pull: float = 0.12  # m the expert pulls along the slide axis (x [1, 1.15] per episode)
     drawer_hook_offset: float = 0.0  # m added to the hook point along the slide axis (tests: miss)
+    drawer_episode_time: float = 7.0  # s (expert plans end by 6.0 s)
     # Fold Cloth (tasks/fold_cloth.py): a chain of hinged thin box panels + a hem the fingers pinch
     cloth_panels: int = 4  # even: the far half folds onto the near half
     cloth_length: float = 0.3  # m, near edge to far edge (without the hem)
@@ -292,6 +299,7 @@ class SimConfig:
     cloth_rest_height: float = 0.03  # m, far-edge corners below this = lying (not held up)
     cloth_lift_height: float = 0.04  # m, hem height = "lifted" (first stage)
     cloth_place_offset: float = 0.0  # m, release point shift along the cloth (+: to the far edge)
+    cloth_episode_time: float = 10.0  # s (expert plans end by 8.4 s)
     n_tracks: int = 1024  # ground-truth tracks per episode
     batch_size: int = 64  # environments per jitted rollout
     seed: int = 0
@@ -350,7 +358,7 @@ class EvalConfig:
 
     trials: int = 20  # trials per (task, setting), each with its own seed (the paper: 20)
     batch_size: int = 256  # environments per jitted call; more trials run in several calls
-    episode_steps: int = -1  # control steps per trial; -1 = sim.episode_steps
+    episode_steps: int = -1  # control steps per trial; -1 = sim.episode_steps (0: the task's)
     seed: int = 0
     tasks: Tuple[str, ...] = ()  # empty = the tasks of the robot demo jobs (else sim.task)
     settings: Tuple[int, ...] = ()  # empty = every setting of each task

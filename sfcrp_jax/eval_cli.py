@@ -13,7 +13,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 from sfcrp_jax.config import Config, ConfigError, load_config, replace, to_dict
 
@@ -83,10 +83,25 @@ def run_config(policy_run: str | Path, overrides: Sequence[str] = ()) -> Config:
     return load_config(str(policy_run / "config.yaml"), overrides)
 
 
-def eval_plan(cfg: Config) -> list[tuple[str, tuple[int, ...], tuple[int, ...]]]:
-    """(task, settings to evaluate, seen settings) per task; checks them before any loading."""
+class EvalTask(NamedTuple):
+    """One task of an evaluation: its settings to evaluate, the seen ones, control steps per trial."""
+
+    task: str
+    settings: tuple[int, ...]
+    seen: tuple[int, ...]
+    n_steps: int
+
+
+def eval_plan(cfg: Config) -> list[EvalTask]:
+    """One ``EvalTask`` per task; checks them before any loading. Steps per trial:
+    ``eval.episode_steps`` when > 0, else ``sim.tasks.episode_steps`` (each task's own length
+    unless ``sim.episode_steps`` sets one for all)."""
+    from sfcrp_jax.sim.tasks import episode_steps
+
     episodes = _robot_episodes(cfg)
-    return [(t, eval_settings(cfg, t), seen_settings(cfg, t, episodes)) for t in eval_tasks(cfg)]
+    return [EvalTask(t, eval_settings(cfg, t), seen_settings(cfg, t, episodes),
+                     episode_steps(cfg.sim, t, override=cfg.eval.episode_steps))
+            for t in eval_tasks(cfg)]
 
 
 def load_agent(policy_run: str | Path, flow_run: Optional[str | Path], cfg: Config):
@@ -118,7 +133,7 @@ def load_agent(policy_run: str | Path, flow_run: Optional[str | Path], cfg: Conf
 
 def evaluate_agent(cfg: Config, params, plan=None, progress: bool = True) -> dict:
     """Closed-loop trials of the agent for every task of ``plan`` (default ``eval_plan(cfg)``):
-    {"table": summarize(rows), "trials": per-trial rows, "episode_steps"}."""
+    {"table": summarize(rows), "trials": per-trial rows, "episode_steps": {task: steps}}."""
     import numpy as np
     from tqdm import tqdm
 
@@ -127,12 +142,11 @@ def evaluate_agent(cfg: Config, params, plan=None, progress: bool = True) -> dic
     from sfcrp_jax.sim.tasks import get_task
 
     e = cfg.eval
-    n_steps = e.episode_steps if e.episode_steps > 0 else cfg.sim.episode_steps
     plan = eval_plan(cfg) if plan is None else plan
     rows, trials = [], []
-    bar = tqdm(total=sum(len(s) for _, s, _ in plan) * e.trials, desc="eval-policy",
+    bar = tqdm(total=sum(len(p.settings) for p in plan) * e.trials, desc="eval-policy",
                disable=not progress, file=sys.stderr)
-    for task, settings, seen in plan:
+    for task, settings, seen, n_steps in plan:
         task_id = get_task(task).task_id
         loop = ev.ClosedLoop(DemoGenerator(cfg, task, "robot"), ev.agent_policy(cfg, task_id))
         keys, s, j = ev.trial_keys(e.seed, task_id, settings, e.trials)
@@ -149,7 +163,8 @@ def evaluate_agent(cfg: Config, params, plan=None, progress: bool = True) -> dic
                 row.update(actions=res["actions"][i].tolist(), proprio=res["proprio"][i].tolist())
             trials.append(row)
     bar.close()
-    return {"table": ev.summarize(rows), "trials": trials, "episode_steps": n_steps}
+    return {"table": ev.summarize(rows), "trials": trials,
+            "episode_steps": {p.task: p.n_steps for p in plan}}
 
 
 def evaluate_runs(policy_run, flow_run, out: Optional[str | Path] = None,

@@ -2,7 +2,8 @@
 
 For one job (task, embodiment, settings, episodes per setting): batched expert rollouts in one
 jitted vmap (``Env.expert_episode``), kept only where the demo's last frame shows success; each
-kept episode is cut where its expert ends (+ ``end_margin``, rounded up to ``length_bucket``),
+kept episode is cut where its expert ends (+ ``end_margin``, rounded up to ``length_bucket``;
+at most the task's ``tasks.episode_steps``, the length every rollout of the task runs),
 rendered by the ray camera frame by frame, turned into fixed-size clouds, given ground-truth
 tracks, and appended to the store. Failed rollouts are retried with new keys, at most
 ``episodes * max_attempts`` rollouts per setting.
@@ -27,7 +28,7 @@ from sfcrp_jax.config import Config, ConfigError, load_config
 from sfcrp_jax.sim import camera, cloud, tracks
 from sfcrp_jax.sim.embodiments import EMBODIMENTS
 from sfcrp_jax.sim.env import Env, Frame
-from sfcrp_jax.sim.tasks import get_task
+from sfcrp_jax.sim.tasks import episode_steps, get_task
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,12 +119,13 @@ class DemoGenerator:
             raise ValueError(f"env is {self.env.task.name}/{self.env.embodiment.name}, "
                              f"expected {task}/{embodiment}")
         self.cam = camera.make_camera(cfg.sim.camera, self.env.mj_model, self.env.seg)
+        self.episode_steps = episode_steps(cfg.sim, self.env.task)  # control steps per rollout
         self.observe = jax.jit(self._observe)  # one compile per length bucket
 
     def rollouts(self, keys: jax.Array, settings: jax.Array):
         """Expert episodes of a batch: (final States, Frames (B, episode_steps), Plans)."""
         states, plans = self.env.batched_expert_start()(keys, settings)
-        final, frames = self.env.batched_plan_rollout(self.cfg.sim.episode_steps)(states, plans)
+        final, frames = self.env.batched_plan_rollout(self.episode_steps)(states, plans)
         return final, frames, plans
 
     def clouds(self, key: jax.Array, frames: Frame, d0) -> cloud.Cloud:
@@ -146,11 +148,12 @@ class DemoGenerator:
         return clouds, tr
 
     def demo_length(self, duration: np.ndarray) -> np.ndarray:
-        """Frames kept per episode: expert duration + margin, bucketed, at most episode_steps."""
+        """Frames kept per episode: expert duration + margin, bucketed, at most the rollout
+        length ``self.episode_steps``."""
         sim = self.cfg.sim
         n = np.ceil(np.asarray(duration) / self.env.dt).astype(int) + sim.end_margin
         n = -(-n // sim.length_bucket) * sim.length_bucket
-        return np.minimum(n, sim.episode_steps)
+        return np.minimum(n, self.episode_steps)
 
     def episode(self, key: jax.Array, frames: Frame, setting: int):
         """A store ``Episode`` from one episode's frames (already cut to its length)."""

@@ -9,7 +9,9 @@ Modules are discovered automatically, so adding a task = adding one file here. A
   randomisation, a pure function of a key and a traced setting index);
 - its checks (``success``, ``first_stage``: booleans from an ``mjx.Data``);
 - its expert (``expert_waypoints``: a waypoint plan for either embodiment, turned into actions
-  by ``experts.py``).
+  by ``experts.py``);
+- its episode length (``episode_time_key``: the ``SimConfig`` field holding it in seconds;
+  ``episode_steps(cfg, task)`` turns it into control steps for every rollout).
 
 ``bind(scene)`` resolves names to ids once (outside jit); the returned object is what the
 pure methods receive as ``ids``.
@@ -17,14 +19,16 @@ pure methods receive as ``ids``.
 from __future__ import annotations
 
 import abc
+import dataclasses
 import importlib
+import math
 import pkgutil
 from typing import Any, Dict
 
 import jax
 import jax.numpy as jnp
 
-from sfcrp_jax.config import SimConfig
+from sfcrp_jax.config import ConfigError, SimConfig
 
 
 class Task(abc.ABC):
@@ -35,6 +39,9 @@ class Task(abc.ABC):
     n_settings: int = 0
     # settings with robot demonstrations (the rest are evaluation-only / human-only)
     robot_settings: tuple = ()
+    # SimConfig field (s) of the episode length: seconds, not steps, so that the length covers
+    # the expert (whose plans are timed in seconds) at any control rate
+    episode_time_key: str = ""
 
     @abc.abstractmethod
     def add_to(self, spec, cfg: SimConfig) -> None:
@@ -72,9 +79,15 @@ _TASKS: Dict[str, Task] = {}
 _DISCOVERED = False
 
 
+_SIM_FIELDS = {f.name for f in dataclasses.fields(SimConfig)}
+
+
 def register(task: Task) -> Task:
     if not task.name or task.task_id < 0 or task.n_settings <= 0:
         raise ValueError(f"task {task!r} must set name, task_id and n_settings")
+    if task.episode_time_key not in _SIM_FIELDS:
+        raise ValueError(f"task {task.name!r}: episode_time_key {task.episode_time_key!r} is not "
+                         "a SimConfig field")
     for other in _TASKS.values():
         if other.name != task.name and other.task_id == task.task_id:
             raise ValueError(f"task id {task.task_id} of {task.name!r} already used by {other.name!r}")
@@ -101,3 +114,26 @@ def get_task(name: str) -> Task:
 def task_names() -> list[str]:
     _discover()
     return sorted(_TASKS)
+
+
+def episode_steps(cfg: SimConfig, task: str | Task, override: int = 0) -> int:
+    """Control steps per rollout of ``task`` (a name or a ``Task``): the one place gen-demos,
+    the closed-loop evaluation and the benchmarks get it from.
+
+    ``override`` > 0 (a caller's own length, e.g. ``eval.episode_steps``) wins, then
+    ``cfg.episode_steps`` > 0, else the task's ``cfg.<episode_time_key>`` seconds at the control
+    rate (``cfg.substeps * cfg.timestep`` s per step, as ``Env.dt``), rounded up.
+    """
+    if cfg.episode_steps < 0:
+        raise ConfigError(f"sim.episode_steps={cfg.episode_steps}: expected 0 (each task's own "
+                          "length) or a number of control steps > 0")
+    if override > 0:
+        return int(override)
+    if cfg.episode_steps > 0:
+        return int(cfg.episode_steps)
+    task = get_task(task) if isinstance(task, str) else task
+    seconds = getattr(cfg, task.episode_time_key)
+    if not seconds > 0:
+        raise ConfigError(f"sim.{task.episode_time_key}={seconds}: expected seconds > 0")
+    # the tolerance keeps 9.0 s at 0.1 s per step 90 steps despite float rounding
+    return math.ceil(seconds / (cfg.substeps * cfg.timestep) - 1e-6)

@@ -72,6 +72,7 @@ class FoldCloth(Task):
     task_id = 2
     n_settings = len(SETTINGS)
     robot_settings = (0, 1)
+    episode_time_key = "cloth_episode_time"
 
     def add_to(self, spec: mujoco.MjSpec, cfg: SimConfig) -> None:
         n = cfg.cloth_panels

@@ -69,6 +69,7 @@ class OpenDrawer(Task):
     task_id = 1
     n_settings = len(SETTINGS)
     robot_settings = (0, 1, 2)
+    episode_time_key = "drawer_episode_time"
 
     def add_to(self, spec: mujoco.MjSpec, cfg: SimConfig) -> None:
         fr = [cfg.friction, 0.005, 0.0001]

@@ -75,6 +75,7 @@ class PickBowl(Task):
     task_id = 0
     n_settings = len(SETTINGS)
     robot_settings = (0, 1, 2, 3)
+    episode_time_key = "bowl_episode_time"
 
     def add_to(self, spec: mujoco.MjSpec, cfg: SimConfig) -> None:
         fr = [cfg.friction, 0.005, 0.0001]
