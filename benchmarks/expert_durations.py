@@ -54,11 +54,12 @@ def main() -> None:
             env = Env(cfg, task=task, embodiment=emb)
             settings, d = plan_durations(env, n, a.seed)
             steps = episode_steps(cfg, env.task)
-            emit(task=task, embodiment=emb, plans=len(d), max_s=float(d.max()),
-                 p99_s=float(np.percentile(d, 99)), mean_s=float(d.mean()),
-                 setting_max_s={int(s): float(d[settings == s].max()) for s in np.unique(settings)},
-                 episode_steps=steps, episode_s=steps * env.dt,
-                 slack_s=steps * env.dt - float(d.max()) - cfg.end_margin * env.dt,
+            ms = lambda x: round(float(x), 3)  # noqa: E731
+            emit(task=task, embodiment=emb, plans=len(d), max_s=ms(d.max()),
+                 p99_s=ms(np.percentile(d, 99)), mean_s=ms(d.mean()),
+                 setting_max_s={int(s): ms(d[settings == s].max()) for s in np.unique(settings)},
+                 episode_steps=steps, episode_s=ms(steps * env.dt),
+                 slack_s=ms(steps * env.dt - d.max() - cfg.end_margin * env.dt),
                  device_kind=jax.devices()[0].device_kind)
 
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from sfcrp_jax.config import load_config, replace
 from sfcrp_jax.sim.env import Env
+from sfcrp_jax.sim.tasks import episode_steps
 
 CFG = load_config(None, []).sim
 # XLA CPU compiles MJX rollouts 2x faster at backend optimisation level 0 (runs 2x slower,
@@ -29,10 +30,11 @@ class Run:
 
 def expert_rollouts(task: str, embodiment: str, seed: int, n_per_setting: int,
                     bad_overrides: dict | None = None, n_bad: int = 0,
-                    compiler_options: dict | None = FAST_COMPILE) -> Run:
+                    compiler_options: dict | None = FAST_COMPILE, n_steps: int = 0) -> Run:
     """Batched expert episodes over every setting of ``task``: reset, plan and rollout in one
-    compiled function. The last ``n_bad`` envs follow the plans of an expert built with
-    ``bad_overrides`` (same physics, same reset states)."""
+    compiled function, ``n_steps`` control steps (0: the task's episode length). The last
+    ``n_bad`` envs follow the plans of an expert built with ``bad_overrides`` (same physics, same
+    reset states)."""
     env = Env(CFG, task=task, embodiment=embodiment)
     bad_env = Env(replace(CFG, **bad_overrides), task=task, embodiment=embodiment) if n_bad else env
     n = env.task.n_settings
@@ -40,8 +42,8 @@ def expert_rollouts(task: str, embodiment: str, seed: int, n_per_setting: int,
                                np.arange(n_bad) % n]).astype(np.int32)
     is_bad = np.arange(len(settings)) >= len(settings) - n_bad
     keys = jax.random.split(jax.random.PRNGKey(seed), len(settings))
-    # the plans end before the nominal duration at the slowest speed jitter
-    n_steps = CFG.episode_steps
+    task_steps = episode_steps(CFG, task)
+    n_steps = n_steps or task_steps
 
     def episode(key, setting, bad):
         k_reset, k_plan = jax.random.split(key)
@@ -54,7 +56,9 @@ def expert_rollouts(task: str, embodiment: str, seed: int, n_per_setting: int,
     args = (keys, jnp.asarray(settings), jnp.asarray(is_bad))
     compiled = jax.jit(jax.vmap(episode)).lower(*args).compile(compiler_options=compiler_options)
     states, final, frames, plans = compiled(*args)
-    assert float(jnp.max(plans.duration)) + CFG.end_margin * env.dt < n_steps * env.dt
+    # every plan ends (+ the demos' end margin) within the rollout and the task's episode length
+    end = float(jnp.max(plans.duration)) + CFG.end_margin * env.dt
+    assert end < min(n_steps, task_steps) * env.dt, (end, n_steps, task_steps)
     return Run(env, settings, states, final, frames, plans, len(settings) - n_bad)
 
 

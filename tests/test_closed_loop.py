@@ -19,7 +19,8 @@ from sfcrp_jax.sim.demos import DemoGenerator
 from sim_helpers import FAST_COMPILE
 
 SMALL = ["sim.camera.width=20", "sim.camera.height=15", "data.n_points=128"]
-CFG = load_config(None, SMALL)
+# the oracle's plans of these keys end within 90 steps; Pick Bowl's own 100 would only add run time
+CFG = load_config(None, SMALL + ["sim.episode_steps=90"])
 N_STEPS = CFG.sim.episode_steps
 ORACLE, HOLD, LIFT_ONLY = 0, 1, 2
 

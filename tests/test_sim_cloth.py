@@ -16,20 +16,23 @@ from sim_helpers import CFG, any_faulty_succeeds, expert_rates, expert_rollouts
 TASK = get_task("fold_cloth")
 N_PER_SETTING = 3
 TOO_HIGH = 0.04  # m: the fingertips close above the hem
+# these seeds' plans end by 8.4 s (asserted): 90 steps hold them, the task's 100 would only add
+# run time to these contact-rich rollouts
+N_STEPS = 90
 
 
 @pytest.fixture(scope="module")
 def robot():
     return expert_rollouts("fold_cloth", "robot", seed=0, n_per_setting=N_PER_SETTING,
                            bad_overrides={"robot_expert.grasp_height_offset": TOO_HIGH},
-                           n_bad=2, compiler_options=None)
+                           n_bad=2, compiler_options=None, n_steps=N_STEPS)
 
 
 @pytest.fixture(scope="module")
 def human():
     # contact-rich: runs longer than it compiles, so XLA's default optimisation pays off
     return expert_rollouts("fold_cloth", "human", seed=1, n_per_setting=N_PER_SETTING,
-                           compiler_options=None)
+                           compiler_options=None, n_steps=N_STEPS)
 
 
 def test_robot_expert_folds_the_cloth(robot):

@@ -7,8 +7,9 @@ import mujoco
 import numpy as np
 import pytest
 
+from sfcrp_jax.config import load_config
 from sfcrp_jax.sim import tracks
-from sfcrp_jax.sim.tasks import get_task
+from sfcrp_jax.sim.tasks import episode_steps, get_task
 from sim_helpers import CFG, Run, any_faulty_succeeds, expert_rates, expert_rollouts
 
 TASK = get_task("open_drawer")
@@ -42,6 +43,25 @@ def test_robot_expert_opens_the_drawer(robot):
 
 def test_human_expert_opens_the_drawer(human):
     assert min(expert_rates(human)) >= 0.90
+
+
+def test_gen_demos_rolls_out_the_drawers_own_shorter_length(robot):
+    from sfcrp_jax.sim.demos import DemoGenerator
+
+    cfg = load_config(None, [])
+    gen = DemoGenerator(cfg, "open_drawer", "robot", env=robot.env)
+    n = episode_steps(cfg.sim, "open_drawer")
+    # the fixture rolled the task's length too (sim_helpers' default)
+    assert gen.episode_steps == n == robot.frames.action.shape[1] < episode_steps(cfg.sim, "pick_bowl")
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    _, frames, _ = jax.eval_shape(gen.rollouts, keys, jnp.array([0, 1], jnp.int32))  # traced only
+    assert frames.action.shape == (2, n, 4) and frames.success.shape == (2, n)
+    assert gen.env.batched_plan_rollout(n) is gen.env.batched_plan_rollout(int(n))  # one compile
+    # every demo is cut at its expert's end + margin (bucketed), none by the shorter rollout
+    d = np.asarray(robot.plans.duration)
+    lengths = gen.demo_length(d)
+    need = np.ceil(d / gen.env.dt) + cfg.sim.end_margin
+    assert np.all((lengths >= need) & (lengths <= n) & (lengths % cfg.sim.length_bucket == 0))
 
 
 def test_hook_that_misses_the_handle_does_not_open(robot):

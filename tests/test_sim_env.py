@@ -10,7 +10,10 @@ from sfcrp_jax.sim.env import Env
 from sfcrp_jax.sim.tasks.pick_bowl import BOWLS, PLATFORM_HALF, PLATFORM_POS
 from sim_helpers import Run
 
-CFG = load_config(None, []).sim
+# these seeds' plans end by 8.5 s (asserted): 90 steps hold them + the end margin, the task's
+# own 100 (sim.bowl_episode_time) would only add run time; gen-demos below has the same override
+STEPS = ["sim.episode_steps=90"]
+CFG = load_config(None, STEPS).sim
 N_PER_SETTING = 16
 N_SETTINGS = 7
 TOO_HIGH = 0.06  # m: fingers close above the rim
@@ -146,7 +149,7 @@ def test_gen_demos_keeps_successes_into_store(robot, tmp_path):
     from sfcrp_jax.sim.demos import DemoGenerator, JobProgress, keep_successes, make_job
 
     # the fixture's batch is exactly what gen-demos rolls out (same compiled function)
-    cfg = load_config(None, [])
+    cfg = load_config(None, STEPS)
     gen = DemoGenerator(cfg, "pick_bowl", "robot", env=robot.env)
     job = make_job("pick_bowl", "robot", "0,6", 1)
     progress = JobProgress.start(job, cfg.sim.max_attempts)
@@ -164,7 +167,7 @@ def test_gen_demos_keeps_successes_into_store(robot, tmp_path):
     assert sorted(e.setting for e in r.episodes) == [0, 6]
     ep = r.load(0)
     t = int(gen.demo_length(np.asarray(robot.plans.duration)[pick[0]]))
-    assert t % cfg.sim.length_bucket == 0 and 50 <= t <= cfg.sim.episode_steps
+    assert t % cfg.sim.length_bucket == 0 and 50 <= t <= gen.episode_steps == cfg.sim.episode_steps
     assert ep.points.shape == (t, cfg.data.n_points, 7) and ep.action.shape == (t, 4)
     assert ep.proprio.shape == (t, 3, 3) and ep.fps == pytest.approx(1.0 / robot.env.dt)
     assert ep.tracks.shape == (CFG.n_tracks, t, 3)
