@@ -167,7 +167,8 @@ def bench_train(cfg, batch_size: int, bf16: bool, iters: int, peak: float,
          model_gflop_per_sample=flops["train"] / 1e9,
          xla_gflop_per_sample=None if cost is None else cost / batch_size / 1e9,
          achieved_tflops=achieved, bf16_peak_tflops=peak, fraction_of_peak=achieved / peak,
-         knn_method=knn_used(cfg), compile_s=compile_s, pregrouped=pregrouped,
+         knn_method=knn_used(cfg), attention_impl=cfg.sfcr.attention_impl,
+         compile_s=compile_s, pregrouped=pregrouped,
          profile=None if profile is None else os.path.join(profile, PERFETTO),
          device_kind=device_kind())
     return {"ms": dt * 1e3, "compile_s": compile_s}

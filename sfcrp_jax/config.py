@@ -99,6 +99,10 @@ class SFCrConfig:
     # With data.device_frames: FPS + kNN of every frame-table cloud once at the start of
     # training (the indices depend on xyz and mask only), not in every step.
     precompute_groups: bool = True
+    # Decoder attention: "flax" (nn.dot_product_attention, einsum + fp32 softmax), "xla" or
+    # "cudnn" (jax.nn.dot_product_attention; cudnn = fused flash attention, GPU + bf16 only).
+    # The H100 profile of the bf16 step puts its softmax / mask / transpose kernels in the top 25.
+    attention_impl: str = "flax"
 
 
 @dataclass(frozen=True)

@@ -167,3 +167,25 @@ def test_knn_method_config_gives_the_same_groups_and_is_checked():
     with pytest.raises(ConfigError, match="sfcr.knn_method"):
         group_indices(jnp.asarray(cloud), jnp.asarray(mask),
                       SFCrConfig(**{**CFG.__dict__, "knn_method": "sorted"}))
+
+
+def test_attention_impls_agree_and_are_checked(params, apply):
+    """jax.nn.dot_product_attention (the form the fused cuDNN kernel takes on a GPU) gives the
+    flax attention's offsets with padded queries and dropped memory tokens; bad names and cuDNN
+    without bf16 are config errors."""
+    scenes = [make_scene(30 + i, n_valid=150 + 40 * i, q_valid=5 + 3 * i) for i in range(2)]
+    cloud, mask, q, qm = (np.stack(x) for x in zip(*scenes))
+    cfg_xla = SFCrConfig(**{**CFG.__dict__, "attention_impl": "xla"})
+    keys = jax.random.split(jax.random.PRNGKey(4), 2)
+
+    def run(cfg):
+        f = partial(sfcr_offsets, params, config=cfg, train=True)
+        return jax.jit(jax.vmap(lambda *a: f(*a[:-1], key=a[-1])))(cloud, mask, q, qm,
+                                                                   np.array([0, 2]), keys)
+
+    np.testing.assert_allclose(run(cfg_xla), run(CFG), rtol=1e-5, atol=1e-6)
+    for bad, match in (({"attention_impl": "flash"}, "attention_impl"),
+                       ({"attention_impl": "cudnn"}, "bf16")):
+        with pytest.raises(ConfigError, match=match):
+            sfcr_apply(params, cloud[0], mask[0], q[0], qm[0], 0,
+                       config=SFCrConfig(**{**CFG.__dict__, **bad}))

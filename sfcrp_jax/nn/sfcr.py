@@ -12,7 +12,7 @@ output of a valid query.
 """
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import flax.linen as nn
 import jax
@@ -27,6 +27,31 @@ ROBOT_COLOUR = (1.0, 0.0, 1.0)  # the paper's recolouring of robot/hand points
 
 def compute_dtype(config: SFCrConfig) -> Any:
     return jnp.bfloat16 if config.bf16 else jnp.float32
+
+
+ATTENTION_IMPLS = ("flax", "xla", "cudnn")
+
+
+def attention_fn(config: SFCrConfig) -> Callable:
+    """The decoder's ``attention_fn`` for ``sfcr.attention_impl``: flax's own, or
+    ``jax.nn.dot_product_attention`` (fp32 logits and softmax either way) with the xla or the
+    fused cuDNN kernel. Masks are boolean (..., 1, Q, K), True = attend, in both forms."""
+    impl = config.attention_impl
+    if impl not in ATTENTION_IMPLS:
+        raise ConfigError(f"sfcr.attention_impl={impl!r}: expected one of {ATTENTION_IMPLS}")
+    if impl == "flax":
+        return nn.dot_product_attention
+    if impl == "cudnn" and not config.bf16:
+        raise ConfigError("sfcr.attention_impl='cudnn' needs sfcr.bf16=true (cuDNN flash "
+                          "attention runs in half precision only)")
+
+    def fused(query, key, value, mask=None, dtype=None):
+        """query (Q, heads, head_dim), key/value (K, heads, head_dim) -> (Q, heads, head_dim)."""
+        if dtype is not None:
+            query, key, value = (jnp.asarray(t, dtype) for t in (query, key, value))
+        return jax.nn.dot_product_attention(query, key, value, mask=mask, implementation=impl)
+
+    return fused
 
 
 def segment_cloud(cloud: jnp.ndarray, config: SFCrConfig) -> jnp.ndarray:
@@ -126,18 +151,21 @@ class Mlp(nn.Module):
 
 
 class DecoderLayer(nn.Module):
-    """Pre-LN decoder block: masked self-attention, masked cross-attention, MLP."""
+    """Pre-LN decoder block: masked self-attention, masked cross-attention, MLP.
+    attention_fn: see ``attention_fn(config)``."""
 
     d_model: int
     n_heads: int
     mlp_ratio: int
     dtype: Any = jnp.float32
+    attention_fn: Callable = nn.dot_product_attention
 
     @nn.compact
     def __call__(self, x, memory, self_mask, cross_mask):
         attn = lambda name: nn.MultiHeadDotProductAttention(
             num_heads=self.n_heads, qkv_features=self.d_model, dtype=self.dtype,
-            force_fp32_for_softmax=True, deterministic=True, name=name)
+            force_fp32_for_softmax=True, deterministic=True, attention_fn=self.attention_fn,
+            name=name)
         h = nn.LayerNorm(name="ln_self")(x)
         x = x + attn("self_attn")(h, h, mask=self_mask)
         h = nn.LayerNorm(name="ln_cross")(x)
@@ -183,8 +211,9 @@ class SFCr(nn.Module):
         n_q = queries.shape[0]
         self_mask = jnp.broadcast_to(qmask[None, None, :], (1, n_q, n_q))
         cross_mask = jnp.broadcast_to(mem_mask[None, None, :], (1, n_q, mem_mask.shape[0]))
+        attend = attention_fn(cfg)
         for i in range(cfg.n_layers):
-            x = DecoderLayer(d, cfg.n_heads, cfg.mlp_ratio, dtype, name=f"layer_{i}")(
+            x = DecoderLayer(d, cfg.n_heads, cfg.mlp_ratio, dtype, attend, name=f"layer_{i}")(
                 x, memory, self_mask, cross_mask)
         x = nn.LayerNorm(name="final_norm")(x)
         out = Mlp(d, cfg.horizon * 3, dtype, name="head")(x).astype(jnp.float32)
