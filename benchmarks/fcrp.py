@@ -15,8 +15,11 @@ Anchor (H100, torch eager, DP3, horizon 16, 2 obs steps, 512 points, 10 DDIM ste
 68.7 ms/chunk at batch 1, 79.8 ms at batch 256, train step at batch 256 43.2 ms.
 
 Variants, looped over in one process (each row names them): --conv xla matmul (the UNet's
-convolutions: lax conv or im2col + matmul, FCrPConfig.conv_impl), --unroll 1 10 (lax.scan
-unroll of the sampler; act rows only, train rows carry unroll null). bf16 act rows use params
+convolutions: lax conv or im2col + matmul, FCrPConfig.conv_impl), --film pre inline (FiLM
+projections of all DDIM steps before the loop or inside each step, FCrPConfig.film_precompute),
+--unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off all (XLA command buffers,
+i.e. CUDA graphs, as jit compiler_options: XLA's default set, none, or everything including
+the DDIM while loop); unroll and cmdbuf are act-only (train rows carry null). bf16 act rows use params
 cast to bf16 once before timing (params_dtype "bf16"; --no-precast: cast inside every call).
 --trace DIR profiles the smallest-batch act of the first --trace-configs configs into
 DIR/<config>/ and adds the kernel summary of benchmarks/trace_summary.py to that row.
@@ -50,6 +53,12 @@ from sfcrp_jax.train.optim import make_optimizer
 from sfcrp_jax.train.state import create_train_state, make_train_step
 
 DIMS = {"default": (256, 512, 1024), "dp3": (512, 1024, 2048)}
+# XLA command buffers (CUDA graphs) for the act function, as jit compiler_options:
+# "xla" = XLA's defaults, "off" = none, "all" = also the DDIM while loop, every sequence captured
+CMDBUF = {"xla": {}, "off": {"xla_gpu_enable_command_buffer": ""},
+          "all": {"xla_gpu_enable_command_buffer":
+                  "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL",
+                  "xla_gpu_graph_min_graph_size": 1}}
 ANCHOR_MS = {("act", 1): 68.7, ("act", 256): 79.8, ("train", 256): 43.2}
 
 
@@ -111,13 +120,13 @@ def timed(fn, iters: int, warmup: int) -> dict:
     return {"ms": statistics.median(ts), "ms_min": min(ts)}
 
 
-def trace_act(fn, n_calls: int, log_dir: str) -> dict:
+def trace_act(fn, n_calls: int, log_dir: str, top: int = 10) -> dict:
     """``n_calls`` calls of a compiled ``fn`` under ``jax.profiler.trace(log_dir)``, then
     the summary of ``trace_summary``."""
     with jax.profiler.trace(log_dir, create_perfetto_trace=True):
         for _ in range(n_calls):
             jax.block_until_ready(fn())
-    s = trace_summary.summarize(log_dir, top=10, calls=n_calls)
+    s = trace_summary.summarize(log_dir, top=top, calls=n_calls)
     return dict(trace_dir=log_dir, trace_source=s["source"], trace_calls=n_calls,
                 kernels_per_call=s["kernels_per_call"], busy_ms_per_call=s["busy_ms_per_call"],
                 wall_ms_per_call=s["wall_ms"] / n_calls, busy_pct_of_wall=s["busy_pct_of_wall"],
@@ -145,10 +154,11 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
     act_batches = {b: raw_batch(b, cfg0, sizes, seed=b) for b in args.act_batches
                    if "act" in args.cases}
     first_out: dict = {}  # (dtype, unroll, batch) -> (conv impl, actions) of the first impl
-    for dt, conv in itertools.product(args.dtypes, args.conv):
-        cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv)
+    for dt, conv, film in itertools.product(args.dtypes, args.conv, args.film):
+        cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
+                                  film_precompute=film == "pre")
         model = FCrPNet(cfg)
-        base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv,
+        base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
                     horizon=cfg.horizon, obs_states=cfg.n_obs_states, n_points=sizes["n_points"],
                     params_M=round(n_params / 1e6, 2), ddim_steps=args.ddim_steps,
                     device=jax.devices()[0].device_kind,
@@ -159,9 +169,9 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
             act_params = (jax.jit(lambda p: inference_params(p, cfg))(params)
                           if args.precast else params)
             p_dtype = "bf16" if cfg.bf16 and args.precast else "fp32"
-            for unroll in args.unroll:
+            for unroll, cb in itertools.product(args.unroll, args.cmdbuf):
                 dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps, scan_unroll=unroll)
-                act = jax.jit(make_act_fn(model, dcfg))
+                act = jax.jit(make_act_fn(model, dcfg), compiler_options=CMDBUF[cb] or None)
                 for b, batch in act_batches.items():
                     key = jax.random.PRNGKey(1)
                     t0 = time.perf_counter()
@@ -169,20 +179,22 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                     compile_s = time.perf_counter() - t0
                     call = functools.partial(act, act_params, norm, batch, key)
                     res = timed(call, args.iters, args.warmup)
-                    row = dict(base, case="act", batch=b, unroll=unroll, params_dtype=p_dtype,
+                    row = dict(base, case="act", batch=b, unroll=unroll, cmdbuf=cb,
+                               params_dtype=p_dtype,
                                compile_s=round(compile_s, 1), **res,
                                chunks_per_s=b / res["ms"] * 1e3)
                     # same params, batch and key: the conv impls must give the same actions
-                    ref = first_out.setdefault((dt, unroll, b), (conv, np.asarray(out)))
-                    if ref[0] != conv:
+                    variant = f"{conv}_{film}_{cb}"
+                    ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
+                    if ref[0] != variant:
                         row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
                             np.abs(np.asarray(out) - ref[1]).max())
                     if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
-                        tag = f"{mode}_{dims}_{dt}_{conv}_u{unroll}_b{b}"
+                        tag = f"{mode}_{dims}_{dt}_{conv}_{film}_{cb}_u{unroll}_b{b}"
                         traced.append(tag)
                         try:  # a profiler failure (no CUPTI, ...) must not lose the row
                             row.update(trace_act(call, args.trace_calls,
-                                                 os.path.join(args.trace, tag)))
+                                                 os.path.join(args.trace, tag), args.trace_top))
                         except Exception as e:  # noqa: BLE001
                             row["trace_error"] = f"{type(e).__name__}: {e}"[:300]
                     emit(row, args)
@@ -208,7 +220,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
 
                 res = timed(one, args.iters, args.warmup)
                 # the sampler's unroll plays no part in a train step
-                emit(dict(base, case="train", batch=b, unroll=None, params_dtype="fp32",
+                emit(dict(base, case="train", batch=b, unroll=None, cmdbuf=None, params_dtype="fp32",
                           compile_s=round(compile_s, 1), **res), args)
                 del holder, state, batch
 
@@ -226,6 +238,11 @@ def main() -> None:
                    help="UNet convolution impls to compare (FCrPConfig.conv_impl)")
     p.add_argument("--unroll", type=int, nargs="+", default=[DiffusionConfig().scan_unroll],
                    help="lax.scan unrolls of the sampler to compare (= --ddim-steps: no loop)")
+    p.add_argument("--film", nargs="+", default=["pre"], choices=["pre", "inline"],
+                   help="FiLM projections before the DDIM loop (FCrPConfig.film_precompute) "
+                        "or inside each step")
+    p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(CMDBUF),
+                   help="XLA command buffers (CUDA graphs) of the act function")
     p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,
                    help="bf16 act: cast params to bf16 once before timing (row: params_dtype)")
     p.add_argument("--trace", metavar="DIR",
@@ -233,6 +250,7 @@ def main() -> None:
                         "into DIR/<config> (jax.profiler.trace) and add its kernel summary")
     p.add_argument("--trace-configs", type=int, default=1)
     p.add_argument("--trace-calls", type=int, default=5, help="act calls in each trace")
+    p.add_argument("--trace-top", type=int, default=10, help="kernels listed per trace row")
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--small", action="store_true", help="tiny sizes for a CPU check")

@@ -194,11 +194,15 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
            schedule: Schedule, timesteps: np.ndarray, *, sampler: str = "ddim",
            prediction_type: str = "sample", clip_sample: bool = True,
            clip_sample_range: float = 1.0, eta: float = 0.0, set_alpha_to_one: bool = True,
-           dtype=jnp.float32, unroll: int | bool = 1) -> jax.Array:
+           dtype=jnp.float32, unroll: int | bool = 1, step_cond: Any = None) -> jax.Array:
     """Run the reverse process from pure noise: one ``lax.scan`` over ``timesteps``.
 
     denoise_fn(x (shape), t () int32, cond) -> model_output (shape); cond: any pytree passed
-    through unchanged; key: PRNG key for the initial noise and every step's noise;
+    through unchanged; step_cond: optional pytree whose leaves have a leading axis of
+    len(timesteps), scanned along with the timesteps: step i then calls
+    ``denoise_fn(x, t_i, (cond, step_cond[i]))`` (a condition precomputed for every step
+    outside the loop, e.g. FiLM tables); key: PRNG key for the initial noise and every step's
+    noise;
     timesteps: descending static int array (``ddim_timesteps``); unroll: ``lax.scan`` unroll
     (True = fully unrolled, no device loop). Returns the clean sample (shape).
     Vmap over (cond, key) for a batch, or over key alone for several samples per condition.
@@ -213,8 +217,8 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
     step_keys = jax.random.split(key_steps, len(timesteps))
 
     def body(x, inputs):
-        t, prev_t, k = inputs
-        out = denoise_fn(x, t, cond).astype(dtype)
+        t, prev_t, k, sc = inputs
+        out = denoise_fn(x, t, cond if step_cond is None else (cond, sc)).astype(dtype)
         noise = jax.random.normal(k, shape, dtype)
         if sampler == "ddim":
             x = ddim_step(schedule, out, t, prev_t, x, noise, eta=eta,
@@ -225,17 +229,24 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
                           clip_sample=clip_sample, clip_sample_range=clip_sample_range)
         return x, None
 
-    x, _ = jax.lax.scan(body, x, (jnp.asarray(timesteps), jnp.asarray(prev_timesteps), step_keys),
-                        unroll=unroll)
+    xs = (jnp.asarray(timesteps), jnp.asarray(prev_timesteps), step_keys, step_cond)
+    x, _ = jax.lax.scan(body, x, xs, unroll=unroll)
     return x
 
 
+def timesteps_from_config(cfg) -> np.ndarray:
+    """The descending inference timesteps of a ``DiffusionConfig`` (``ddim_timesteps``)."""
+    return ddim_timesteps(cfg.num_train_timesteps, cfg.num_inference_steps, cfg.timestep_spacing)
+
+
 def sample_from_config(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, ...],
-                       cfg, schedule: Schedule | None = None) -> jax.Array:
-    """``sample`` with every sampler setting read from a ``DiffusionConfig``."""
+                       cfg, schedule: Schedule | None = None, step_cond: Any = None) -> jax.Array:
+    """``sample`` with every sampler setting read from a ``DiffusionConfig``; ``step_cond``
+    as in ``sample`` (leading axis ``len(timesteps_from_config(cfg))``)."""
     schedule = schedule_from_config(cfg) if schedule is None else schedule
-    ts = ddim_timesteps(cfg.num_train_timesteps, cfg.num_inference_steps, cfg.timestep_spacing)
+    ts = timesteps_from_config(cfg)
     return sample(denoise_fn, cond, key, shape, schedule, ts, sampler=cfg.sampler,
                   prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample,
                   clip_sample_range=cfg.clip_sample_range, eta=cfg.eta,
-                  set_alpha_to_one=cfg.set_alpha_to_one, unroll=cfg.scan_unroll)
+                  set_alpha_to_one=cfg.set_alpha_to_one, unroll=cfg.scan_unroll,
+                  step_cond=step_cond)

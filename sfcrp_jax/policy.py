@@ -82,19 +82,31 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
     """(B, H, A) normalised actions: the condition is encoded once, then the sampler of
     ``dcfg`` runs per observation (vmapped; observation i uses ``split(key, B)[i]``, so its
     actions depend only on itself and that key, never on the other observations). With
-    ``cfg.bf16`` float32 params are cast to bfloat16 once per call, not inside every denoising
-    step (inference only; training keeps float32 master weights); params already cast by
-    ``inference_params`` pass through untouched."""
+    ``cfg.film_precompute`` the UNet's FiLM projections of all inference steps are computed
+    before the sampling loop and scanned with it. With ``cfg.bf16`` float32 params are cast to
+    bfloat16 once per call, not inside every denoising step (inference only; training keeps
+    float32 master weights); params already cast by ``inference_params`` pass through."""
     params = inference_params(params, model.cfg)
     variables = {"params": params}
     cond = model.apply(variables, obs, method=FCrPNet.encode)
     shape = (model.cfg.horizon, model.cfg.action_dim)
+    ts = jnp.asarray(diffusion.timesteps_from_config(dcfg))
 
     def one(c, exec_mask, k):
         def denoise(x, t, c_):
-            return model.apply(variables, x[None], t[None], c_[None], exec_mask[None],
+            films = None
+            if model.cfg.film_precompute:
+                c_, films = c_
+                films = jax.tree.map(lambda f: f[None], films)
+            return model.apply(variables, x[None], t[None], c_[None], exec_mask[None], films,
                                method=FCrPNet.denoise)[0]
-        return diffusion.sample_from_config(denoise, c, k, shape, dcfg, schedule)
+
+        step_films = None
+        if model.cfg.film_precompute:  # tuple of (S, 2 C_block), S inference steps
+            step_films = model.apply(variables, ts, jnp.broadcast_to(c, (ts.shape[0],) + c.shape),
+                                     method=FCrPNet.films)
+        return diffusion.sample_from_config(denoise, c, k, shape, dcfg, schedule,
+                                            step_cond=step_films)
 
     keys = jax.random.split(key, cond.shape[0])
     return jax.vmap(one)(cond, obs.exec_mask, keys)

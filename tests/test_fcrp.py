@@ -117,3 +117,36 @@ def test_bf16_matches_fp32_with_the_same_params(net):
     ref = apply(params, _obs())
     assert out.dtype == jnp.float32
     assert np.abs(np.asarray(out) - np.asarray(ref)).max() < 0.1 * np.abs(np.asarray(ref)).max()
+
+
+def test_precomputed_films_give_the_same_output_and_sampled_actions(net):
+    from sfcrp_jax import diffusion
+    from sfcrp_jax.config import DiffusionConfig
+    from sfcrp_jax.policy import sample_actions
+
+    model, params, apply, x, t = net
+    obs = _obs()
+    cond = model.apply({"params": params}, obs, method=FCrPNet.encode)
+    films = model.apply({"params": params}, t, cond, method=FCrPNet.films)
+    assert [f.shape for f in films] == [(B, 2 * c) for c in ConditionalUnet1D(4, TINY.down_dims).block_features()]
+    inline = apply(params, obs)
+    pre = model.apply({"params": params}, x, None, None, obs.exec_mask, films,
+                      method=FCrPNet.denoise)
+    np.testing.assert_allclose(np.asarray(pre), np.asarray(inline), rtol=1e-5, atol=1e-5)
+    # the films really are used: other timesteps' films change the output
+    other = model.apply({"params": params}, t[::-1], cond, method=FCrPNet.films)
+    moved = model.apply({"params": params}, x, None, None, obs.exec_mask, other,
+                        method=FCrPNet.denoise)
+    assert np.abs(np.asarray(moved) - np.asarray(inline)).max() > 1e-3
+    dcfg = DiffusionConfig(num_inference_steps=4)
+    sched = diffusion.schedule_from_config(dcfg)
+    key = jax.random.key(3)
+    acts = {}
+    for flag in (True, False):
+        m = FCrPNet(dataclasses.replace(TINY, film_precompute=flag))
+        acts[flag] = np.asarray(jax.jit(lambda p, o: sample_actions(p, m, o, key, sched, dcfg))(
+            params, obs))
+    np.testing.assert_allclose(acts[True], acts[False], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="FiLM projections"):
+        model.apply({"params": params}, x, None, None, obs.exec_mask, films[:-1],
+                    method=FCrPNet.denoise)

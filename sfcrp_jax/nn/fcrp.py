@@ -50,12 +50,18 @@ class FCrPNet(nn.Module):
             cond = jnp.concatenate([cond, self.flow_encoder(obs.flow, obs.flow_mask)], axis=-1)
         return cond.astype(jnp.float32)
 
-    def denoise(self, x, timesteps, cond, exec_mask):
+    def films(self, timesteps, cond):
+        """timesteps (B,) int, cond (B, D) -> the UNet's FiLM projections: a tuple with one
+        (B, 2 * C_block) array per residual block (``ConditionalUnet1D`` with x None)."""
+        return self.unet(None, timesteps, cond)
+
+    def denoise(self, x, timesteps, cond, exec_mask, films=None):
         """x (B, H, A) noisy normalised actions, timesteps (B,) or (), cond (B, D),
-        exec_mask (B, H) -> model output (B, H, A) (the clean sample or the noise)."""
+        exec_mask (B, H) -> model output (B, H, A) (the clean sample or the noise).
+        films: ``films(timesteps, cond)`` when precomputed (then timesteps/cond are unused)."""
         if self.cfg.use_exec_mask:
             x = jnp.concatenate([x, exec_mask[..., None].astype(x.dtype)], axis=-1)
-        return self.unet(x, timesteps, cond)
+        return self.unet(x, timesteps, cond, films)
 
     def __call__(self, x, timesteps, obs):
         return self.denoise(x, timesteps, self.encode(obs), obs.exec_mask)

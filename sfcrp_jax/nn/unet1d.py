@@ -6,6 +6,11 @@ conditional residual blocks (Conv1d-GroupNorm-Mish, FiLM scale and bias from the
 between the two convolutions) and a stride-2 down/up-sampling convolution; two middle blocks;
 skip connections; final Conv1d block and a 1x1 projection. Sequences are channel-last:
 (B, H, C). ``H`` must be divisible by ``2 ** (len(down_dims) - 1)``.
+
+The FiLM projections depend only on (timestep, condition), not on the noisy sequence, so a
+sampler can compute them for all of its steps before its loop (``x=None`` returns them, the
+``films`` argument takes them): one (steps, D) x (D, 2C) matmul per block instead of one per
+step, and the step embedding MLP leaves the loop too.
 """
 from __future__ import annotations
 
@@ -57,11 +62,18 @@ class ConditionalResidualBlock1D(nn.Module):
     conv_impl: str = "xla"
 
     @nn.compact
-    def __call__(self, x, cond):
-        """x (B, L, Cin), cond (B, D) -> (B, L, features)."""
+    def __call__(self, x, cond=None, film=None):
+        """x (B, L, Cin), cond (B, D) -> (B, L, features).
+
+        film: the block's FiLM projection (B, 2 * features) of ``cond``, when precomputed
+        (then ``cond`` is unused); x None: return that projection of ``cond`` instead.
+        """
+        if film is None:
+            film = nn.Dense(2 * self.features, dtype=self.dtype, name="Dense_0")(mish(cond))
+        if x is None:
+            return film
         block = (self.features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl)
         out = Conv1dBlock(*block)(x)
-        film = nn.Dense(2 * self.features, dtype=self.dtype)(mish(cond))
         scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
         out = scale * out + bias
         out = Conv1dBlock(*block)(out)
@@ -87,40 +99,64 @@ class ConditionalUnet1D(nn.Module):
     dtype: Any = jnp.float32
     conv_impl: str = "xla"
 
+    def block_features(self) -> list[int]:
+        """Output channels of the conditional residual blocks, in call order."""
+        dims = list(self.down_dims)
+        ups = [dims[i - 1] for i in reversed(range(1, len(dims)))]
+        return [d for d in dims + [dims[-1]] + ups for _ in range(2)]
+
     @nn.compact
-    def __call__(self, x, timesteps, global_cond):
-        """x (B, H, Cin); timesteps (B,) or () int; global_cond (B, D) -> (B, H, out_channels)."""
-        b, h = x.shape[0], x.shape[1]
+    def __call__(self, x, timesteps, global_cond, films=None):
+        """x (B, H, Cin); timesteps (B,) or () int; global_cond (B, D) -> (B, H, out_channels).
+
+        films: the FiLM projections of every block (a tuple as this returns with x None),
+        precomputed for this step; then ``timesteps`` and ``global_cond`` are unused.
+        x None: return that tuple for (timesteps, global_cond), each (B, 2 * block features),
+        e.g. for all inference steps at once before the sampling loop.
+        """
+        impl = check_conv_impl(self.conv_impl)
+        block = dict(kernel_size=self.kernel_size, n_groups=self.n_groups, dtype=self.dtype,
+                     conv_impl=impl)
+        # created in call order, so names (ConditionalResidualBlock1D_i) follow that order
+        blocks = [ConditionalResidualBlock1D(f, **block) for f in self.block_features()]
+        if films is None:
+            b = global_cond.shape[0]
+            t = jnp.broadcast_to(jnp.asarray(timesteps), (b,))
+            emb = sinusoidal_embedding(t, self.step_embed_dim)
+            emb = nn.Dense(4 * self.step_embed_dim, dtype=self.dtype, name="Dense_0")(emb)
+            emb = nn.Dense(self.step_embed_dim, dtype=self.dtype, name="Dense_1")(mish(emb))
+            cond = jnp.concatenate([emb.astype(jnp.float32), global_cond.astype(jnp.float32)],
+                                   -1)
+            films = tuple(blk(None, cond) for blk in blocks)
+        if x is None:
+            return films
+        if len(films) != len(blocks):
+            raise ValueError(f"ConditionalUnet1D: {len(films)} FiLM projections for "
+                             f"{len(blocks)} blocks")
+        h = x.shape[1]
         factor = 2 ** (len(self.down_dims) - 1)
         if h % factor:
             raise ValueError(f"ConditionalUnet1D: horizon {h} must be divisible by {factor} "
                              f"(down_dims={tuple(self.down_dims)})")
-        impl = check_conv_impl(self.conv_impl)
-        t = jnp.broadcast_to(jnp.asarray(timesteps), (b,))
-        emb = sinusoidal_embedding(t, self.step_embed_dim)
-        emb = nn.Dense(4 * self.step_embed_dim, dtype=self.dtype)(emb)
-        emb = nn.Dense(self.step_embed_dim, dtype=self.dtype)(mish(emb))
-        cond = jnp.concatenate([emb.astype(jnp.float32), global_cond.astype(jnp.float32)], -1)
+        step = iter(zip(blocks, films))
 
-        block = dict(kernel_size=self.kernel_size, n_groups=self.n_groups, dtype=self.dtype,
-                     conv_impl=impl)
+        def res_block(x):
+            blk, film = next(step)
+            return blk(x, film=film)
+
         x = x.astype(self.dtype)
         skips = []
         n = len(self.down_dims)
         for i, dim in enumerate(self.down_dims):
-            x = ConditionalResidualBlock1D(dim, **block)(x, cond)
-            x = ConditionalResidualBlock1D(dim, **block)(x, cond)
+            x = res_block(res_block(x))
             skips.append(x)
             if i < n - 1:
                 x = conv(impl, dim, 3, strides=2, padding=((1, 1),), dtype=self.dtype)(x)
-        mid = self.down_dims[-1]
-        x = ConditionalResidualBlock1D(mid, **block)(x, cond)
-        x = ConditionalResidualBlock1D(mid, **block)(x, cond)
+        x = res_block(res_block(x))
         # As in Diffusion Policy, the full-resolution skip is never concatenated.
         for i in reversed(range(1, n)):
             x = jnp.concatenate([x, skips[i]], axis=-1)
-            x = ConditionalResidualBlock1D(self.down_dims[i - 1], **block)(x, cond)
-            x = ConditionalResidualBlock1D(self.down_dims[i - 1], **block)(x, cond)
+            x = res_block(res_block(x))
             # named as flax auto-names nn.ConvTranspose, whichever class computes it
             x = conv_transpose(impl, self.down_dims[i - 1], 4, 2, dtype=self.dtype,
                                name=f"ConvTranspose_{n - 1 - i}")(x)
