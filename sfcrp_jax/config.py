@@ -153,6 +153,9 @@ class FCrPConfig:
     # H100, DP3 dims: matmul 7.1 vs 16.0 ms per batch-1 chunk (fp32), 30.3 vs 39.9 ms at batch
     # 256, train step 22.1 vs 26.7 ms (benchmarks/README.md, FCrP)
     conv_impl: str = "matmul"
+    # sampling computes every block's FiLM scale/bias for all inference steps before the DDIM
+    # loop (one matmul per block, not one per step; same actions); false: inside each step
+    film_precompute: bool = True
 
 
 @dataclass(frozen=True)
