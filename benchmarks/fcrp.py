@@ -193,6 +193,12 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                         tag = f"{mode}_{dims}_{dt}_{conv}_{film}_{cb}_u{unroll}_b{b}"
                         traced.append(tag)
                         try:  # a profiler failure (no CUPTI, ...) must not lose the row
+                            os.makedirs(args.trace, exist_ok=True)
+                            hlo = os.path.join(args.trace, f"{tag}.hlo.txt")
+                            with open(hlo, "w") as f:  # the optimised HLO: fusions per kernel
+                                f.write(act.lower(act_params, norm, batch, key).compile()
+                                        .as_text())
+                            row["hlo"] = hlo
                             row.update(trace_act(call, args.trace_calls,
                                                  os.path.join(args.trace, tag), args.trace_top))
                         except Exception as e:  # noqa: BLE001
