@@ -291,6 +291,12 @@ class SimConfig:
     drawer_pull: float = 0.12  # m the expert pulls along the slide axis (x [1, 1.15] per episode)
     drawer_hook_offset: float = 0.0  # m added to the hook point along the slide axis (tests: miss)
     drawer_episode_time: float = 7.0  # s (expert plans end by 6.0 s)
+    # m: the effector (gripper centre) within this distance of the handle bar's surface is
+    # "engaging" the handle; a maximal run of engaging control steps is one attempt at the
+    # first stage (eval: first-try / retry hooks, the paper's Table III). The robot expert is
+    # one attempt for radii 0.045-0.09 m (its back-off peaks below 0.045 m, its hover and
+    # retreat stay beyond 0.094 m): 0.07 sits mid-band
+    drawer_engage_radius: float = 0.07
     # Fold Cloth (tasks/fold_cloth.py): a chain of hinged thin box panels + a hem the fingers pinch
     cloth_panels: int = 4  # even: the far half folds onto the near half
     cloth_length: float = 0.3  # m, near edge to far edge (without the hem)

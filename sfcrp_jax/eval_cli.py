@@ -4,6 +4,8 @@ Closed-loop success rates of a trained agent in MJX (``sfcrp_jax.evaluate``): ``
 trials of every (task, setting), ``eval.batch_size`` environments per jitted call, the table of
 the paper's Table II (successes, first stage reached but failed, seen / unseen averages) printed
 and written with every trial's row and the resolved config to ``OUT/eval.json`` (atomically).
+Tasks that count attempts (Open Drawer) add Table III: first-stage first-try and retry successes
+per setting and per task (``table.first_stage_tries``), attempts per trial.
 The config is the policy run's ``config.yaml`` plus the overrides (e.g. ``eval.trials=5``); with
 flow, the flow run's ``sfcr``/``query`` sections join it as in ``SFCrPAgent.from_runs``.
 """
@@ -158,9 +160,14 @@ def evaluate_agent(cfg: Config, params, plan=None, progress: bool = True) -> dic
             row = {"task": task, "setting": int(s[i]), "trial": int(j[i])}
             row.update({k: res[k][i].item() for k in ("success", "ever_success", "first_stage",
                                                        "success_step", "first_stage_step")})
+            if res.get("attempts") is not None:  # tasks with attempts (Table III)
+                row.update(attempts=int(res["attempts"][i]),
+                           first_stage_attempt=int(res["first_stage_attempt"][i]))
             row.update({f"n_{k}": int(v[i]) for k, v in counts.items()})
             if e.record:
                 row.update(actions=res["actions"][i].tolist(), proprio=res["proprio"][i].tolist())
+                if res.get("engaging") is not None:
+                    row.update(engaging=res["engaging"][i].tolist())
             trials.append(row)
     bar.close()
     return {"table": ev.summarize(rows), "trials": trials,

@@ -15,6 +15,16 @@ reached, the policy's per-step info, optionally actions and proprio). ``run_tria
 number of trials through the same compiled function in fixed-size batches (the last one padded,
 padded rows dropped); ``success_table`` turns the per-trial flags into the paper's Table II
 counts on the host (numpy).
+
+Attempts (the paper's Table III, Open Drawer: first-try / retry hooks of the handle): for a task
+that defines ``Task.engaging`` (the effector at the first stage's target, e.g. within
+``sim.drawer_engage_radius`` of the handle bar) the scan also carries a small counter
+(``attempt_step``): an attempt is a maximal run of engaging control steps, and the first stage
+counts for the attempt during which it first holds, or the last one before it (a policy that
+leaves the target and comes back has started a new attempt; a first stage without any engaging
+step counts as attempt 1). ``Outcome.attempts`` / ``first_stage_attempt`` (0: never reached)
+give first-try successes (attempt 1) and retry successes (attempt >= 2); ``count_attempts`` is
+the same counter over recorded (..., T) flags.
 """
 from __future__ import annotations
 
@@ -51,6 +61,10 @@ class Outcome(NamedTuple):
     stage reached at some step (``State.lifted``); success_step / first_stage_step: control steps
     taken when first reached (int32, -1 = never); info: the policy's per-step info; actions
     (E, T, 4) and proprio (E, T, 3, 3) (m) of each step when recorded, else None.
+    Tasks with attempts (``Task.counts_attempts``; else None): attempts (E,) int32 attempts at
+    the first stage (maximal runs of engaging steps); first_stage_attempt (E,) int32 the attempt
+    the first stage was reached in (1 = first try, >= 2 = retry, 0 = never); engaging (E, T)
+    bool after each step, when recorded.
     """
 
     success: jax.Array
@@ -61,6 +75,52 @@ class Outcome(NamedTuple):
     info: dict
     actions: Optional[jax.Array] = None
     proprio: Optional[jax.Array] = None
+    attempts: Optional[jax.Array] = None
+    first_stage_attempt: Optional[jax.Array] = None
+    engaging: Optional[jax.Array] = None
+
+
+# ----------------------------------------------------------------------------- attempts
+class Attempts(NamedTuple):
+    """Carry of the attempt counter (any leading shape, e.g. (E,)): engaged: the last step was
+    engaging; attempts: attempts started so far (int32); first_stage_attempt: the attempt the
+    first stage was first reached in (int32, 0 = not yet)."""
+
+    engaged: jax.Array
+    attempts: jax.Array
+    first_stage_attempt: jax.Array
+
+
+def attempts_init(shape=()) -> Attempts:
+    """The counter before the first step: not engaged, no attempt, first stage not reached."""
+    zero = jnp.zeros(shape, jnp.int32)
+    return Attempts(jnp.zeros(shape, bool), zero, zero)
+
+
+def attempt_step(c: Attempts, engaging: jax.Array, reached: jax.Array) -> Attempts:
+    """One control step of the counter. engaging: the effector is at the first stage's target
+    after this step; reached: the first stage holds (or has held) after it. A step that engages
+    after one that did not starts an attempt; the first step with ``reached`` records the
+    attempts started so far (at least 1)."""
+    engaging, reached = jnp.asarray(engaging, bool), jnp.asarray(reached, bool)
+    attempts = c.attempts + (engaging & ~c.engaged).astype(jnp.int32)
+    new = reached & (c.first_stage_attempt == 0)
+    first = jnp.where(new, jnp.maximum(attempts, 1), c.first_stage_attempt)
+    return Attempts(engaging, attempts, first)
+
+
+def count_attempts(engaging, reached) -> tuple[jax.Array, jax.Array]:
+    """(attempts, first_stage_attempt), int32 of shape (...), of per-step flags engaging /
+    reached (..., T) bool (e.g. a recorded ``Outcome.engaging`` and ``t + 1 >=
+    first_stage_step``): the counter of the closed loop, as one ``lax.scan`` over T."""
+    engaging, reached = jnp.asarray(engaging, bool), jnp.asarray(reached, bool)
+    if engaging.shape != reached.shape or engaging.ndim < 1:
+        raise ValueError(f"count_attempts: engaging {engaging.shape} and reached {reached.shape} "
+                         "must be (..., T) of one shape")
+    c, _ = jax.lax.scan(lambda c, x: (attempt_step(c, *x), None),
+                        attempts_init(engaging.shape[:-1]),
+                        (jnp.moveaxis(engaging, -1, 0), jnp.moveaxis(reached, -1, 0)))
+    return c.attempts, c.first_stage_attempt
 
 
 # ----------------------------------------------------------------------------- policies
@@ -153,26 +213,34 @@ class ClosedLoop:
         carry = policy.init(params, states, self.observe(states, step_keys(k_loop, 0)[:, 0]),
                             k_init)
         never = jnp.full(settings.shape, -1, jnp.int32)
-        rec0 = (states.success, never, never)
+        task, counts = env.task, env.task.counts_attempts
+        rec0 = (states.success, never, never, attempts_init(settings.shape) if counts else None)
 
         def body(c, t):
-            states, carry, (ever, s_step, f_step) = c
+            states, carry, (ever, s_step, f_step, att) = c
             k = step_keys(k_loop, t)
             obs = self.observe(states, k[:, 0])
             carry, actions, info = policy.step(params, carry, obs, k[:, 1])
             states = jax.vmap(env.step)(states, actions)
             s_step = jnp.where((s_step < 0) & states.success, states.t, s_step)
             f_step = jnp.where((f_step < 0) & states.lifted, states.t, f_step)
-            out = (info, actions, states.proprio) if record else (info,)
-            return (states, carry, (ever | states.success, s_step, f_step)), out
+            eng = None
+            if counts:
+                eng = jax.vmap(lambda s: task.engaging(s.data, s.setting, env.ids, env.cfg))(states)
+                att = attempt_step(att, eng, states.lifted)
+            out = (info, actions, states.proprio, eng) if record else (info,)
+            return (states, carry, (ever | states.success, s_step, f_step, att)), out
 
-        (states, _, (ever, s_step, f_step)), out = jax.lax.scan(
+        (states, _, (ever, s_step, f_step, att)), out = jax.lax.scan(
             body, (states, carry, rec0), jnp.arange(n_steps))
         per_env = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), out)
         return Outcome(success=states.success, ever_success=ever, first_stage=states.lifted,
                        success_step=s_step, first_stage_step=f_step, info=per_env[0],
                        actions=per_env[1] if record else None,
-                       proprio=per_env[2] if record else None)
+                       proprio=per_env[2] if record else None,
+                       attempts=att.attempts if counts else None,
+                       first_stage_attempt=att.first_stage_attempt if counts else None,
+                       engaging=per_env[3] if record else None)
 
     def compiled(self, n_steps: int, record: bool = False) -> Callable:
         """jit(episodes): (params, keys (E,), settings (E,)) -> Outcome; compiled once per
@@ -221,58 +289,109 @@ def run_trials(loop: ClosedLoop, params, keys: jax.Array, settings: np.ndarray, 
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
 
 
+def first_try_counts(trials: int, first_try: int, retry: int) -> dict:
+    """The paper's Table III numbers: first_try_successes, retry_successes, first_try_rate
+    (first-try successes / trials) and retry_rate (retry successes / trials that failed the
+    first try, None when none did), e.g. DP3's 11 and 4 of 20: 55.0 % and 4/9 = 44.4 %."""
+    failed = trials - first_try
+    return {"first_try_successes": int(first_try), "retry_successes": int(retry),
+            "first_try_rate": float(first_try / trials) if trials else None,
+            "retry_rate": float(retry / failed) if failed else None}
+
+
 def success_table(task: str, settings: np.ndarray, results: dict,
                   seen_settings: Sequence[int]) -> list[dict]:
     """Rows per setting of one task (numpy, host): trials, successes, success_rate, the paper's
     parenthesised count (first stage reached but the task not solved), first_stage and its rate
-    (Open Drawer: handle hooked), ever_successes, mean_success_step over successes (or None)."""
+    (Open Drawer: handle hooked), ever_successes, mean_success_step over successes (or None).
+    Tasks with attempts (``results["first_stage_attempt"]`` not None) add Table III's
+    ``first_try_counts`` and mean_attempts."""
     settings = np.asarray(settings)
+    tries = results.get("first_stage_attempt")
     rows = []
     for s in np.unique(settings):
         m = settings == s
         ok, first = results["success"][m], results["first_stage"][m]
         steps = results["success_step"][m][results["ever_success"][m]]
         n = int(m.sum())
-        rows.append({
+        row = {
             "task": task, "setting": int(s), "seen": int(s) in set(seen_settings), "trials": n,
             "successes": int(ok.sum()), "success_rate": float(ok.mean()),
             "first_stage_failures": int((first & ~ok).sum()),
             "first_stage": int(first.sum()), "first_stage_rate": float(first.mean()),
             "ever_successes": int(results["ever_success"][m].sum()),
             "mean_success_step": float(steps.mean()) if steps.size else None,
-        })
+        }
+        if tries is not None:
+            k = np.asarray(tries)[m]
+            row.update(first_try_counts(n, int((k == 1).sum()), int((k >= 2).sum())),
+                       mean_attempts=float(np.asarray(results["attempts"])[m].mean()))
+        rows.append(row)
     return rows
 
 
 def summarize(rows: list[dict]) -> dict:
-    """{"rows", "seen_success_rate", "unseen_success_rate"}: the averages of the rows' success
-    rates over settings with robot demonstrations and over the others (None where empty)."""
+    """{"rows", "seen_success_rate", "unseen_success_rate", "first_stage_tries"}: the averages
+    of the rows' success rates over settings with robot demonstrations and over the others (None
+    where empty); per task with attempts, Table III over all its rows ({"task", "trials",
+    **first_try_counts}; empty list when no task counts attempts)."""
     def mean(sel):
         rates = [r["success_rate"] for r in rows if r["seen"] == sel]
         return float(np.mean(rates)) if rates else None
-    return {"rows": rows, "seen_success_rate": mean(True), "unseen_success_rate": mean(False)}
+
+    tries = []
+    for task in dict.fromkeys(r["task"] for r in rows if "first_try_successes" in r):
+        mine = [r for r in rows if r["task"] == task and "first_try_successes" in r]
+        n = sum(r["trials"] for r in mine)
+        tries.append({"task": task, "trials": n, **first_try_counts(
+            n, sum(r["first_try_successes"] for r in mine),
+            sum(r["retry_successes"] for r in mine))})
+    return {"rows": rows, "seen_success_rate": mean(True), "unseen_success_rate": mean(False),
+            "first_stage_tries": tries}
+
+
+def _count_rate(count: int, rate: Optional[float]) -> str:
+    return f"{count} (" + ("-" if rate is None else f"{100 * rate:.1f}") + ")"
 
 
 def format_table(table: dict) -> str:
-    """The table as text: ``successes/trials (+first-stage failures)`` per setting."""
-    lines = [f"{'task':<12} {'setting':>7} {'seen':>5} {'success':>14} {'rate %':>7} "
-             f"{'1st stage %':>11}"]
+    """The table as text: ``successes/trials (+first-stage failures)`` per setting; when a task
+    counts attempts, the first-stage first-try and retry successes (their %) per setting (``-``
+    for other tasks) and Table III per task. Tables without attempts print as before."""
+    tries = any("first_try_successes" in r for r in table["rows"])
+    head = (f"{'task':<12} {'setting':>7} {'seen':>5} {'success':>14} {'rate %':>7} "
+            f"{'1st stage %':>11}")
+    lines = [head + (f" {'first-try (%)':>14} {'retry (%)':>11}" if tries else "")]
     for r in table["rows"]:
         cell = f"{r['successes']}/{r['trials']}"
         if r["first_stage_failures"]:
             cell += f" (+{r['first_stage_failures']})"
+        first, retry = "-", "-"
+        if "first_try_successes" in r:
+            first = _count_rate(r["first_try_successes"], r["first_try_rate"])
+            retry = _count_rate(r["retry_successes"], r["retry_rate"])
         lines.append(f"{r['task']:<12} {r['setting']:>7} {'yes' if r['seen'] else 'no':>5} "
                      f"{cell:>14} {100 * r['success_rate']:>7.2f} "
-                     f"{100 * r['first_stage_rate']:>11.2f}")
+                     f"{100 * r['first_stage_rate']:>11.2f}"
+                     + (f" {first:>14} {retry:>11}" if tries else ""))
     for name in ("seen", "unseen"):
         v = table[f"{name}_success_rate"]
         lines.append(f"{name} average success: " + ("-" if v is None else f"{100 * v:.2f} %"))
+    for t in table.get("first_stage_tries", []):
+        failed = t["trials"] - t["first_try_successes"]
+        pct = lambda v: "-" if v is None else f"{100 * v:.1f} %"  # noqa: E731
+        lines.append(f"{t['task']} first stage (Table III): first-try {t['first_try_successes']}/"
+                     f"{t['trials']} = {pct(t['first_try_rate'])}, retry "
+                     f"{t['retry_successes']}/{failed} = {pct(t['retry_rate'])}")
     return "\n".join(lines)
 
 
-def random_agent_params(config: Config, key: jax.Array) -> dict:
+def random_agent_params(config: Config, key: jax.Array,
+                        compiler_options: Optional[dict] = None) -> dict:
     """``agent_params`` of randomly initialised SFCr and FCrP at ``config``'s sizes with an
-    identity normaliser: the closed loop's cost without a trained model (benchmarks, tests)."""
+    identity normaliser: the closed loop's cost without a trained model (benchmarks, tests).
+    compiler_options: XLA options of the jitted FCrP init (CPU tests: a low optimisation level
+    compiles it in a quarter of the time)."""
     from sfcrp_jax import normalizer as nz
     from sfcrp_jax.nn.fcrp import FCrPNet
     from sfcrp_jax.nn.sfcr import init_sfcr
@@ -287,5 +406,6 @@ def random_agent_params(config: Config, key: jax.Array) -> dict:
            "flow": jnp.zeros((1, q, config.sfcr.horizon, 3)), "flow_mask": jnp.ones((1, q), bool),
            "offset": jnp.zeros((1,), jnp.int32)}
     sfcr = init_sfcr(k_sfcr, config.sfcr, config.data.n_points, q) if f.use_flow else None
-    fcrp = jax.jit(lambda k: init_params(FCrPNet(f), raw, k, norm))(k_fcrp)
+    fcrp = jax.jit(lambda k: init_params(FCrPNet(f), raw, k, norm),
+                   compiler_options=compiler_options)(k_fcrp)
     return agent_params(sfcr, fcrp, norm)

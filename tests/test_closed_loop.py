@@ -78,7 +78,11 @@ def test_oracle_succeeds_and_table_counts_match_flags(scripted):
         assert row["successes"] == r["success"][m].sum()
         assert row["first_stage_failures"] == (r["first_stage"][m] & ~r["success"][m]).sum()
         assert row["first_stage"] == r["first_stage"][m].sum()
+    # Pick Bowl counts no attempts (Table III is Open Drawer's: tests/test_drawer_attempts.py)
+    assert r["attempts"] is None and r["first_stage_attempt"] is None
+    assert "first_try_successes" not in rows[0]
     table = ev.summarize(rows)
+    assert table["first_stage_tries"] == []
     rates = {row["setting"]: row["success_rate"] for row in rows}
     assert table["seen_success_rate"] == pytest.approx(np.mean(list(rates.values())))
     assert table["unseen_success_rate"] is None
@@ -93,7 +97,8 @@ def test_holding_still_fails_before_the_first_stage(scripted):
 def test_lifting_without_placing_counts_as_first_stage_failure(scripted):
     settings, r = scripted
     assert r["first_stage"][5] and not r["ever_success"][5] and r["first_stage_step"][5] > 0
-    sub = {k: v[4:] for k, v in r.items() if k not in ("info", "actions", "proprio")}
+    sub = {k: v[4:] for k, v in r.items()
+           if v is not None and k not in ("info", "actions", "proprio")}
     rows = ev.success_table("pick_bowl", settings[4:], sub, seen_settings=(0, 1, 2, 3))
     by = {row["setting"]: row for row in rows}
     assert by[1]["first_stage_failures"] == 1 and by[1]["successes"] == 0  # lift only

@@ -12,6 +12,10 @@ Modules are discovered automatically, so adding a task = adding one file here. A
   by ``experts.py``);
 - its episode length (``episode_time_key``: the ``SimConfig`` field holding it in seconds;
   ``episode_steps(cfg, task)`` turns it into control steps for every rollout).
+- optionally, attempts at its first stage (``engaging``: the effector is at the first stage's
+  target; the closed-loop evaluation counts maximal runs of engaging steps as attempts and
+  splits first-stage successes into first-try and retry, the paper's Table III). Tasks that do
+  not override it report no attempts (``counts_attempts`` is False).
 
 ``bind(scene)`` resolves names to ids once (outside jit); the returned object is what the
 pure methods receive as ``ids``.
@@ -23,7 +27,7 @@ import dataclasses
 import importlib
 import math
 import pkgutil
-from typing import Any, Dict
+from typing import Any, Dict, Optional
 
 import jax
 import jax.numpy as jnp
@@ -68,6 +72,17 @@ class Task(abc.ABC):
     def expert_waypoints(self, key: jax.Array, data, setting: jax.Array, ids: Any,
                          embodiment: str, cfg: SimConfig):
         """An ``experts.Plan`` of waypoints for ``embodiment`` from the reset state ``data``."""
+
+    def engaging(self, data, setting: jax.Array, ids: Any, cfg: SimConfig) -> Optional[jax.Array]:
+        """() bool: the effector is at the first stage's target in state ``data`` (Open Drawer:
+        near the handle bar); a maximal run of engaging control steps is one attempt at the first
+        stage (``evaluate.count_attempts``). Default None: the task does not count attempts."""
+        return None
+
+    @property
+    def counts_attempts(self) -> bool:
+        """Whether the task defines ``engaging`` (its evaluation reports first-try / retry)."""
+        return type(self).engaging is not Task.engaging
 
 
 def yaw_quat(yaw: jax.Array) -> jax.Array:

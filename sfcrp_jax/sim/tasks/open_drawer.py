@@ -11,6 +11,11 @@ demonstrations cover settings #0-#2, human ones all five.
 Success: the drawer is open more than ``cfg.drawer_open_threshold``. First stage (handle
 hooked): a finger touches the handle bar while the drawer has opened more than
 ``cfg.drawer_move_threshold``.
+Attempts (``engaging``): the effector (gripper centre) is within ``cfg.drawer_engage_radius``
+of the handle bar's surface. The robot expert's approach (pre-hook, hook, pull, back-off) stays
+within 0.045 m of it and its hover / retreat keyframes lie >= 0.094 m away, so the default
+0.07 m makes its whole hook one attempt; a policy that misses, backs off past the radius and
+comes again makes two (the second a retry).
 """
 from __future__ import annotations
 
@@ -21,7 +26,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from sfcrp_jax.config import SimConfig
+from sfcrp_jax.config import ConfigError, SimConfig
 from sfcrp_jax.sim import experts
 from sfcrp_jax.sim.embodiments import FINGERS
 from sfcrp_jax.sim.scene import add_box
@@ -147,6 +152,20 @@ class OpenDrawer(Task):
 
     def success(self, data, setting, ids, cfg):
         return self.opening(data, ids) > cfg.drawer_open_threshold
+
+    @staticmethod
+    def bar_distance(data, ids) -> jax.Array:
+        """() m from the effector (gripper centre) to the handle bar's surface (0 inside it)."""
+        rot = data.geom_xmat[ids.bar_geom]  # (3, 3) bar frame -> world
+        local = rot.T @ (data.xpos[ids.effector_body] - data.geom_xpos[ids.bar_geom])
+        half = jnp.asarray(BAR_HALF, local.dtype)
+        return jnp.linalg.norm(local - jnp.clip(local, -half, half))
+
+    def engaging(self, data, setting, ids, cfg):
+        if not cfg.drawer_engage_radius > 0:
+            raise ConfigError(f"sim.drawer_engage_radius={cfg.drawer_engage_radius}: expected a "
+                              "distance > 0 (m) from the handle bar")
+        return self.bar_distance(data, ids) < cfg.drawer_engage_radius
 
     def expert_waypoints(self, key, data, setting, ids, embodiment, cfg):
         ecfg = experts.expert_config(cfg, embodiment)
