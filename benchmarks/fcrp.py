@@ -17,6 +17,7 @@ Anchor (H100, torch eager, DP3, horizon 16, 2 obs steps, 512 points, 10 DDIM ste
 Variants, looped over in one process (each row names them): --conv xla matmul (the UNet's
 convolutions: lax conv or im2col + matmul, FCrPConfig.conv_impl), --film pre inline (FiLM
 projections of all DDIM steps before the loop or inside each step, FCrPConfig.film_precompute),
+--norm xla pallas (GroupNorm-Mish-FiLM/residual by XLA or one Pallas kernel, .norm_impl),
 --unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off all (XLA command buffers,
 i.e. CUDA graphs, as jit compiler_options: XLA's default set, none, or everything including
 the DDIM while loop); unroll and cmdbuf are act-only (train rows carry null). bf16 act rows use params
@@ -47,6 +48,7 @@ import trace_summary
 from sfcrp_jax import normalizer as nz
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
+from sfcrp_jax.nn.fused_norm import NORM_IMPLS
 from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.policy import inference_params, init_params, make_act_fn, make_loss_fn
 from sfcrp_jax.train.optim import make_optimizer
@@ -154,11 +156,11 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
     act_batches = {b: raw_batch(b, cfg0, sizes, seed=b) for b in args.act_batches
                    if "act" in args.cases}
     first_out: dict = {}  # (dtype, unroll, batch) -> (conv impl, actions) of the first impl
-    for dt, conv, film in itertools.product(args.dtypes, args.conv, args.film):
+    for dt, conv, film, nimpl in itertools.product(args.dtypes, args.conv, args.film, args.norm):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
-                                  film_precompute=film == "pre")
+                                  film_precompute=film == "pre", norm_impl=nimpl)
         model = FCrPNet(cfg)
-        base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
+        base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film, norm=nimpl,
                     horizon=cfg.horizon, obs_states=cfg.n_obs_states, n_points=sizes["n_points"],
                     params_M=round(n_params / 1e6, 2), ddim_steps=args.ddim_steps,
                     device=jax.devices()[0].device_kind,
@@ -184,13 +186,13 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                                compile_s=round(compile_s, 1), **res,
                                chunks_per_s=b / res["ms"] * 1e3)
                     # same params, batch and key: the conv impls must give the same actions
-                    variant = f"{conv}_{film}_{cb}"
+                    variant = f"{conv}_{film}_{nimpl}_{cb}"
                     ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
                     if ref[0] != variant:
                         row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
                             np.abs(np.asarray(out) - ref[1]).max())
                     if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
-                        tag = f"{mode}_{dims}_{dt}_{conv}_{film}_{cb}_u{unroll}_b{b}"
+                        tag = f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{cb}_u{unroll}_b{b}"
                         traced.append(tag)
                         try:  # a profiler failure (no CUPTI, ...) must not lose the row
                             os.makedirs(args.trace, exist_ok=True)
@@ -247,6 +249,8 @@ def main() -> None:
     p.add_argument("--film", nargs="+", default=["pre"], choices=["pre", "inline"],
                    help="FiLM projections before the DDIM loop (FCrPConfig.film_precompute) "
                         "or inside each step")
+    p.add_argument("--norm", nargs="+", default=[FCrPConfig().norm_impl], choices=NORM_IMPLS,
+                   help="UNet GroupNorm-Mish epilogues (FCrPConfig.norm_impl)")
     p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(CMDBUF),
                    help="XLA command buffers (CUDA graphs) of the act function")
     p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,

@@ -156,6 +156,9 @@ class FCrPConfig:
     # sampling computes every block's FiLM scale/bias for all inference steps before the DDIM
     # loop (one matmul per block, not one per step; same actions); false: inside each step
     film_precompute: bool = True
+    # UNet GroupNorm -> Mish -> FiLM/residual: "xla" (jnp, XLA fuses) | "pallas" (one kernel
+    # per norm; Triton on GPU, Pallas' interpreter elsewhere; power-of-two lengths/group sizes)
+    norm_impl: str = "xla"
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 
 from sfcrp_jax.config import FCrPConfig
 from sfcrp_jax.nn.conv1d import check_conv_impl
+from sfcrp_jax.nn.fused_norm import check_norm_impl
 from sfcrp_jax.nn.dp3 import MLP, DP3PointEncoder, FlowEncoder
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 
@@ -19,7 +20,8 @@ class FCrPNet(nn.Module):
     """Flow- and cropped-point-cloud-conditioned denoiser; switches from ``FCrPConfig``:
     ``use_point_cloud`` (w/o PC drops the point encoder), ``use_flow`` (DP3 baseline drops the
     flow encoder), ``use_exec_mask`` (extra input channel), ``bf16`` (bfloat16 compute),
-    ``conv_impl`` (how the UNet's convolutions are computed; same params either way).
+    ``conv_impl`` / ``norm_impl`` (how the UNet's convolutions and GroupNorm-Mish epilogues
+    are computed; same params either way).
     """
 
     cfg: FCrPConfig
@@ -27,6 +29,7 @@ class FCrPNet(nn.Module):
     def setup(self):
         c = self.cfg
         check_conv_impl(c.conv_impl)
+        check_norm_impl(c.norm_impl)
         dtype = jnp.bfloat16 if c.bf16 else jnp.float32
         if c.use_point_cloud:
             self.point_encoder = DP3PointEncoder(c.point_dims, c.point_out_dim, dtype)
@@ -34,7 +37,7 @@ class FCrPNet(nn.Module):
         if c.use_flow:
             self.flow_encoder = FlowEncoder(c.flow_dim, dtype)
         self.unet = ConditionalUnet1D(c.action_dim, c.down_dims, c.kernel_size, c.n_groups,
-                                      c.step_embed_dim, dtype, c.conv_impl)
+                                      c.step_embed_dim, dtype, c.conv_impl, c.norm_impl)
 
     def encode(self, obs):
         """PolicyObs with a batch axis -> (B, D) FiLM condition (float32).

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from sfcrp_jax.nn.conv1d import check_conv_impl, conv, conv_transpose
+from sfcrp_jax.nn.fused_norm import GroupNormMish, check_norm_impl
 
 
 def mish(x: jax.Array) -> jax.Array:
@@ -37,19 +38,22 @@ def sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
 
 
 class Conv1dBlock(nn.Module):
-    """Conv1d (same padding) -> GroupNorm -> Mish on (B, L, C)."""
+    """Conv1d (same padding) -> GroupNorm -> Mish on (B, L, C), then ``* mul + add`` (the
+    FiLM of the first conv of a residual block, the residual of its second) in the same pass."""
 
     features: int
     kernel_size: int
     n_groups: int = 8
     dtype: Any = jnp.float32
     conv_impl: str = "xla"
+    norm_impl: str = "xla"
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, mul=None, add=None):
+        """x (B, L, Cin); mul (B, features) or None; add (B, features), (B, L, features) or
+        None -> (B, L, features) float32."""
         x = conv(self.conv_impl, self.features, self.kernel_size, dtype=self.dtype)(x)
-        x = nn.GroupNorm(num_groups=self.n_groups, dtype=jnp.float32)(x)
-        return mish(x)
+        return GroupNormMish(self.n_groups, self.norm_impl, name="GroupNorm_0")(x, mul, add)
 
 
 class ConditionalResidualBlock1D(nn.Module):
@@ -60,6 +64,7 @@ class ConditionalResidualBlock1D(nn.Module):
     n_groups: int = 8
     dtype: Any = jnp.float32
     conv_impl: str = "xla"
+    norm_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x, cond=None, film=None):
@@ -72,14 +77,13 @@ class ConditionalResidualBlock1D(nn.Module):
             film = nn.Dense(2 * self.features, dtype=self.dtype, name="Dense_0")(mish(cond))
         if x is None:
             return film
-        block = (self.features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl)
-        out = Conv1dBlock(*block)(x)
-        scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
-        out = scale * out + bias
-        out = Conv1dBlock(*block)(out)
+        block = (self.features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl,
+                 self.norm_impl)
+        scale, bias = jnp.split(film, 2, axis=-1)
+        out = Conv1dBlock(*block)(x, scale, bias)
         if x.shape[-1] != self.features:
             x = conv(self.conv_impl, self.features, 1, dtype=self.dtype)(x)
-        return out + x
+        return Conv1dBlock(*block)(out, add=x)
 
 
 class ConditionalUnet1D(nn.Module):
@@ -88,7 +92,8 @@ class ConditionalUnet1D(nn.Module):
     Attributes: out_channels (the action dim); down_dims per resolution; kernel_size;
     n_groups (GroupNorm); step_embed_dim (sinusoidal embedding size); dtype: compute dtype
     (params stay float32); conv_impl: "xla" (lax convolutions) or "matmul" (im2col + one
-    matmul, ``nn.conv1d``); both give the same parameter tree and the same function.
+    matmul, ``nn.conv1d``); norm_impl: "xla" or "pallas" (GroupNorm + Mish + FiLM/residual
+    as one kernel, ``nn.fused_norm``); all give the same parameter tree and the same function.
     """
 
     out_channels: int
@@ -98,6 +103,7 @@ class ConditionalUnet1D(nn.Module):
     step_embed_dim: int = 128
     dtype: Any = jnp.float32
     conv_impl: str = "xla"
+    norm_impl: str = "xla"
 
     def block_features(self) -> list[int]:
         """Output channels of the conditional residual blocks, in call order."""
@@ -116,7 +122,7 @@ class ConditionalUnet1D(nn.Module):
         """
         impl = check_conv_impl(self.conv_impl)
         block = dict(kernel_size=self.kernel_size, n_groups=self.n_groups, dtype=self.dtype,
-                     conv_impl=impl)
+                     conv_impl=impl, norm_impl=check_norm_impl(self.norm_impl))
         # created in call order, so names (ConditionalResidualBlock1D_i) follow that order
         blocks = [ConditionalResidualBlock1D(f, **block) for f in self.block_features()]
         if films is None:
@@ -160,6 +166,7 @@ class ConditionalUnet1D(nn.Module):
             # named as flax auto-names nn.ConvTranspose, whichever class computes it
             x = conv_transpose(impl, self.down_dims[i - 1], 4, 2, dtype=self.dtype,
                                name=f"ConvTranspose_{n - 1 - i}")(x)
-        x = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, impl)(x)
+        x = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, impl,
+                        self.norm_impl)(x)
         x = conv(impl, self.out_channels, 1, dtype=self.dtype)(x)
         return x.astype(jnp.float32)

@@ -1,0 +1,106 @@
+"""GroupNorm -> Mish -> (x * mul + add) as one kernel (Pallas), for the UNet1D's conv blocks.
+
+Why: at batch 1 the UNet's time outside its weight-bound matmuls is many tiny kernels; XLA
+runs a GroupNorm as a statistics reduction plus an elementwise pass, and each of the 25 norms
+runs 10 times per action chunk. ``norm_impl="pallas"`` computes one group of one sequence per
+program: statistics, normalisation, affine, Mish and the FiLM / residual epilogue in one pass.
+
+``group_norm_mish`` is the function both impls share: ``"xla"`` is plain jnp (flax
+``nn.GroupNorm`` numerics: float32 statistics, E[x^2] - E[x]^2 clipped at 0, epsilon 1e-6);
+``"pallas"`` the kernel, on GPU compiled by Triton, elsewhere run by Pallas' interpreter.
+The kernel needs power-of-two block sizes (L and C / groups); other shapes use the jnp path.
+"""
+from __future__ import annotations
+
+import functools
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+NORM_IMPLS = ("xla", "pallas")
+EPS = 1e-6  # flax nn.GroupNorm's default
+
+
+def check_norm_impl(impl: str) -> str:
+    """``impl`` if it is one of ``NORM_IMPLS``, else a ValueError naming the config field."""
+    if impl not in NORM_IMPLS:
+        raise ValueError(f"FCrPConfig.norm_impl={impl!r}: expected one of {NORM_IMPLS}")
+    return impl
+
+
+def _mish(h):
+    # softplus written out (max + log(1 + exp(-|h|))) so the Triton lowering needs no log1p
+    return h * jnp.tanh(jnp.maximum(h, 0.0) + jnp.log(1.0 + jnp.exp(-jnp.abs(h))))
+
+
+def _reference(y, scale, bias, groups, mul, add):
+    b, length, c = y.shape
+    g = y.astype(jnp.float32).reshape(b, length, groups, c // groups)
+    mean = jnp.mean(g, axis=(1, 3), keepdims=True)
+    var = jnp.maximum(jnp.mean(g * g, axis=(1, 3), keepdims=True) - mean * mean, 0.0)
+    h = ((g - mean) * jax.lax.rsqrt(var + EPS)).reshape(b, length, c) * scale + bias
+    return _mish(h) * mul + add
+
+
+def _kernel(y_ref, s_ref, b_ref, m_ref, a_ref, o_ref):
+    y = y_ref[...].astype(jnp.float32)  # (L, C / groups): one group of one sequence
+    mean = jnp.mean(y)
+    var = jnp.maximum(jnp.mean(y * y) - mean * mean, 0.0)
+    h = (y - mean) * jax.lax.rsqrt(var + EPS) * s_ref[...] + b_ref[...]
+    o_ref[...] = (_mish(h) * m_ref[...] + a_ref[...]).astype(o_ref.dtype)
+
+
+def _pallas_one(y, scale, bias, mul, add, groups: int):
+    """One sequence: y (L, C), scale/bias/mul (1, C), add (1 or L, C) -> (L, C) float32."""
+    from jax.experimental import pallas as pl
+
+    length, c = y.shape
+    cg = c // groups
+    col = lambda i: (0, i)  # noqa: E731  (block i = channels of group i)
+    return pl.pallas_call(
+        _kernel, out_shape=jax.ShapeDtypeStruct((length, c), jnp.float32), grid=(groups,),
+        in_specs=[pl.BlockSpec((length, cg), col), pl.BlockSpec((1, cg), col),
+                  pl.BlockSpec((1, cg), col), pl.BlockSpec((1, cg), col),
+                  pl.BlockSpec((add.shape[0], cg), col)],
+        out_specs=pl.BlockSpec((length, cg), col),
+        interpret=jax.default_backend() != "gpu")(y, scale, bias, mul, add)
+
+
+def _pow2(n: int) -> bool:
+    return n > 0 and n & (n - 1) == 0
+
+
+def group_norm_mish(impl: str, y, scale, bias, groups: int, mul=None, add=None) -> jax.Array:
+    """mish(GroupNorm(y)) * mul + add, float32.
+
+    y (B, L, C); scale, bias (C,) the norm's affine; mul (B, C) per-channel factor or None
+    (1); add (B, C) per-channel or (B, L, C) (a residual) or None (0).
+    """
+    b, length, c = y.shape
+    if c % groups:
+        raise ValueError(f"group_norm_mish: {c} channels not divisible by {groups} groups")
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    mul = jnp.ones((b, 1, c), jnp.float32) if mul is None else f32(mul).reshape(b, 1, c)
+    add = jnp.zeros((b, 1, c), jnp.float32) if add is None else f32(add)
+    add = add.reshape(b, 1, c) if add.ndim == 2 else add
+    scale, bias = f32(scale).reshape(1, c), f32(bias).reshape(1, c)
+    if check_norm_impl(impl) == "xla" or not (_pow2(length) and _pow2(c // groups)):
+        return _reference(y, scale, bias, groups, mul, add)
+    one = functools.partial(_pallas_one, groups=groups)
+    return jax.vmap(one, in_axes=(0, None, None, 0, 0))(y, scale, bias, mul, add)
+
+
+class GroupNormMish(nn.Module):
+    """``group_norm_mish`` with flax ``nn.GroupNorm``'s parameters (``scale`` ones, ``bias``
+    zeros, (C,) float32), so a module holding it as ``GroupNorm_0`` keeps its param tree."""
+
+    num_groups: int
+    impl: str = "xla"
+
+    @nn.compact
+    def __call__(self, y, mul=None, add=None):
+        c = y.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
+        return group_norm_mish(self.impl, y, scale, bias, self.num_groups, mul, add)
