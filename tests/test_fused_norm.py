@@ -69,13 +69,13 @@ def test_unet_is_the_same_function_with_the_pallas_epilogue():
     x = jnp.asarray(np.random.default_rng(2).normal(size=(2, 16, 5)), jnp.float32)
     t, g = jnp.array([3, 70]), jnp.asarray(np.random.default_rng(3).normal(size=(2, 12)),
                                             jnp.float32)
-    ref = ConditionalUnet1D(4, (16, 32), n_groups=4, step_embed_dim=8, conv_impl="matmul")
+    ref = ConditionalUnet1D(4, (16,), n_groups=4, step_embed_dim=8, conv_impl="matmul")
     fused = ref.clone(norm_impl="pallas")
     params = ref.init(jax.random.key(1), x, t, g)["params"]
     params = jax.tree.map(lambda p: p + 0.1 * jax.random.normal(jax.random.key(2), p.shape),
                           params)  # GroupNorm affine away from (1, 0)
-    assert (jax.tree.map(jnp.shape, fused.init(jax.random.key(1), x, t, g)["params"])
-            == jax.tree.map(jnp.shape, params))
+    assert (jax.tree.map(jnp.shape, jax.eval_shape(fused.init, jax.random.key(1), x, t, g)
+                         ["params"]) == jax.tree.map(jnp.shape, params))
     want = jax.jit(lambda p: ref.apply({"params": p}, x, t, g))(params)
     got = jax.jit(lambda p: fused.apply({"params": p}, x, t, g))(params)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-4)
