@@ -50,17 +50,12 @@ from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
 from sfcrp_jax.nn.fused_norm import NORM_IMPLS
 from sfcrp_jax.nn.fcrp import FCrPNet
-from sfcrp_jax.policy import inference_params, init_params, make_act_fn, make_loss_fn
+from sfcrp_jax.policy import (COMMAND_BUFFERS as CMDBUF, inference_params, init_params,
+                              make_act_fn, make_loss_fn)
 from sfcrp_jax.train.optim import make_optimizer
 from sfcrp_jax.train.state import create_train_state, make_train_step
 
 DIMS = {"default": (256, 512, 1024), "dp3": (512, 1024, 2048)}
-# XLA command buffers (CUDA graphs) for the act function, as jit compiler_options:
-# "xla" = XLA's defaults, "off" = none, "all" = also the DDIM while loop, every sequence captured
-CMDBUF = {"xla": {}, "off": {"xla_gpu_enable_command_buffer": ""},
-          "all": {"xla_gpu_enable_command_buffer":
-                  "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL",
-                  "xla_gpu_graph_min_graph_size": 1}}
 ANCHOR_MS = {("act", 1): 68.7, ("act", 256): 79.8, ("train", 256): 43.2}
 
 

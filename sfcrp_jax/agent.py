@@ -219,7 +219,10 @@ class SFCrPAgent:
                  flow_horizon: int, seed: int = 0):
         self.cfg = cfg
         self.n_queries, self.flow_horizon = n_queries, flow_horizon
-        self.step_fn = jax.jit(make_agent_step(flow_fn, plan_fn, cfg))
+        from sfcrp_jax.policy import act_compiler_options
+
+        self.step_fn = jax.jit(make_agent_step(flow_fn, plan_fn, cfg),
+                               compiler_options=act_compiler_options(cfg))
         self.key = jax.random.PRNGKey(seed)
         self.state: Optional[AgentState] = None
         self.last_info: dict[str, Any] = {}

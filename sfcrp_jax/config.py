@@ -159,6 +159,9 @@ class FCrPConfig:
     # UNet GroupNorm -> Mish -> FiLM/residual: "xla" (jnp, XLA fuses) | "pallas" (one kernel
     # per norm; Triton on GPU, Pallas' interpreter elsewhere; power-of-two lengths/group sizes)
     norm_impl: str = "xla"
+    # XLA command buffers (CUDA graphs) of the jitted act function and the deployed agent step:
+    # "xla" (XLA's default set) | "off" | "all" (+ the DDIM while loop and conds); policy.py
+    command_buffers: str = "xla"
 
 
 @dataclass(frozen=True)

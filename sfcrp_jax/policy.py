@@ -129,11 +129,31 @@ def make_act_fn(model: FCrPNet, dcfg: DiffusionConfig) -> Callable[..., jax.Arra
     return act
 
 
+# XLA command buffers (CUDA graphs) of a jitted act / agent step, as jit compiler_options
+# (FCrPConfig.command_buffers; ignored off the GPU): "xla" = XLA's default set, "off" = none,
+# "all" = every op kind including the DDIM while loop and the agent's conds, any sequence length
+COMMAND_BUFFERS = {
+    "xla": {},
+    "off": {"xla_gpu_enable_command_buffer": ""},
+    "all": {"xla_gpu_enable_command_buffer":
+            "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL",
+            "xla_gpu_graph_min_graph_size": 1},
+}
+
+
+def act_compiler_options(cfg: FCrPConfig) -> dict | None:
+    """The jit ``compiler_options`` of ``cfg.command_buffers`` (None for XLA's defaults)."""
+    if cfg.command_buffers not in COMMAND_BUFFERS:
+        raise ValueError(f"FCrPConfig.command_buffers={cfg.command_buffers!r}: expected one of "
+                         f"{tuple(COMMAND_BUFFERS)}")
+    return COMMAND_BUFFERS[cfg.command_buffers] or None
+
+
 @functools.lru_cache(maxsize=16)
 def jitted_act_fn(cfg: FCrPConfig, dcfg: DiffusionConfig) -> Callable[..., jax.Array]:
     """``jax.jit(make_act_fn(...))`` shared by everything that acts with the same configs, so
     training evaluation, the agent and tests reuse one compilation per input shape."""
-    return jax.jit(make_act_fn(FCrPNet(cfg), dcfg))
+    return jax.jit(make_act_fn(FCrPNet(cfg), dcfg), compiler_options=act_compiler_options(cfg))
 
 
 def make_loss_fn(model: FCrPNet, dcfg: DiffusionConfig, norm) -> Callable[..., Any]:

@@ -150,3 +150,17 @@ def test_precomputed_films_give_the_same_output_and_sampled_actions(net):
     with pytest.raises(ValueError, match="FiLM projections"):
         model.apply({"params": params}, x, None, None, obs.exec_mask, films[:-1],
                     method=FCrPNet.denoise)
+
+
+def test_command_buffer_setting_reaches_the_jit_and_bad_values_name_the_key():
+    from sfcrp_jax.policy import COMMAND_BUFFERS, act_compiler_options
+
+    assert act_compiler_options(TINY) is None  # XLA's defaults: no options passed
+    cfg = dataclasses.replace(TINY, command_buffers="all")
+    assert act_compiler_options(cfg) == COMMAND_BUFFERS["all"]
+    assert "WHILE" in COMMAND_BUFFERS["all"]["xla_gpu_enable_command_buffer"]
+    # XLA accepts every set (a bad enum name would fail here, on any backend)
+    for opts in COMMAND_BUFFERS.values():
+        assert float(jax.jit(lambda x: x * 2, compiler_options=opts or None)(1.0)) == 2.0
+    with pytest.raises(ValueError, match=r"command_buffers='graphs'"):
+        act_compiler_options(dataclasses.replace(TINY, command_buffers="graphs"))
