@@ -134,7 +134,7 @@ def trace_act(fn, n_calls: int, log_dir: str, top: int = 10) -> dict:
 def emit(row: dict, args) -> None:
     anchor = ANCHOR_MS.get((row["case"], row["batch"]))
     if (anchor is not None and row["mode"] == "dp3" and row["dims"] == list(DIMS["dp3"])
-            and not args.small):
+            and not args.small and "ms" in row):
         row["anchor_ms"] = anchor
         row["speedup_vs_anchor"] = round(anchor / row["ms"], 2)
     print(json.dumps(row), flush=True)
@@ -166,40 +166,49 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
             act_params = (jax.jit(lambda p: inference_params(p, cfg))(params)
                           if args.precast else params)
             p_dtype = "bf16" if cfg.bf16 and args.precast else "fp32"
+
+            def act_row(b, batch, act, act_params, unroll, cb) -> dict:
+                key = jax.random.PRNGKey(1)
+                t0 = time.perf_counter()
+                out = jax.block_until_ready(act(act_params, norm, batch, key))
+                compile_s = time.perf_counter() - t0
+                call = functools.partial(act, act_params, norm, batch, key)
+                res = timed(call, args.iters, args.warmup)
+                row = dict(base, case="act", batch=b, unroll=unroll, cmdbuf=cb,
+                           params_dtype=p_dtype,
+                           compile_s=round(compile_s, 1), **res,
+                           chunks_per_s=b / res["ms"] * 1e3)
+                # same params, batch and key: the conv impls must give the same actions
+                variant = f"{conv}_{film}_{nimpl}_{cb}"
+                ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
+                if ref[0] != variant:
+                    row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
+                        np.abs(np.asarray(out) - ref[1]).max())
+                if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
+                    tag = f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{cb}_u{unroll}_b{b}"
+                    traced.append(tag)
+                    try:  # a profiler failure (no CUPTI, ...) must not lose the row
+                        os.makedirs(args.trace, exist_ok=True)
+                        hlo = os.path.join(args.trace, f"{tag}.hlo.txt")
+                        with open(hlo, "w") as f:  # the optimised HLO: fusions per kernel
+                            f.write(act.lower(act_params, norm, batch, key).compile()
+                                    .as_text())
+                        row["hlo"] = hlo
+                        row.update(trace_act(call, args.trace_calls,
+                                             os.path.join(args.trace, tag), args.trace_top))
+                    except Exception as e:  # noqa: BLE001
+                        row["trace_error"] = f"{type(e).__name__}: {e}"[:300]
+                return row
+
             for unroll, cb in itertools.product(args.unroll, args.cmdbuf):
                 dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps, scan_unroll=unroll)
                 act = jax.jit(make_act_fn(model, dcfg), compiler_options=CMDBUF[cb] or None)
                 for b, batch in act_batches.items():
-                    key = jax.random.PRNGKey(1)
-                    t0 = time.perf_counter()
-                    out = jax.block_until_ready(act(act_params, norm, batch, key))
-                    compile_s = time.perf_counter() - t0
-                    call = functools.partial(act, act_params, norm, batch, key)
-                    res = timed(call, args.iters, args.warmup)
-                    row = dict(base, case="act", batch=b, unroll=unroll, cmdbuf=cb,
-                               params_dtype=p_dtype,
-                               compile_s=round(compile_s, 1), **res,
-                               chunks_per_s=b / res["ms"] * 1e3)
-                    # same params, batch and key: the conv impls must give the same actions
-                    variant = f"{conv}_{film}_{nimpl}_{cb}"
-                    ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
-                    if ref[0] != variant:
-                        row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
-                            np.abs(np.asarray(out) - ref[1]).max())
-                    if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
-                        tag = f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{cb}_u{unroll}_b{b}"
-                        traced.append(tag)
-                        try:  # a profiler failure (no CUPTI, ...) must not lose the row
-                            os.makedirs(args.trace, exist_ok=True)
-                            hlo = os.path.join(args.trace, f"{tag}.hlo.txt")
-                            with open(hlo, "w") as f:  # the optimised HLO: fusions per kernel
-                                f.write(act.lower(act_params, norm, batch, key).compile()
-                                        .as_text())
-                            row["hlo"] = hlo
-                            row.update(trace_act(call, args.trace_calls,
-                                                 os.path.join(args.trace, tag), args.trace_top))
-                        except Exception as e:  # noqa: BLE001
-                            row["trace_error"] = f"{type(e).__name__}: {e}"[:300]
+                    try:  # a config that fails (Triton lowering, OOM) must not end the run
+                        row = act_row(b, batch, act, act_params, unroll, cb)
+                    except Exception as e:  # noqa: BLE001
+                        row = dict(base, case="act", batch=b, unroll=unroll, cmdbuf=cb,
+                                   error=f"{type(e).__name__}: {e}"[:500])
                     emit(row, args)
             del act_params
         if "train" in args.cases:
@@ -208,7 +217,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
             dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps)
             step = jax.jit(make_train_step(make_loss_fn(model, dcfg, norm), tx, ema=ocfg),
                            donate_argnums=0)
-            for b in args.train_batches:
+            def train_row(b) -> dict:
                 batch = raw_batch(b, cfg, sizes, seed=b)
                 state = create_train_state(jax.tree.map(jnp.copy, params), tx, 0, use_ema=True)
                 t0 = time.perf_counter()
@@ -222,10 +231,17 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                     return m["loss"]
 
                 res = timed(one, args.iters, args.warmup)
-                # the sampler's unroll plays no part in a train step
-                emit(dict(base, case="train", batch=b, unroll=None, cmdbuf=None, params_dtype="fp32",
-                          compile_s=round(compile_s, 1), **res), args)
-                del holder, state, batch
+                return dict(compile_s=round(compile_s, 1), **res)
+
+            for b in args.train_batches:
+                # the sampler's unroll and command buffers play no part in a train step
+                row = dict(base, case="train", batch=b, unroll=None, cmdbuf=None,
+                           params_dtype="fp32")
+                try:
+                    row.update(train_row(b))
+                except Exception as e:  # noqa: BLE001
+                    row["error"] = f"{type(e).__name__}: {e}"[:500]
+                emit(row, args)
 
 
 def main() -> None:

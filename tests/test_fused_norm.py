@@ -79,3 +79,20 @@ def test_unet_is_the_same_function_with_the_pallas_epilogue():
     want = jax.jit(lambda p: ref.apply({"params": p}, x, t, g))(params)
     got = jax.jit(lambda p: fused.apply({"params": p}, x, t, g))(params)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-4)
+
+
+def test_pallas_path_has_the_jnp_gradients():
+    r = np.random.default_rng(0)
+    y = jnp.asarray(r.normal(size=(2, 8, 32)), jnp.float32)
+    scale, bias = jnp.asarray(r.normal(1, .3, 32)), jnp.asarray(r.normal(0, .3, 32))
+    mul, add = jnp.asarray(r.normal(1, .3, (2, 32))), jnp.asarray(r.normal(size=(2, 8, 32)))
+    w = jnp.asarray(r.normal(size=(2, 8, 32)), jnp.float32)
+
+    def loss(impl):
+        return jax.jit(jax.grad(lambda *a: jnp.sum(w * group_norm_mish(impl, *a[:3], 4, *a[3:])),
+                                argnums=(0, 1, 2, 3, 4)))
+    want = loss("xla")(y, scale, bias, mul, add)
+    got = loss("pallas")(y, scale, bias, mul, add)
+    for g, h in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(h), rtol=1e-4, atol=1e-5)
+    assert np.abs(np.asarray(want[0])).max() > 1e-2  # a real gradient, not zeros

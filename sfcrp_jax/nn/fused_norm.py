@@ -67,6 +67,27 @@ def _pallas_one(y, scale, bias, mul, add, groups: int):
         interpret=jax.default_backend() != "gpu")(y, scale, bias, mul, add)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
+def _fused(y, scale, bias, mul, add, groups: int):
+    """The Pallas forward over a batch; the backward is the jnp path's (Pallas kernels have
+    no transpose rule), so ``norm_impl="pallas"`` trains too."""
+    one = functools.partial(_pallas_one, groups=groups)
+    return jax.vmap(one, in_axes=(0, None, None, 0, 0))(y, scale, bias, mul, add)
+
+
+def _fused_fwd(y, scale, bias, mul, add, groups):
+    return _fused(y, scale, bias, mul, add, groups), (y, scale, bias, mul, add)
+
+
+def _fused_bwd(groups, res, g):
+    y, scale, bias, mul, add = res
+    _, vjp = jax.vjp(lambda *a: _reference(*a[:3], groups, *a[3:]), y, scale, bias, mul, add)
+    return vjp(g)
+
+
+_fused.defvjp(_fused_fwd, _fused_bwd)
+
+
 def _pow2(n: int) -> bool:
     return n > 0 and n & (n - 1) == 0
 
@@ -87,8 +108,7 @@ def group_norm_mish(impl: str, y, scale, bias, groups: int, mul=None, add=None) 
     scale, bias = f32(scale).reshape(1, c), f32(bias).reshape(1, c)
     if check_norm_impl(impl) == "xla" or not (_pow2(length) and _pow2(c // groups)):
         return _reference(y, scale, bias, groups, mul, add)
-    one = functools.partial(_pallas_one, groups=groups)
-    return jax.vmap(one, in_axes=(0, None, None, 0, 0))(y, scale, bias, mul, add)
+    return _fused(y, scale, bias, mul, add, groups)
 
 
 class GroupNormMish(nn.Module):
