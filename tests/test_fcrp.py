@@ -164,3 +164,45 @@ def test_command_buffer_setting_reaches_the_jit_and_bad_values_name_the_key():
         assert float(jax.jit(lambda x: x * 2, compiler_options=opts or None)(1.0)) == 2.0
     with pytest.raises(ValueError, match=r"command_buffers='graphs'"):
         act_compiler_options(dataclasses.replace(TINY, command_buffers="graphs"))
+
+
+def _loop_dots(cfg):
+    """dot_generals inside the sampler's scan body of ``sample_actions`` (traced, not compiled)."""
+    from sfcrp_jax import diffusion
+    from sfcrp_jax.config import DiffusionConfig
+    from sfcrp_jax.policy import sample_actions
+
+    model, dcfg = FCrPNet(cfg), DiffusionConfig(num_inference_steps=4)
+    x, t = jnp.zeros((B, H, 4)), jnp.zeros((B,), jnp.int32)
+    params = jax.eval_shape(model.init, jax.random.key(0), x, t, _obs())["params"]
+    jaxpr = jax.make_jaxpr(lambda p: sample_actions(
+        p, model, _obs(), jax.random.key(0), diffusion.schedule_from_config(dcfg), dcfg))(params)
+
+    def subjaxprs(v):
+        if hasattr(v, "eqns"):
+            yield v
+        elif hasattr(v, "jaxpr"):
+            yield v.jaxpr
+        elif isinstance(v, (tuple, list)):
+            for x in v:
+                yield from subjaxprs(x)
+
+    def count(jp, inside):
+        n = 0
+        for eqn in jp.eqns:
+            n += inside and eqn.primitive.name == "dot_general"
+            for v in eqn.params.values():
+                for sub in subjaxprs(v):
+                    n += count(sub, inside or eqn.primitive.name == "scan")
+        return n
+
+    return count(jaxpr.jaxpr, False)
+
+
+def test_precomputed_films_leave_only_the_convolutions_in_the_sampling_loop():
+    n_blocks = len(ConditionalUnet1D(4, TINY.down_dims).block_features())
+    inline = _loop_dots(dataclasses.replace(TINY, film_precompute=False))
+    pre = _loop_dots(TINY)
+    # per step: 12 FiLM projections (one per residual block) + the 2-layer step-embedding MLP
+    assert inline - pre == n_blocks + 2
+    assert pre > 0
