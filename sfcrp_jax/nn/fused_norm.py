@@ -29,8 +29,9 @@ def check_norm_impl(impl: str) -> str:
     return impl
 
 
-def _mish(h):
-    # softplus written out (max + log(1 + exp(-|h|))) so the Triton lowering needs no log1p
+def mish(h: jax.Array) -> jax.Array:
+    """Mish, h * tanh(softplus(h)); softplus written out (max + log(1 + exp(-|h|))) so the
+    Triton lowering of the Pallas kernel needs no log1p."""
     return h * jnp.tanh(jnp.maximum(h, 0.0) + jnp.log(1.0 + jnp.exp(-jnp.abs(h))))
 
 
@@ -40,7 +41,7 @@ def _reference(y, scale, bias, groups, mul, add):
     mean = jnp.mean(g, axis=(1, 3), keepdims=True)
     var = jnp.maximum(jnp.mean(g * g, axis=(1, 3), keepdims=True) - mean * mean, 0.0)
     h = ((g - mean) * jax.lax.rsqrt(var + EPS)).reshape(b, length, c) * scale + bias
-    return _mish(h) * mul + add
+    return mish(h) * mul + add
 
 
 def _kernel(y_ref, s_ref, b_ref, m_ref, a_ref, o_ref):
@@ -48,7 +49,7 @@ def _kernel(y_ref, s_ref, b_ref, m_ref, a_ref, o_ref):
     mean = jnp.mean(y)
     var = jnp.maximum(jnp.mean(y * y) - mean * mean, 0.0)
     h = (y - mean) * jax.lax.rsqrt(var + EPS) * s_ref[...] + b_ref[...]
-    o_ref[...] = (_mish(h) * m_ref[...] + a_ref[...]).astype(o_ref.dtype)
+    o_ref[...] = (mish(h) * m_ref[...] + a_ref[...]).astype(o_ref.dtype)
 
 
 def _pallas_one(y, scale, bias, mul, add, groups: int):

@@ -22,11 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from sfcrp_jax.nn.conv1d import check_conv_impl, conv, conv_transpose
-from sfcrp_jax.nn.fused_norm import GroupNormMish, check_norm_impl
-
-
-def mish(x: jax.Array) -> jax.Array:
-    return x * jnp.tanh(jax.nn.softplus(x))
+from sfcrp_jax.nn.fused_norm import GroupNormMish, check_norm_impl, mish
 
 
 def sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
