@@ -13,6 +13,9 @@ from sfcrp_jax.sim.scene import build_scene
 from sfcrp_jax.sim.tasks import get_task
 from sim_helpers import CFG, any_faulty_succeeds, expert_rates, expert_rollouts
 
+# batched rollouts that run longer than they compile: XLA's default CPU optimisation
+pytestmark = pytest.mark.xla_optimized
+
 TASK = get_task("fold_cloth")
 N_PER_SETTING = 3
 TOO_HIGH = 0.04  # m: the fingertips close above the hem

@@ -10,6 +10,9 @@ from sfcrp_jax.sim.env import Env
 from sfcrp_jax.sim.tasks.pick_bowl import BOWLS, PLATFORM_HALF, PLATFORM_POS
 from sim_helpers import Run
 
+# batched rollouts that run longer than they compile: XLA's default CPU optimisation
+pytestmark = pytest.mark.xla_optimized
+
 # these seeds' plans end by 8.5 s (asserted): 90 steps hold them + the end margin, the task's
 # own 100 (sim.bowl_episode_time) would only add run time; gen-demos below has the same override
 STEPS = ["sim.episode_steps=90"]
