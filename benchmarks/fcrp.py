@@ -20,8 +20,9 @@ projections of all DDIM steps before the loop or inside each step, FCrPConfig.fi
 --norm xla pallas (GroupNorm-Mish-FiLM/residual by XLA or one Pallas kernel, .norm_impl),
 --unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off all (XLA command buffers,
 i.e. CUDA graphs, as jit compiler_options: XLA's default set, none, or everything including
-the DDIM while loop); unroll and cmdbuf are act-only (train rows carry null). bf16 act rows use params
-cast to bf16 once before timing (params_dtype "bf16"; --no-precast: cast inside every call).
+the DDIM while loop); unroll and cmdbuf are act-only (train rows carry null). bf16 act rows
+use params cast to bf16 once before timing (params_dtype "bf16"; --no-precast: cast inside
+every call).
 --trace DIR profiles the smallest-batch act of the first --trace-configs configs into
 DIR/<config>/ and adds the kernel summary of benchmarks/trace_summary.py to that row.
 
@@ -50,8 +51,8 @@ from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
 from sfcrp_jax.nn.fused_norm import NORM_IMPLS
 from sfcrp_jax.nn.fcrp import FCrPNet
-from sfcrp_jax.policy import (COMMAND_BUFFERS as CMDBUF, inference_params, init_params,
-                              make_act_fn, make_loss_fn)
+from sfcrp_jax.policy import (COMMAND_BUFFERS, act_compiler_options, inference_params,
+                              init_params, make_act_fn, make_loss_fn)
 from sfcrp_jax.train.optim import make_optimizer
 from sfcrp_jax.train.state import create_train_state, make_train_step
 
@@ -150,13 +151,14 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
     n_params = sum(x.size for x in jax.tree.leaves(params))
     act_batches = {b: raw_batch(b, cfg0, sizes, seed=b) for b in args.act_batches
                    if "act" in args.cases}
-    first_out: dict = {}  # (dtype, unroll, batch) -> (conv impl, actions) of the first impl
+    first_out: dict = {}  # (dtype, unroll, batch) -> (variant, actions) of the first variant
     for dt, conv, film, nimpl in itertools.product(args.dtypes, args.conv, args.film, args.norm):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
                                   film_precompute=film == "pre", norm_impl=nimpl)
         model = FCrPNet(cfg)
-        base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film, norm=nimpl,
-                    horizon=cfg.horizon, obs_states=cfg.n_obs_states, n_points=sizes["n_points"],
+        base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
+                    norm=nimpl, horizon=cfg.horizon, obs_states=cfg.n_obs_states,
+                    n_points=sizes["n_points"],
                     params_M=round(n_params / 1e6, 2), ddim_steps=args.ddim_steps,
                     device=jax.devices()[0].device_kind,
                     xla_flags=os.environ.get("XLA_FLAGS", ""))
@@ -178,7 +180,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                            params_dtype=p_dtype,
                            compile_s=round(compile_s, 1), **res,
                            chunks_per_s=b / res["ms"] * 1e3)
-                # same params, batch and key: the conv impls must give the same actions
+                # same params, batch and key: every variant must give the same actions
                 variant = f"{conv}_{film}_{nimpl}_{cb}"
                 ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
                 if ref[0] != variant:
@@ -202,7 +204,8 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
 
             for unroll, cb in itertools.product(args.unroll, args.cmdbuf):
                 dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps, scan_unroll=unroll)
-                act = jax.jit(make_act_fn(model, dcfg), compiler_options=CMDBUF[cb] or None)
+                opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb))
+                act = jax.jit(make_act_fn(model, dcfg), compiler_options=opts)
                 for b, batch in act_batches.items():
                     try:  # a config that fails (Triton lowering, OOM) must not end the run
                         row = act_row(b, batch, act, act_params, unroll, cb)
@@ -217,6 +220,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
             dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps)
             step = jax.jit(make_train_step(make_loss_fn(model, dcfg, norm), tx, ema=ocfg),
                            donate_argnums=0)
+
             def train_row(b) -> dict:
                 batch = raw_batch(b, cfg, sizes, seed=b)
                 state = create_train_state(jax.tree.map(jnp.copy, params), tx, 0, use_ema=True)
@@ -262,7 +266,7 @@ def main() -> None:
                         "or inside each step")
     p.add_argument("--norm", nargs="+", default=[FCrPConfig().norm_impl], choices=NORM_IMPLS,
                    help="UNet GroupNorm-Mish epilogues (FCrPConfig.norm_impl)")
-    p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(CMDBUF),
+    p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(COMMAND_BUFFERS),
                    help="XLA command buffers (CUDA graphs) of the act function")
     p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,
                    help="bf16 act: cast params to bf16 once before timing (row: params_dtype)")
