@@ -96,3 +96,31 @@ def test_pallas_path_has_the_jnp_gradients():
     for g, h in zip(got, want):
         np.testing.assert_allclose(np.asarray(g), np.asarray(h), rtol=1e-4, atol=1e-5)
     assert np.abs(np.asarray(want[0])).max() > 1e-2  # a real gradient, not zeros
+
+
+TRITON = "__gpu$xla.gpu.triton"
+
+
+def lowered_text(fn, *args, platform: str) -> str:
+    """StableHLO of jit(fn)(*args) lowered for ``platform`` ("cuda" works on a CPU-only
+    machine: the Pallas -> Triton lowering runs in Python, only compiling needs a GPU)."""
+    check = jax.export.DisabledSafetyCheck.custom_call(TRITON)
+    return jax.export.export(jax.jit(fn), platforms=(platform,), disabled_checks=[check])(
+        *args).mlir_module()
+
+
+def test_lowered_for_cuda_the_epilogue_is_a_triton_kernel():
+    """Pallas' default GPU backend (Mosaic GPU) rejects these blocks; the kernel must ask for
+    Triton, and lowering the UNet for CUDA must give one Triton call per GroupNorm."""
+    x = jnp.zeros((1, 16, 5))
+    t, g = jnp.array([3]), jnp.zeros((1, 12))
+    unet = ConditionalUnet1D(4, (16, 32), n_groups=4, step_embed_dim=8, conv_impl="matmul",
+                             norm_impl="pallas")
+    params = unet.init(jax.random.key(1), x, t, g)["params"]
+    fn = lambda p: unet.apply({"params": p}, x, t, g)  # noqa: E731
+    cuda = lowered_text(fn, params, platform="cuda")
+    keys = [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_leaves_with_path(params)]
+    n_norms = sum("GroupNorm" in k and k.endswith("['scale']") for k in keys)
+    assert n_norms >= 8 and cuda.count(f"custom_call @{TRITON}") == n_norms
+    assert "num_warps = 4" in cuda and "mosaic" not in cuda.lower()
+    assert TRITON not in lowered_text(fn, params, platform="cpu")

@@ -7,7 +7,11 @@ program: statistics, normalisation, affine, Mish and the FiLM / residual epilogu
 
 ``group_norm_mish`` is the function both impls share: ``"xla"`` is plain jnp (flax
 ``nn.GroupNorm`` numerics: float32 statistics, E[x^2] - E[x]^2 clipped at 0, epsilon 1e-6);
-``"pallas"`` the kernel, on GPU compiled by Triton, elsewhere run by Pallas' interpreter.
+``"pallas"`` the kernel: lowered for CUDA it is a Triton kernel (asked for explicitly: Pallas'
+default GPU backend is Mosaic GPU, which rejects these small blocks), for any other platform
+Pallas' interpreter runs it. The choice is made per lowering platform
+(``lax.platform_dependent``), so a function lowered for CUDA on a CPU-only machine
+(``jax.export``) carries the Triton kernel; the tests check that lowering there.
 The kernel needs power-of-two block sizes (L and C / groups); other shapes use the jnp path.
 """
 from __future__ import annotations
@@ -55,17 +59,21 @@ def _kernel(y_ref, s_ref, b_ref, m_ref, a_ref, o_ref):
 def _pallas_one(y, scale, bias, mul, add, groups: int):
     """One sequence: y (L, C), scale/bias/mul (1, C), add (1 or L, C) -> (L, C) float32."""
     from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as pltriton
 
     length, c = y.shape
     cg = c // groups
     col = lambda i: (0, i)  # noqa: E731  (block i = channels of group i)
-    return pl.pallas_call(
-        _kernel, out_shape=jax.ShapeDtypeStruct((length, c), jnp.float32), grid=(groups,),
+    call = functools.partial(
+        pl.pallas_call, _kernel, out_shape=jax.ShapeDtypeStruct((length, c), jnp.float32),
+        grid=(groups,),
         in_specs=[pl.BlockSpec((length, cg), col), pl.BlockSpec((1, cg), col),
                   pl.BlockSpec((1, cg), col), pl.BlockSpec((1, cg), col),
                   pl.BlockSpec((add.shape[0], cg), col)],
-        out_specs=pl.BlockSpec((length, cg), col),
-        interpret=jax.default_backend() != "gpu")(y, scale, bias, mul, add)
+        out_specs=pl.BlockSpec((length, cg), col))
+    triton = call(compiler_params=pltriton.CompilerParams(num_warps=4, num_stages=1))
+    return jax.lax.platform_dependent(y, scale, bias, mul, add, cuda=triton,
+                                      default=call(interpret=True))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
