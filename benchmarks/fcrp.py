@@ -19,6 +19,8 @@ UNet's convolutions: lax conv, im2col + matmul or shifted per-tap products,
 FCrPConfig.conv_impl), --film pre inline (FiLM projections of all DDIM steps before the loop
 or inside each step, FCrPConfig.film_precompute),
 --norm xla pallas (GroupNorm-Mish-FiLM/residual by XLA or one Pallas kernel, .norm_impl),
+--unet module packed (the sampler's UNet: the flax module or the packed inference path, one
+GEMM + one fused epilogue per conv block, .unet_infer; act only: packed rows run no train),
 --unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off all (XLA command buffers,
 i.e. CUDA graphs, as jit compiler_options: XLA's default set, none, or everything including
 the DDIM while loop); unroll and cmdbuf are act-only (train rows carry null). bf16 act rows
@@ -50,8 +52,8 @@ import trace_summary
 from sfcrp_jax import normalizer as nz
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
+from sfcrp_jax.nn.fcrp import UNET_INFERS, FCrPNet
 from sfcrp_jax.nn.fused_norm import NORM_IMPLS
-from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.policy import (COMMAND_BUFFERS, act_compiler_options, inference_params,
                               init_params, make_act_fn, make_loss_fn)
 from sfcrp_jax.train.optim import make_optimizer
@@ -153,12 +155,14 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
     act_batches = {b: raw_batch(b, cfg0, sizes, seed=b) for b in args.act_batches
                    if "act" in args.cases}
     first_out: dict = {}  # (dtype, unroll, batch) -> (variant, actions) of the first variant
-    for dt, conv, film, nimpl in itertools.product(args.dtypes, args.conv, args.film, args.norm):
+    for dt, conv, film, nimpl, ui in itertools.product(args.dtypes, args.conv, args.film,
+                                                       args.norm, args.unet):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
-                                  film_precompute=film == "pre", norm_impl=nimpl)
+                                  film_precompute=film == "pre", norm_impl=nimpl,
+                                  unet_infer=ui)
         model = FCrPNet(cfg)
         base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
-                    norm=nimpl, horizon=cfg.horizon, obs_states=cfg.n_obs_states,
+                    norm=nimpl, unet=ui, horizon=cfg.horizon, obs_states=cfg.n_obs_states,
                     n_points=sizes["n_points"],
                     params_M=round(n_params / 1e6, 2), ddim_steps=args.ddim_steps,
                     device=jax.devices()[0].device_kind,
@@ -182,13 +186,13 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                            compile_s=round(compile_s, 1), **res,
                            chunks_per_s=b / res["ms"] * 1e3)
                 # same params, batch and key: every variant must give the same actions
-                variant = f"{conv}_{film}_{nimpl}_{cb}"
+                variant = f"{conv}_{film}_{nimpl}_{ui}_{cb}"
                 ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
                 if ref[0] != variant:
                     row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
                         np.abs(np.asarray(out) - ref[1]).max())
                 if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
-                    tag = f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{cb}_u{unroll}_b{b}"
+                    tag = f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}_{cb}_u{unroll}_b{b}"
                     traced.append(tag)
                     try:  # a profiler failure (no CUPTI, ...) must not lose the row
                         os.makedirs(args.trace, exist_ok=True)
@@ -215,7 +219,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                                    error=f"{type(e).__name__}: {e}"[:500])
                     emit(row, args)
             del act_params
-        if "train" in args.cases:
+        if "train" in args.cases and ui == "module":  # training never runs packed
             ocfg = OptimConfig()
             tx = make_optimizer(ocfg, 10_000)
             dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps)
@@ -267,6 +271,8 @@ def main() -> None:
                         "or inside each step")
     p.add_argument("--norm", nargs="+", default=[FCrPConfig().norm_impl], choices=NORM_IMPLS,
                    help="UNet GroupNorm-Mish epilogues (FCrPConfig.norm_impl)")
+    p.add_argument("--unet", nargs="+", default=[FCrPConfig().unet_infer], choices=UNET_INFERS,
+                   help="the sampler's UNet: flax module or packed inference path (act only)")
     p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(COMMAND_BUFFERS),
                    help="XLA command buffers (CUDA graphs) of the act function")
     p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,

@@ -163,6 +163,11 @@ class FCrPConfig:
     # XLA command buffers (CUDA graphs) of the jitted act function and the deployed agent step:
     # "xla" (XLA's default set) | "off" | "all" (+ the DDIM while loop and conds); policy.py
     command_buffers: str = "xla"
+    # the UNet inside the sampler: "module" (the flax module, conv_impl / norm_impl) | "packed"
+    # (nn/unet1d_packed.py: weights repacked once by policy.inference_params, one GEMM + one
+    # fused epilogue per conv block; norm_impl picks the epilogue). Training always uses the
+    # module; same params and actions either way
+    unet_infer: str = "module"
 
 
 @dataclass(frozen=True)

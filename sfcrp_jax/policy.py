@@ -19,7 +19,8 @@ import jax.numpy as jnp
 
 from sfcrp_jax import diffusion, normalizer as nz
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig
-from sfcrp_jax.nn.fcrp import FCrPNet
+from sfcrp_jax.nn.fcrp import FCrPNet, denoiser_input, unet_from_config
+from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_unet
 from sfcrp_jax.policy_obs import PolicyObs, absolute_actions, build_batch, relative_actions
 
 
@@ -62,19 +63,32 @@ def denoising_loss(params, model: FCrPNet, obs: PolicyObs, actions: jax.Array,
 
 
 def inference_params(params, cfg: FCrPConfig):
-    """The params the sampler computes with: with ``cfg.bf16`` every floating leaf as
-    bfloat16 (leaves that already are bfloat16 are returned as they are, so a caller that
-    casts once, outside its jitted act function, saves reading the float32 weights on every
-    call); without it, ``params`` unchanged."""
-    if not cfg.bf16:
+    """The params the sampler computes with, prepared once (call it outside the jitted act
+    function, as a deployed agent does, so no call re-does it):
+
+    - with ``cfg.bf16`` every floating leaf as bfloat16 (bfloat16 leaves pass through), so
+      the act function reads 2-byte weights;
+    - with ``cfg.unet_infer = "packed"`` the UNet's conv weights repacked for
+      ``nn.unet1d_packed`` under ``"unet_packed"``; ``"unet"`` keeps only what the FiLM
+      projections read (the Dense layers). Params already packed pass through.
+    Without either, ``params`` unchanged."""
+    if "unet_packed" in params:
         return params
+    if cfg.bf16:
+        def cast(p):
+            if p.dtype == jnp.bfloat16 or not jnp.issubdtype(p.dtype, jnp.floating):
+                return p
+            return p.astype(jnp.bfloat16)
 
-    def cast(p):
-        if p.dtype == jnp.bfloat16 or not jnp.issubdtype(p.dtype, jnp.floating):
-            return p
-        return p.astype(jnp.bfloat16)
-
-    return jax.tree.map(cast, params)
+        params = jax.tree.map(cast, params)
+    unet = unet_from_config(cfg)  # validates cfg.unet_infer
+    if cfg.unet_infer == "packed":
+        p = params["unet"]
+        dense = {k: v for k, v in p.items() if k.startswith("Dense_")}
+        dense.update({k: {"Dense_0": v["Dense_0"]} for k, v in p.items()
+                      if k.startswith("ConditionalResidualBlock1D_")})
+        params = dict(params, unet=dense, unet_packed=pack_unet(p, unet))
+    return params
 
 
 def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
@@ -85,24 +99,32 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
     ``cfg.film_precompute`` the UNet's FiLM projections of all inference steps are computed
     before the sampling loop and scanned with it. With ``cfg.bf16`` float32 params are cast to
     bfloat16 once per call, not inside every denoising step (inference only; training keeps
-    float32 master weights); params already cast by ``inference_params`` pass through."""
-    params = inference_params(params, model.cfg)
+    float32 master weights); params already cast by ``inference_params`` pass through. With
+    ``cfg.unet_infer = "packed"`` the UNet runs on packed weights (``nn.unet1d_packed``)."""
+    cfg = model.cfg
+    params = inference_params(params, cfg)
     variables = {"params": params}
+    packed = unet_from_config(cfg) if cfg.unet_infer == "packed" else None
     cond = model.apply(variables, obs, method=FCrPNet.encode)
-    shape = (model.cfg.horizon, model.cfg.action_dim)
+    shape = (cfg.horizon, cfg.action_dim)
     ts = jnp.asarray(diffusion.timesteps_from_config(dcfg))
 
     def one(c, exec_mask, k):
         def denoise(x, t, c_):
             films = None
-            if model.cfg.film_precompute:
+            if cfg.film_precompute:
                 c_, films = c_
                 films = jax.tree.map(lambda f: f[None], films)
-            return model.apply(variables, x[None], t[None], c_[None], exec_mask[None], films,
-                               method=FCrPNet.denoise)[0]
+            if packed is None:
+                return model.apply(variables, x[None], t[None], c_[None], exec_mask[None],
+                                   films, method=FCrPNet.denoise)[0]
+            if films is None:
+                films = model.apply(variables, t[None], c_[None], method=FCrPNet.films)
+            x = denoiser_input(cfg, x[None], exec_mask[None])
+            return apply_packed(params["unet_packed"], packed, x, films)[0]
 
         step_films = None
-        if model.cfg.film_precompute:  # tuple of (S, 2 C_block), S inference steps
+        if cfg.film_precompute:  # tuple of (S, 2 C_block), S inference steps
             step_films = model.apply(variables, ts, jnp.broadcast_to(c, (ts.shape[0],) + c.shape),
                                      method=FCrPNet.films)
         return diffusion.sample_from_config(denoise, c, k, shape, dcfg, schedule,

@@ -16,6 +16,25 @@ from sfcrp_jax.nn.dp3 import MLP, DP3PointEncoder, FlowEncoder
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 
 
+UNET_INFERS = ("module", "packed")
+
+
+def unet_from_config(c: FCrPConfig) -> ConditionalUnet1D:
+    """The UNet of ``FCrPNet(c)`` (unbound: for ``nn.unet1d_packed``, which reads its fields)."""
+    if c.unet_infer not in UNET_INFERS:
+        raise ValueError(f"FCrPConfig.unet_infer={c.unet_infer!r}: expected one of {UNET_INFERS}")
+    dtype = jnp.bfloat16 if c.bf16 else jnp.float32
+    return ConditionalUnet1D(c.action_dim, c.down_dims, c.kernel_size, c.n_groups,
+                             c.step_embed_dim, dtype, c.conv_impl, c.norm_impl)
+
+
+def denoiser_input(c: FCrPConfig, x, exec_mask):
+    """x (B, H, A) noisy actions -> the UNet's input: + the execution-mask channel if used."""
+    if c.use_exec_mask:
+        x = jnp.concatenate([x, exec_mask[..., None].astype(x.dtype)], axis=-1)
+    return x
+
+
 class FCrPNet(nn.Module):
     """Flow- and cropped-point-cloud-conditioned denoiser; switches from ``FCrPConfig``:
     ``use_point_cloud`` (w/o PC drops the point encoder), ``use_flow`` (DP3 baseline drops the
@@ -36,8 +55,7 @@ class FCrPNet(nn.Module):
         self.proprio_encoder = MLP((c.proprio_dim, c.proprio_dim), dtype)
         if c.use_flow:
             self.flow_encoder = FlowEncoder(c.flow_dim, dtype)
-        self.unet = ConditionalUnet1D(c.action_dim, c.down_dims, c.kernel_size, c.n_groups,
-                                      c.step_embed_dim, dtype, c.conv_impl, c.norm_impl)
+        self.unet = unet_from_config(c)
 
     def encode(self, obs):
         """PolicyObs with a batch axis -> (B, D) FiLM condition (float32).
@@ -62,9 +80,7 @@ class FCrPNet(nn.Module):
         """x (B, H, A) noisy normalised actions, timesteps (B,) or (), cond (B, D),
         exec_mask (B, H) -> model output (B, H, A) (the clean sample or the noise).
         films: ``films(timesteps, cond)`` when precomputed (then timesteps/cond are unused)."""
-        if self.cfg.use_exec_mask:
-            x = jnp.concatenate([x, exec_mask[..., None].astype(x.dtype)], axis=-1)
-        return self.unet(x, timesteps, cond, films)
+        return self.unet(denoiser_input(self.cfg, x, exec_mask), timesteps, cond, films)
 
     def __call__(self, x, timesteps, obs):
         return self.denoise(x, timesteps, self.encode(obs), obs.exec_mask)

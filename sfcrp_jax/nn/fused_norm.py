@@ -39,7 +39,8 @@ def mish(h: jax.Array) -> jax.Array:
     return h * jnp.tanh(jnp.maximum(h, 0.0) + jnp.log(1.0 + jnp.exp(-jnp.abs(h))))
 
 
-def _reference(y, scale, bias, groups, mul, add):
+def group_norm_mish_jnp(y, scale, bias, groups, mul, add):
+    """The jnp path: y (B, L, C), scale/bias (1, C), mul (B, 1, C), add (B, 1 or L, C)."""
     b, length, c = y.shape
     g = y.astype(jnp.float32).reshape(b, length, groups, c // groups)
     mean = jnp.mean(g, axis=(1, 3), keepdims=True)
@@ -90,7 +91,8 @@ def _fused_fwd(y, scale, bias, mul, add, groups):
 
 def _fused_bwd(groups, res, g):
     y, scale, bias, mul, add = res
-    _, vjp = jax.vjp(lambda *a: _reference(*a[:3], groups, *a[3:]), y, scale, bias, mul, add)
+    _, vjp = jax.vjp(lambda *a: group_norm_mish_jnp(*a[:3], groups, *a[3:]),
+                     y, scale, bias, mul, add)
     return vjp(g)
 
 
@@ -116,7 +118,7 @@ def group_norm_mish(impl: str, y, scale, bias, groups: int, mul=None, add=None) 
     add = add.reshape(b, 1, c) if add.ndim == 2 else add
     scale, bias = f32(scale).reshape(1, c), f32(bias).reshape(1, c)
     if check_norm_impl(impl) == "xla" or not (_pow2(length) and _pow2(c // groups)):
-        return _reference(y, scale, bias, groups, mul, add)
+        return group_norm_mish_jnp(y, scale, bias, groups, mul, add)
     return _fused(y, scale, bias, mul, add, groups)
 
 

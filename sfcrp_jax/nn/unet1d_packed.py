@@ -1,0 +1,144 @@
+"""``ConditionalUnet1D`` for inference on packed weights: one GEMM and one fused epilogue per
+conv block.
+
+Why: at batch 1 the UNet's time outside its weight reads is ~150 small kernels per evaluation
+(im2col copies, GroupNorm statistics and elementwise passes, residual convs), 10 evaluations
+per action chunk. Here the sequence stays zero-padded by p = K // 2 between blocks, so a
+stride-1 convolution needs no im2col copy: ``pack_unet`` lays each conv kernel (K, Cin, Cout)
+out once as (Cin, K * Cout) (the taps side by side; a residual block's 1x1 conv appended as
+one more "tap"), the conv is ONE GEMM of the padded input with it, and
+``conv_epilogue.conv_block_epilogue`` sums the shifted taps and applies bias, GroupNorm, Mish,
+FiLM and the residual in one kernel that writes the next padded input. The down- and
+up-sampling convs are a GEMM plus one elementwise XLA fusion (strided / interleaved slices of
+their taps). Per evaluation: one GEMM and one epilogue per conv block, ~60 kernels.
+
+The packed weights are a different layout of the same parameters: ``pack_unet`` runs once at
+deploy time (``policy.inference_params`` with ``FCrPConfig.unet_infer = "packed"``), never per
+call, and ``apply_packed`` is the same function as ``ConditionalUnet1D.apply`` with
+precomputed FiLM projections (tests: the whole UNet against the flax module).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from sfcrp_jax.nn.conv1d import conv_transpose_padding
+from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue
+from sfcrp_jax.nn.unet1d import ConditionalUnet1D
+
+BLOCK = "ConditionalResidualBlock1D_{}"
+
+
+def _taps(*kernels, dtype) -> jax.Array:
+    """Kernels (K_i, Cin, Cout) -> (Cin, sum K_i * Cout): every tap's (Cin, Cout) side by side."""
+    w = jnp.concatenate(kernels, axis=0)  # (T, Cin, Cout)
+    return jnp.transpose(w, (1, 0, 2)).reshape(w.shape[1], -1).astype(dtype)
+
+
+def _conv_block(p, dtype, res=None) -> dict:
+    """A Conv1dBlock's params {Conv_0, GroupNorm_0} (+ a residual 1x1 conv) packed."""
+    kernels = [p["Conv_0"]["kernel"]] + ([res["kernel"]] if res is not None else [])
+    out = dict(w=_taps(*kernels, dtype=dtype), b=p["Conv_0"]["bias"],
+               scale=p["GroupNorm_0"]["scale"], gbias=p["GroupNorm_0"]["bias"])
+    if res is not None:
+        out["res_b"] = res["bias"]
+    return out
+
+
+def pack_unet(params, unet: ConditionalUnet1D) -> dict:
+    """The packed inference weights of ``unet``'s params (its ``{"params": ...}`` contents),
+    in the module's compute dtype; biases and norm affines stay as they are. Pure (jittable):
+    run it once, outside the sampler."""
+    dt = unet.dtype
+    blocks = []
+    for i in range(len(unet.block_features())):
+        p = params[BLOCK.format(i)]
+        blocks.append(dict(c1=_conv_block(p["Conv1dBlock_0"], dt, p.get("Conv_0")),
+                           c2=_conv_block(p["Conv1dBlock_1"], dt)))
+    n = len(unet.down_dims)
+    resample = lambda q: dict(w=_taps(q["kernel"], dtype=dt), b=q["bias"])  # noqa: E731
+    return dict(blocks=blocks,
+                down=[resample(params[f"Conv_{i}"]) for i in range(n - 1)],
+                up=[resample(params[f"ConvTranspose_{i}"]) for i in range(n - 1)],
+                final=_conv_block(params["Conv1dBlock_0"], dt),
+                out=resample(params[f"Conv_{n - 1}"]))
+
+
+def _gemm(x, w, n_taps: int) -> jax.Array:
+    """x (B, Lp, Cin) @ w (Cin, T * Cout) -> (B, Lp, T, Cout) float32."""
+    y = lax.dot_general(x, w, (((2,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+    return y.reshape(x.shape[:2] + (n_taps, -1))
+
+
+def _pad(y, pad: int, dtype) -> jax.Array:
+    return jnp.pad(y.astype(dtype), ((0, 0), (pad, pad), (0, 0)))
+
+
+def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> jax.Array:
+    """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``.
+
+    films: the FiLM projections of every block ((B, 2 C_i) each, ``unet`` with x None).
+    ``unet.norm_impl`` picks the epilogue ("pallas": one kernel per conv block).
+    """
+    k, dt, impl, groups = unet.kernel_size, unet.dtype, unet.norm_impl, unet.n_groups
+    if k % 2 == 0:
+        raise ValueError(f"apply_packed: kernel_size must be odd, got {k}")
+    pad, n = k // 2, len(unet.down_dims)
+    if x.shape[1] % 2 ** (n - 1):
+        raise ValueError(f"apply_packed: horizon {x.shape[1]} must be divisible by "
+                         f"{2 ** (n - 1)} (down_dims={tuple(unet.down_dims)})")
+    if len(films) != len(packed["blocks"]):
+        raise ValueError(f"apply_packed: {len(films)} FiLM projections for "
+                         f"{len(packed['blocks'])} blocks")
+    step = iter(zip(packed["blocks"], films))
+
+    def epilogue(p, taps, **kw):
+        return conv_block_epilogue(impl, taps, k, p["b"], p["scale"], p["gbias"], groups, pad,
+                                   out_dtype=dt, **kw)
+
+    def res_block(xp):
+        blk, film = next(step)
+        mul, add = jnp.split(film, 2, axis=-1)
+        c1, c2 = blk["c1"], blk["c2"]
+        t1 = _gemm(xp, c1["w"], c1["w"].shape[1] // c2["w"].shape[0])
+        h = epilogue(c1, t1, mul=mul, add=add)
+        if "res_b" in c1:  # the residual 1x1 conv is tap K of the first GEMM
+            res, res_tap, res_b = t1, k, c1["res_b"]
+        else:
+            res, res_tap, res_b = xp[:, :, None], 0, None
+        return epilogue(c2, _gemm(h, c2["w"], k), res=res, res_tap=res_tap, res_bias=res_b)
+
+    def down(p, xp):  # Conv(3, stride 2, padding 1): out[i] = sum_j x[2i + j - 1] W[j]
+        t = _gemm(xp, p["w"], 3)
+        lo = (xp.shape[1] - 2 * pad) // 2
+        y = sum(t[:, pad - 1 + j:pad - 1 + j + 2 * lo - 1:2, j] for j in range(3)) + p["b"]
+        return _pad(y, pad, dt)
+
+    def up(p, xp):  # ConvTranspose(4, stride 2, 'SAME'): out[2i + r] = sum x[i + d] W[k]
+        kt = p["w"].shape[1] // p["b"].shape[0]
+        t = _gemm(xp, p["w"], kt)
+        length, (lo, _) = xp.shape[1] - 2 * pad, conv_transpose_padding(kt, 2, "SAME")
+        phases = []
+        for r in range(2):
+            terms = [(kk, (r + kk - lo) // 2) for kk in range(kt) if (r + kk - lo) % 2 == 0]
+            phases.append(sum(t[:, pad + d:pad + d + length, kk] for kk, d in terms))
+        y = jnp.stack(phases, axis=2).reshape(xp.shape[0], 2 * length, -1) + p["b"]
+        return _pad(y, pad, dt)
+
+    h = x.shape[1]
+    xp = _pad(x, pad, dt)
+    skips = []
+    for i in range(n):
+        xp = res_block(res_block(xp))
+        skips.append(xp)
+        if i < n - 1:
+            xp = down(packed["down"][i], xp)
+    xp = res_block(res_block(xp))
+    for j, i in enumerate(reversed(range(1, n))):
+        xp = res_block(res_block(jnp.concatenate([xp, skips[i]], axis=-1)))
+        xp = up(packed["up"][j], xp)
+    fin = packed["final"]
+    xp = epilogue(fin, _gemm(xp, fin["w"], k))
+    y = _gemm(xp, packed["out"]["w"], 1)[:, pad:pad + h, 0] + packed["out"]["b"]
+    return y.astype(jnp.float32)
