@@ -34,6 +34,7 @@ SLOW_FIRST = [
     "test_fcrp.py",
     "test_sfcr_model.py",
     "test_fused_norm.py",
+    "test_unet_packed.py",
     "test_diffusion.py",
     "test_conv1d.py",
     "test_sim_camera.py",

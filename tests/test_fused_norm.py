@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from lowering import TRITON, lowered_text
 
 from sfcrp_jax.config import FCrPConfig
 from sfcrp_jax.nn.fcrp import FCrPNet
@@ -96,17 +97,6 @@ def test_pallas_path_has_the_jnp_gradients():
     for g, h in zip(got, want):
         np.testing.assert_allclose(np.asarray(g), np.asarray(h), rtol=1e-4, atol=1e-5)
     assert np.abs(np.asarray(want[0])).max() > 1e-2  # a real gradient, not zeros
-
-
-TRITON = "__gpu$xla.gpu.triton"
-
-
-def lowered_text(fn, *args, platform: str) -> str:
-    """StableHLO of jit(fn)(*args) lowered for ``platform`` ("cuda" works on a CPU-only
-    machine: the Pallas -> Triton lowering runs in Python, only compiling needs a GPU)."""
-    check = jax.export.DisabledSafetyCheck.custom_call(TRITON)
-    return jax.export.export(jax.jit(fn), platforms=(platform,), disabled_checks=[check])(
-        *args).mlir_module()
 
 
 def test_lowered_for_cuda_the_epilogue_is_a_triton_kernel():

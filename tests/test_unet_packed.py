@@ -1,0 +1,135 @@
+"""The packed inference UNet (``nn/unet1d_packed.py``) and its conv-block epilogue
+(``nn/conv_epilogue.py``): numpy references, the flax UNet, the sampler, the CUDA lowering."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from lowering import TRITON, lowered_text
+
+from sfcrp_jax import diffusion
+from sfcrp_jax.config import DiffusionConfig, FCrPConfig
+from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue
+from sfcrp_jax.nn.fcrp import FCrPNet
+from sfcrp_jax.nn.unet1d import ConditionalUnet1D
+from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_unet
+from sfcrp_jax.policy import inference_params, sample_actions
+from test_fcrp import TINY, _obs, random_params
+
+
+def numpy_epilogue(taps, n_taps, bias, scale, gbias, groups, pad, mul, add, res, res_tap,
+                   res_bias):
+    b, lp, _, c = taps.shape
+    length = lp - 2 * pad
+    y = sum(taps[:, k:k + length, k].astype(np.float64) for k in range(n_taps)) + bias
+    g = y.reshape(b, length, groups, c // groups)
+    g = (g - g.mean(axis=(1, 3), keepdims=True)) / np.sqrt(g.var(axis=(1, 3), keepdims=True)
+                                                          + 1e-6)
+    h = g.reshape(b, length, c) * scale + gbias
+    h = h * np.tanh(np.log1p(np.exp(h))) * mul[:, None] + add[:, None]
+    if res is not None:
+        h = h + res[:, pad:pad + length, res_tap] + res_bias
+    out = np.zeros((b, lp, c))
+    out[:, pad:pad + length] = h
+    return out
+
+
+@pytest.mark.parametrize("impl", ["xla", "pallas"])
+@pytest.mark.parametrize("length,pad,with_res", [(8, 2, True), (8, 1, False), (6, 2, True)])
+def test_epilogue_matches_numpy(impl, length, pad, with_res):
+    r = np.random.default_rng(length + pad)
+    b, c, groups, n_taps = 2, 32, 4, 2 * pad + 1
+    lp = length + 2 * pad
+    taps = r.normal(0.5, 2.0, (b, lp, n_taps + 1, c)).astype(np.float32)
+    bias, scale, gbias = r.normal(0, 1, c), r.normal(1, .3, c), r.normal(0, .3, c)
+    mul, add = r.normal(1, .5, (b, c)), r.normal(0, 1, (b, c))
+    res = r.normal(size=(b, lp, 2, c)).astype(np.float32) if with_res else None
+    res_bias = r.normal(size=c) if with_res else None
+    got = jax.jit(lambda tp, b_, s_, g_, m_, a_, r_, rb: conv_block_epilogue(
+        impl, tp, n_taps, b_, s_, g_, groups, pad, mul=m_, add=a_, res=r_, res_tap=1,
+        res_bias=rb))(taps, bias, scale, gbias, mul, add, res, res_bias)
+    want = numpy_epilogue(taps, n_taps, bias, scale, gbias, groups, pad, mul, add, res, 1,
+                          res_bias)
+    assert got.shape == (b, lp, c) and got.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(got), want, rtol=3e-5, atol=3e-5)
+    assert not np.asarray(got)[:, :pad].any() and not np.asarray(got)[:, lp - pad:].any()
+
+
+def _unet(dims, norm_impl, dtype=jnp.float32):
+    return ConditionalUnet1D(4, dims, n_groups=4, step_embed_dim=8, dtype=dtype,
+                             conv_impl="matmul", norm_impl=norm_impl)
+
+
+@pytest.mark.parametrize("norm_impl", ["xla", "pallas"])
+@pytest.mark.parametrize("dims,horizon", [((16, 32, 64), 16), ((16, 32), 12)])
+def test_packed_unet_is_the_flax_unet(norm_impl, dims, horizon):
+    """Same function as ConditionalUnet1D on the same params (H = 12: the jnp epilogue)."""
+    u = _unet(dims, norm_impl)
+    r = np.random.default_rng(horizon)
+    x = jnp.asarray(r.normal(size=(2, horizon, 5)), jnp.float32)
+    t, g = jnp.array([3, 50]), jnp.asarray(r.normal(size=(2, 12)), jnp.float32)
+    params = random_params(u, x, t, g, seed=len(dims))
+    films = u.apply({"params": params}, None, t, g)
+    want = u.apply({"params": params}, x, t, g, films)
+    packed = pack_unet(params, u)
+    got = jax.jit(lambda pk, x, f: apply_packed(pk, u, x, f))(packed, x, films)
+    assert got.shape == (2, horizon, 4)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
+    # the packed weights are the conv kernels' taps side by side: one GEMM per conv
+    first = params["ConditionalResidualBlock1D_0"]
+    w1 = packed["blocks"][0]["c1"]["w"]
+    assert w1.shape == (5, 6 * dims[0])  # 5 taps + the residual 1x1 conv
+    np.testing.assert_array_equal(np.asarray(w1[:, 2 * dims[0]:3 * dims[0]]),
+                                  np.asarray(first["Conv1dBlock_0"]["Conv_0"]["kernel"][2]))
+
+
+def test_packed_sampler_gives_the_module_actions_and_packs_once():
+    model = FCrPNet(TINY)
+    x, t = jnp.zeros((2, TINY.horizon, 4)), jnp.array([3, 70])
+    params = random_params(model, x, t, _obs())
+    dcfg = DiffusionConfig(num_inference_steps=3)
+    sched, key = diffusion.schedule_from_config(dcfg), jax.random.key(4)
+    acts = {}
+    for infer, pre in [("module", True), ("packed", True), ("packed", False)]:
+        cfg = dataclasses.replace(TINY, unet_infer=infer, film_precompute=pre)
+        p = inference_params(params, cfg)
+        if infer == "packed":
+            assert inference_params(p, cfg) is p  # packed params pass through
+            kept = {jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_leaves_with_path(
+                p["unet"])}
+            assert kept and all("Dense_" in k for k in kept)  # only what the FiLMs read
+        m = FCrPNet(cfg)
+        acts[infer, pre] = np.asarray(jax.jit(
+            lambda p, o: sample_actions(p, m, o, key, sched, dcfg))(p, _obs()))
+    for k in [("packed", True), ("packed", False)]:
+        np.testing.assert_allclose(acts[k], acts["module", True], rtol=1e-5, atol=1e-5)
+
+
+def test_lowered_for_cuda_one_gemm_and_one_triton_epilogue_per_conv_block():
+    dims = (16, 32, 64)
+    u = _unet(dims, "pallas", jnp.bfloat16)
+    x, t, g = jnp.zeros((1, 16, 5)), jnp.array([3]), jnp.zeros((1, 12))
+    params = jax.eval_shape(u.init, jax.random.key(0), x, t, g)["params"]
+    packed = jax.eval_shape(lambda p: pack_unet(p, u), params)
+    films = jax.eval_shape(lambda p: u.apply({"params": p}, None, t, g), params)
+    fn = lambda pk, f: apply_packed(pk, u, x, f)  # noqa: E731
+    cuda = lowered_text(fn, packed, films, platform="cuda")
+    conv_blocks = 2 * len(u.block_features()) + 1
+    assert cuda.count(f"custom_call @{TRITON}") == conv_blocks
+    # GEMMs: conv blocks + down- and up-sampling + the output projection; no im2col concat
+    n = len(dims)
+    assert cuda.count("stablehlo.dot_general") == conv_blocks + 2 * (n - 1) + 1
+    # the skip connections and the up-samplings' phase interleave only
+    assert cuda.count("stablehlo.concatenate") == 2 * (n - 1)
+    assert TRITON not in lowered_text(fn, packed, films, platform="cpu")
+
+
+def test_bad_settings_are_clear_errors():
+    with pytest.raises(ValueError, match=r"unet_infer='fast'.*'module', 'packed'"):
+        inference_params({}, dataclasses.replace(FCrPConfig(), unet_infer="fast"))
+    u = ConditionalUnet1D(4, (16, 32), n_groups=4, step_embed_dim=8, kernel_size=4)
+    with pytest.raises(ValueError, match="kernel_size must be odd"):
+        apply_packed({"blocks": []}, u, jnp.zeros((1, 8, 5)), ())
+    with pytest.raises(ValueError, match="horizon 6 must be divisible by 4"):
+        apply_packed({"blocks": []}, _unet((16, 32, 64), "xla"), jnp.zeros((1, 6, 5)), ())
