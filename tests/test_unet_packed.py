@@ -10,7 +10,7 @@ from lowering import TRITON, lowered_text
 
 from sfcrp_jax import diffusion
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig
-from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue
+from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue, pow2_chunks
 from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_unet
@@ -56,6 +56,11 @@ def test_epilogue_matches_numpy(impl, length, pad, with_res):
     assert not np.asarray(got)[:, :pad].any() and not np.asarray(got)[:, lp - pad:].any()
 
 
+def test_pow2_chunks_cover_the_rows():
+    assert pow2_chunks(48) == [(0, 32), (32, 16)]
+    assert pow2_chunks(7) == [(0, 4), (4, 2), (6, 1)] and pow2_chunks(16) == [(0, 16)]
+
+
 def _unet(dims, norm_impl, dtype=jnp.float32):
     return ConditionalUnet1D(4, dims, n_groups=4, step_embed_dim=8, dtype=dtype,
                              conv_impl="matmul", norm_impl=norm_impl)
@@ -64,7 +69,8 @@ def _unet(dims, norm_impl, dtype=jnp.float32):
 @pytest.mark.parametrize("norm_impl", ["xla", "pallas"])
 @pytest.mark.parametrize("dims,horizon", [((16, 32, 64), 16), ((16, 32), 12)])
 def test_packed_unet_is_the_flax_unet(norm_impl, dims, horizon):
-    """Same function as ConditionalUnet1D on the same params (H = 12: the jnp epilogue)."""
+    """Same function as ConditionalUnet1D on the same params (H = 12: the kernel reads rows
+    12 = 8 + 4, then 6 = 4 + 2)."""
     u = _unet(dims, norm_impl)
     r = np.random.default_rng(horizon)
     x = jnp.asarray(r.normal(size=(2, horizon, 5)), jnp.float32)

@@ -10,8 +10,9 @@ bounds, which is why activations stay padded between blocks.
 
 ``impl`` "xla": jnp (XLA fuses it into a statistics pass and an elementwise pass);
 "pallas": one program per (sequence, group) does all of it; lowered for CUDA it is a Triton
-kernel, elsewhere Pallas' interpreter runs it (as ``nn/fused_norm.py``). The kernel needs
-power-of-two L and C / groups; other shapes take the jnp path.
+kernel, elsewhere Pallas' interpreter runs it (as ``nn/fused_norm.py``). Triton arrays have
+power-of-two shapes: the kernel reads any L as power-of-two row chunks (48 = 32 + 16); it needs
+a power-of-two C / groups, other group sizes take the jnp path.
 """
 from __future__ import annotations
 
@@ -37,6 +38,17 @@ def _epilogue_jnp(taps, n_taps, bias, scale, gbias, groups, pad, mul, add, res, 
     return jnp.pad(h.astype(out_dtype), ((0, 0), (pad, pad), (0, 0)))
 
 
+def pow2_chunks(n: int) -> list[tuple[int, int]]:
+    """(start, size) row chunks of power-of-two sizes covering [0, n), largest first: Triton
+    arrays must have power-of-two shapes, so a length like 48 is read as 32 + 16 rows."""
+    out, start = [], 0
+    for bit in reversed(range(n.bit_length())):
+        if n >> bit & 1:
+            out.append((start, 1 << bit))
+            start += 1 << bit
+    return out
+
+
 def _kernel(*refs, n_taps: int, length: int, pad: int, res_tap: int | None):
     if res_tap is None:
         t_ref, b_ref, s_ref, g_ref, m_ref, a_ref, o_ref = refs
@@ -44,17 +56,25 @@ def _kernel(*refs, n_taps: int, length: int, pad: int, res_tap: int | None):
         t_ref, b_ref, s_ref, g_ref, m_ref, a_ref, r_ref, rb_ref, o_ref = refs
     from jax.experimental import pallas as pl
 
-    y = t_ref[0, pl.ds(0, length), 0, :]  # (L, C / groups): one group of one sequence
-    for k in range(1, n_taps):
-        y = y + t_ref[0, pl.ds(k, length), k, :]
-    y = y + b_ref[...]
-    mean = jnp.mean(y)
-    var = jnp.maximum(jnp.mean(y * y) - mean * mean, 0.0)
-    h = (y - mean) * jax.lax.rsqrt(var + EPS) * s_ref[...] + g_ref[...]
-    h = mish(h) * m_ref[...] + a_ref[...]
-    if res_tap is not None:
-        h = h + r_ref[0, pl.ds(pad, length), res_tap, :].astype(jnp.float32) + rb_ref[...]
-    o_ref[0, pl.ds(pad, length), :] = h.astype(o_ref.dtype)
+    def conv_rows(start, size):  # (size, C / groups) rows of one group of one sequence
+        y = t_ref[0, pl.ds(start, size), 0, :]
+        for k in range(1, n_taps):
+            y = y + t_ref[0, pl.ds(start + k, size), k, :]
+        return y + b_ref[...]
+
+    chunks = pow2_chunks(length)
+    ys = [conv_rows(*c) for c in chunks]
+    mean = sum(jnp.sum(y) for y in ys) / (length * ys[0].shape[1])
+    var = jnp.maximum(sum(jnp.sum(y * y) for y in ys) / (length * ys[0].shape[1])
+                      - mean * mean, 0.0)
+    rstd = jax.lax.rsqrt(var + EPS)
+    for (start, size), y in zip(chunks, ys):
+        h = (y - mean) * rstd * s_ref[...] + g_ref[...]
+        h = mish(h) * m_ref[...] + a_ref[...]
+        if res_tap is not None:
+            h = h + (r_ref[0, pl.ds(pad + start, size), res_tap, :].astype(jnp.float32)
+                     + rb_ref[...])
+        o_ref[0, pl.ds(pad + start, size), :] = h.astype(o_ref.dtype)
     zero = jnp.zeros(o_ref.shape[-1:], o_ref.dtype)
     for r in range(pad):  # the zero border rows, one at a time (pad need not be a power of 2)
         o_ref[0, r, :] = zero
@@ -106,7 +126,7 @@ def conv_block_epilogue(impl: str, taps, n_taps: int, bias, scale, gbias, groups
     if res is not None:
         res_bias = jnp.zeros((c,), jnp.float32) if res_bias is None else f32(res_bias)
     fn = _epilogue_jnp
-    if check_norm_impl(impl) == "pallas" and _pow2(lp - 2 * pad) and _pow2(c // groups):
+    if check_norm_impl(impl) == "pallas" and _pow2(c // groups):
         fn = _epilogue_pallas
     return fn(f32(taps), n_taps, f32(bias), f32(scale), f32(gbias), groups, pad, mul, add, res,
               res_tap, res_bias, out_dtype)
