@@ -36,24 +36,42 @@ def numpy_epilogue(taps, n_taps, bias, scale, gbias, groups, pad, mul, add, res,
 
 
 @pytest.mark.parametrize("impl", ["xla", "pallas"])
-@pytest.mark.parametrize("length,pad,with_res", [(8, 2, True), (8, 1, False), (6, 2, True)])
-def test_epilogue_matches_numpy(impl, length, pad, with_res):
+@pytest.mark.parametrize("length,pad,with_res,film_offset", [
+    (8, 2, True, 16), (8, 1, False, None), (6, 2, True, 0), (4, 2, False, 48)])
+def test_epilogue_matches_numpy(impl, length, pad, with_res, film_offset):
     r = np.random.default_rng(length + pad)
     b, c, groups, n_taps = 2, 32, 4, 2 * pad + 1
     lp = length + 2 * pad
     taps = r.normal(0.5, 2.0, (b, lp, n_taps + 1, c)).astype(np.float32)
-    bias, scale, gbias = r.normal(0, 1, c), r.normal(1, .3, c), r.normal(0, .3, c)
+    bias, scale, gbias = (r.normal(m, sd, c).astype(np.float32) for m, sd in
+                          [(0, 1), (1, .3), (0, .3)])
     mul, add = r.normal(1, .5, (b, c)), r.normal(0, 1, (b, c))
+    film = None
+    if film_offset is not None:  # other blocks' projections around this block's
+        film = np.concatenate([r.normal(size=(b, film_offset)), mul, add,
+                               r.normal(size=(b, 8))], 1).astype(np.float32)
+    else:
+        mul, add = np.ones((b, c)), np.zeros((b, c))
     res = r.normal(size=(b, lp, 2, c)).astype(np.float32) if with_res else None
-    res_bias = r.normal(size=c) if with_res else None
-    got = jax.jit(lambda tp, b_, s_, g_, m_, a_, r_, rb: conv_block_epilogue(
-        impl, tp, n_taps, b_, s_, g_, groups, pad, mul=m_, add=a_, res=r_, res_tap=1,
-        res_bias=rb))(taps, bias, scale, gbias, mul, add, res, res_bias)
+    res_bias = r.normal(size=c).astype(np.float32) if with_res else None
+    got = jax.jit(lambda tp, b_, s_, g_, f_, r_, rb: conv_block_epilogue(
+        impl, tp, n_taps, b_, s_, g_, groups, pad, film=f_, film_offset=film_offset or 0,
+        res=r_, res_tap=1, res_bias=rb))(taps, bias, scale, gbias, film, res, res_bias)
     want = numpy_epilogue(taps, n_taps, bias, scale, gbias, groups, pad, mul, add, res, 1,
-                          res_bias)
+                          0.0 if res_bias is None else res_bias)
     assert got.shape == (b, lp, c) and got.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(got), want, rtol=3e-5, atol=3e-5)
     assert not np.asarray(got)[:, :pad].any() and not np.asarray(got)[:, lp - pad:].any()
+
+
+def test_epilogue_errors_name_the_shapes():
+    taps = jnp.zeros((1, 8, 5, 32))
+    v = jnp.zeros(32)
+    with pytest.raises(ValueError, match="32 channels not divisible by 5 groups"):
+        conv_block_epilogue("xla", taps, 5, v, v, v, 5, 2)
+    with pytest.raises(ValueError, match="FiLM width 70 < offset 8 \\+ 2 x 32"):
+        conv_block_epilogue("xla", taps, 5, v, v, v, 4, 2, film=jnp.zeros((1, 70)),
+                            film_offset=8)
 
 
 def test_pow2_chunks_cover_the_rows():
@@ -126,8 +144,8 @@ def test_lowered_for_cuda_one_gemm_and_one_triton_epilogue_per_conv_block():
     # GEMMs: conv blocks + down- and up-sampling + the output projection; no im2col concat
     n = len(dims)
     assert cuda.count("stablehlo.dot_general") == conv_blocks + 2 * (n - 1) + 1
-    # the skip connections and the up-samplings' phase interleave only
-    assert cuda.count("stablehlo.concatenate") == 2 * (n - 1)
+    # the skip connections, the up-samplings' phase interleave and the FiLMs side by side
+    assert cuda.count("stablehlo.concatenate") == 2 * (n - 1) + 1
     assert TRITON not in lowered_text(fn, packed, films, platform="cpu")
 
 

@@ -28,13 +28,24 @@ def _pow2(n: int) -> bool:
     return n > 0 and n & (n - 1) == 0
 
 
-def _epilogue_jnp(taps, n_taps, bias, scale, gbias, groups, pad, mul, add, res, res_tap,
-                  res_bias, out_dtype):
-    length = taps.shape[1] - 2 * pad
+def _film(film, offset: int, c: int):
+    """The FiLM (mul, add) of a block from the concatenated projections, (B, 1, C) float32."""
+    if film is None:
+        return jnp.ones((1, 1, c), jnp.float32), jnp.zeros((1, 1, c), jnp.float32)
+    f = film[:, None, offset:offset + 2 * c].astype(jnp.float32)
+    return f[..., :c], f[..., c:]
+
+
+def _epilogue_jnp(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res,
+                  res_tap, res_bias, out_dtype):
+    length, c = taps.shape[1] - 2 * pad, taps.shape[-1]
     y = sum(taps[:, k:k + length, k] for k in range(n_taps)) + bias
-    h = group_norm_mish_jnp(y, scale, gbias, groups, mul[:, None], add[:, None])
+    mul, add = _film(film, film_offset, c)
+    h = group_norm_mish_jnp(y, scale.reshape(1, c), gbias.reshape(1, c), groups, mul, add)
     if res is not None:
-        h = h + res[:, pad:pad + length, res_tap].astype(jnp.float32) + res_bias
+        h = h + res[:, pad:pad + length, res_tap].astype(jnp.float32)
+    if res_bias is not None:
+        h = h + res_bias
     return jnp.pad(h.astype(out_dtype), ((0, 0), (pad, pad), (0, 0)))
 
 
@@ -49,12 +60,17 @@ def pow2_chunks(n: int) -> list[tuple[int, int]]:
     return out
 
 
-def _kernel(*refs, n_taps: int, length: int, pad: int, res_tap: int | None):
-    if res_tap is None:
-        t_ref, b_ref, s_ref, g_ref, m_ref, a_ref, o_ref = refs
-    else:
-        t_ref, b_ref, s_ref, g_ref, m_ref, a_ref, r_ref, rb_ref, o_ref = refs
+def _kernel(*refs, n_taps: int, length: int, pad: int, channels: int,
+            film_offset: int | None, res_tap: int | None, res_bias: bool):
     from jax.experimental import pallas as pl
+
+    refs = list(refs)
+    t_ref, b_ref, s_ref, g_ref = refs[:4]
+    f_ref = refs.pop(4) if film_offset is not None else None
+    r_ref = refs.pop(4) if res_tap is not None else None
+    rb_ref = refs.pop(4) if res_bias else None
+    o_ref = refs[4]
+    cg = o_ref.shape[-1]
 
     def conv_rows(start, size):  # (size, C / groups) rows of one group of one sequence
         y = t_ref[0, pl.ds(start, size), 0, :]
@@ -64,40 +80,51 @@ def _kernel(*refs, n_taps: int, length: int, pad: int, res_tap: int | None):
 
     chunks = pow2_chunks(length)
     ys = [conv_rows(*c) for c in chunks]
-    mean = sum(jnp.sum(y) for y in ys) / (length * ys[0].shape[1])
-    var = jnp.maximum(sum(jnp.sum(y * y) for y in ys) / (length * ys[0].shape[1])
-                      - mean * mean, 0.0)
+    mean = sum(jnp.sum(y) for y in ys) / (length * cg)
+    var = jnp.maximum(sum(jnp.sum(y * y) for y in ys) / (length * cg) - mean * mean, 0.0)
     rstd = jax.lax.rsqrt(var + EPS)
+    if f_ref is not None:  # this group's FiLM scale and bias in the concatenated projections
+        c0 = film_offset + pl.program_id(1) * cg
+        mul = f_ref[:, pl.ds(c0, cg)].astype(jnp.float32)
+        add = f_ref[:, pl.ds(c0 + channels, cg)].astype(jnp.float32)
     for (start, size), y in zip(chunks, ys):
-        h = (y - mean) * rstd * s_ref[...] + g_ref[...]
-        h = mish(h) * m_ref[...] + a_ref[...]
-        if res_tap is not None:
-            h = h + (r_ref[0, pl.ds(pad + start, size), res_tap, :].astype(jnp.float32)
-                     + rb_ref[...])
+        h = mish((y - mean) * rstd * s_ref[...] + g_ref[...])
+        if f_ref is not None:
+            h = h * mul + add
+        if r_ref is not None:
+            h = h + r_ref[0, pl.ds(pad + start, size), res_tap, :].astype(jnp.float32)
+        if rb_ref is not None:
+            h = h + rb_ref[...]
         o_ref[0, pl.ds(pad + start, size), :] = h.astype(o_ref.dtype)
-    zero = jnp.zeros(o_ref.shape[-1:], o_ref.dtype)
+    zero = jnp.zeros((cg,), o_ref.dtype)
     for r in range(pad):  # the zero border rows, one at a time (pad need not be a power of 2)
         o_ref[0, r, :] = zero
         o_ref[0, pad + length + r, :] = zero
 
 
-def _epilogue_pallas(taps, n_taps, bias, scale, gbias, groups, pad, mul, add, res, res_tap,
-                     res_bias, out_dtype):
+def _epilogue_pallas(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res,
+                     res_tap, res_bias, out_dtype):
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
     b, lp, t, c = taps.shape
     cg = c // groups
     chan = pl.BlockSpec((1, cg), lambda i, g: (0, g))
-    per_seq = pl.BlockSpec((1, cg), lambda i, g: (i, g))
-    args = [taps, bias.reshape(1, c), scale.reshape(1, c), gbias.reshape(1, c), mul, add]
-    specs = [pl.BlockSpec((1, lp, t, cg), lambda i, g: (i, 0, 0, g)), chan, chan, chan,
-             per_seq, per_seq]
+    args = [taps, bias.reshape(1, c), scale.reshape(1, c), gbias.reshape(1, c)]
+    specs = [pl.BlockSpec((1, lp, t, cg), lambda i, g: (i, 0, 0, g)), chan, chan, chan]
+    if film is not None:  # the whole row of sequence i; the kernel slices its group
+        args.append(film)
+        specs.append(pl.BlockSpec((1, film.shape[1]), lambda i, g: (i, 0)))
     if res is not None:
-        args += [res, res_bias.reshape(1, c)]
-        specs += [pl.BlockSpec((1, lp, res.shape[2], cg), lambda i, g: (i, 0, 0, g)), chan]
-    kernel = functools.partial(_kernel, n_taps=n_taps, length=lp - 2 * pad, pad=pad,
-                               res_tap=None if res is None else res_tap)
+        args.append(res)
+        specs.append(pl.BlockSpec((1, lp, res.shape[2], cg), lambda i, g: (i, 0, 0, g)))
+    if res_bias is not None:
+        args.append(res_bias.reshape(1, c))
+        specs.append(chan)
+    kernel = functools.partial(
+        _kernel, n_taps=n_taps, length=lp - 2 * pad, pad=pad, channels=c,
+        film_offset=None if film is None else film_offset,
+        res_tap=None if res is None else res_tap, res_bias=res_bias is not None)
     call = functools.partial(
         pl.pallas_call, kernel, out_shape=jax.ShapeDtypeStruct((b, lp, c), out_dtype),
         grid=(b, groups), in_specs=specs,
@@ -107,26 +134,27 @@ def _epilogue_pallas(taps, n_taps, bias, scale, gbias, groups, pad, mul, add, re
 
 
 def conv_block_epilogue(impl: str, taps, n_taps: int, bias, scale, gbias, groups: int,
-                        pad: int, mul=None, add=None, res=None, res_tap: int = 0,
+                        pad: int, film=None, film_offset: int = 0, res=None, res_tap: int = 0,
                         res_bias=None, out_dtype=jnp.float32) -> jax.Array:
     """(B, L + 2 pad, C) in ``out_dtype``, rows [pad, pad + L) =
     mish(GroupNorm(sum_k taps[:, k:k + L, k] + bias)) * mul + add + res[:, pad:pad + L, res_tap]
     + res_bias, the other rows zero.
 
-    taps (B, L + 2 pad, T, C) float32 (T >= n_taps); bias, scale, gbias (C,) (the conv bias and
-    the norm's affine); mul, add (B, C) or None (1, 0); res (B, L + 2 pad, Tr, C) or None (a
-    padded sequence or another GEMM's taps), res_bias (C,) or None (0).
+    taps (B, L + 2 pad, T, C) float32 (T >= n_taps); bias, scale, gbias (C,) float32 (the conv
+    bias and the norm's affine); film (B, F) or None (mul 1, add 0): FiLM projections of
+    several blocks side by side, this block's mul = film[:, film_offset:film_offset + C] and
+    add the next C columns (so one array per step feeds every block, no per-block slices);
+    res (B, L + 2 pad, Tr, C) or None (a padded sequence or another GEMM's taps); res_bias
+    (C,) float32 or None.
     """
     b, lp, _, c = taps.shape
     if c % groups:
         raise ValueError(f"conv_block_epilogue: {c} channels not divisible by {groups} groups")
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    mul = jnp.ones((b, c), jnp.float32) if mul is None else f32(mul)
-    add = jnp.zeros((b, c), jnp.float32) if add is None else f32(add)
-    if res is not None:
-        res_bias = jnp.zeros((c,), jnp.float32) if res_bias is None else f32(res_bias)
+    if film is not None and film.shape[1] < film_offset + 2 * c:
+        raise ValueError(f"conv_block_epilogue: FiLM width {film.shape[1]} < offset "
+                         f"{film_offset} + 2 x {c} channels")
     fn = _epilogue_jnp
     if check_norm_impl(impl) == "pallas" and _pow2(c // groups):
         fn = _epilogue_pallas
-    return fn(f32(taps), n_taps, f32(bias), f32(scale), f32(gbias), groups, pad, mul, add, res,
-              res_tap, res_bias, out_dtype)
+    return fn(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res, res_tap,
+              res_bias, out_dtype)

@@ -36,20 +36,25 @@ def _taps(*kernels, dtype) -> jax.Array:
     return jnp.transpose(w, (1, 0, 2)).reshape(w.shape[1], -1).astype(dtype)
 
 
+def _f32(v) -> jax.Array:
+    return jnp.asarray(v, jnp.float32)
+
+
 def _conv_block(p, dtype, res=None) -> dict:
-    """A Conv1dBlock's params {Conv_0, GroupNorm_0} (+ a residual 1x1 conv) packed."""
+    """A Conv1dBlock's params {Conv_0, GroupNorm_0} (+ a residual 1x1 conv) packed; the
+    vectors in float32, as the epilogue computes (no cast inside the sampling loop)."""
     kernels = [p["Conv_0"]["kernel"]] + ([res["kernel"]] if res is not None else [])
-    out = dict(w=_taps(*kernels, dtype=dtype), b=p["Conv_0"]["bias"],
-               scale=p["GroupNorm_0"]["scale"], gbias=p["GroupNorm_0"]["bias"])
+    out = dict(w=_taps(*kernels, dtype=dtype), b=_f32(p["Conv_0"]["bias"]),
+               scale=_f32(p["GroupNorm_0"]["scale"]), gbias=_f32(p["GroupNorm_0"]["bias"]))
     if res is not None:
-        out["res_b"] = res["bias"]
+        out["res_b"] = _f32(res["bias"])
     return out
 
 
 def pack_unet(params, unet: ConditionalUnet1D) -> dict:
-    """The packed inference weights of ``unet``'s params (its ``{"params": ...}`` contents),
-    in the module's compute dtype; biases and norm affines stay as they are. Pure (jittable):
-    run it once, outside the sampler."""
+    """The packed inference weights of ``unet``'s params (its ``{"params": ...}`` contents):
+    conv kernels in the module's compute dtype, biases and norm affines in float32. Pure
+    (jittable): run it once, outside the sampler."""
     dt = unet.dtype
     blocks = []
     for i in range(len(unet.block_features())):
@@ -57,7 +62,7 @@ def pack_unet(params, unet: ConditionalUnet1D) -> dict:
         blocks.append(dict(c1=_conv_block(p["Conv1dBlock_0"], dt, p.get("Conv_0")),
                            c2=_conv_block(p["Conv1dBlock_1"], dt)))
     n = len(unet.down_dims)
-    resample = lambda q: dict(w=_taps(q["kernel"], dtype=dt), b=q["bias"])  # noqa: E731
+    resample = lambda q: dict(w=_taps(q["kernel"], dtype=dt), b=_f32(q["bias"]))  # noqa: E731
     return dict(blocks=blocks,
                 down=[resample(params[f"Conv_{i}"]) for i in range(n - 1)],
                 up=[resample(params[f"ConvTranspose_{i}"]) for i in range(n - 1)],
@@ -91,18 +96,22 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
     if len(films) != len(packed["blocks"]):
         raise ValueError(f"apply_packed: {len(films)} FiLM projections for "
                          f"{len(packed['blocks'])} blocks")
-    step = iter(zip(packed["blocks"], films))
+    # every block's FiLM (scale | bias) side by side: one array per step feeds all epilogues
+    film_all = jnp.concatenate(films, axis=-1)
+    offsets = [0]
+    for f in films:
+        offsets.append(offsets[-1] + f.shape[-1])
+    step = iter(zip(packed["blocks"], offsets))
 
     def epilogue(p, taps, **kw):
         return conv_block_epilogue(impl, taps, k, p["b"], p["scale"], p["gbias"], groups, pad,
                                    out_dtype=dt, **kw)
 
     def res_block(xp):
-        blk, film = next(step)
-        mul, add = jnp.split(film, 2, axis=-1)
+        blk, film_offset = next(step)
         c1, c2 = blk["c1"], blk["c2"]
         t1 = _gemm(xp, c1["w"], c1["w"].shape[1] // c2["w"].shape[0])
-        h = epilogue(c1, t1, mul=mul, add=add)
+        h = epilogue(c1, t1, film=film_all, film_offset=film_offset)
         if "res_b" in c1:  # the residual 1x1 conv is tap K of the first GEMM
             res, res_tap, res_b = t1, k, c1["res_b"]
         else:
