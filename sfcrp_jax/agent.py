@@ -229,6 +229,10 @@ class SFCrPAgent:
 
     @classmethod
     def from_params(cls, sfcr_params, policy_params, norm, config: Config, seed: int = 0):
+        """From trained params; the policy's are prepared for inference once, here."""
+        from sfcrp_jax.policy import prepared_params
+
+        policy_params = prepared_params(policy_params, config.fcrp)
         return cls(make_flow_fn(sfcr_params, config), make_plan_fn(policy_params, norm, config),
                    config.fcrp, config.query.max_queries, config.sfcr.horizon, seed)
 

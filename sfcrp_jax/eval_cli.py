@@ -130,7 +130,7 @@ def load_agent(policy_run: str | Path, flow_run: Optional[str | Path], cfg: Conf
     _, policy_params, norm = load_policy(policy_run)
     if flow_cfg is not None:
         cfg = replace(cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query)
-    return cfg, agent_params(sfcr_params, policy_params, norm)
+    return cfg, agent_params(sfcr_params, policy_params, norm, cfg.fcrp)
 
 
 def evaluate_agent(cfg: Config, params, plan=None, progress: bool = True) -> dict:

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sfcrp_jax.agent import AgentObs, init_state, make_batched_agent_step, make_flow_fn, make_plan_fn
-from sfcrp_jax.config import Config
+from sfcrp_jax.config import Config, FCrPConfig
 from sfcrp_jax.sim import experts
 from sfcrp_jax.sim.env import ACTION_DIM
 
@@ -142,8 +142,14 @@ def agent_policy(config: Config, task_id: int) -> LoopPolicy:
     return LoopPolicy(init, step)
 
 
-def agent_params(sfcr_params, policy_params, norm) -> dict:
-    """The ``params`` of ``agent_policy`` (sfcr_params may be None without flow)."""
+def agent_params(sfcr_params, policy_params, norm, fcrp: Optional[FCrPConfig] = None) -> dict:
+    """The ``params`` of ``agent_policy`` (sfcr_params may be None without flow). With the
+    policy's ``fcrp`` config its params are prepared for inference once, here
+    (``policy.prepared_params``: bf16 cast, packed UNet), not in every jitted loop step."""
+    if fcrp is not None:
+        from sfcrp_jax.policy import prepared_params
+
+        policy_params = prepared_params(policy_params, fcrp)
     return {"sfcr": sfcr_params, "policy": policy_params, "norm": norm}
 
 
@@ -408,4 +414,4 @@ def random_agent_params(config: Config, key: jax.Array,
     sfcr = init_sfcr(k_sfcr, config.sfcr, config.data.n_points, q) if f.use_flow else None
     fcrp = jax.jit(lambda k: init_params(FCrPNet(f), raw, k, norm),
                    compiler_options=compiler_options)(k_fcrp)
-    return agent_params(sfcr, fcrp, norm)
+    return agent_params(sfcr, fcrp, norm, f)

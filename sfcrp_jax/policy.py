@@ -91,6 +91,13 @@ def inference_params(params, cfg: FCrPConfig):
     return params
 
 
+@functools.partial(jax.jit, static_argnums=1)
+def prepared_params(params, cfg: FCrPConfig):
+    """``inference_params`` as one jitted call: what a deployed policy does once with its
+    trained params (the agent, the evaluator, the benchmark)."""
+    return inference_params(params, cfg)
+
+
 def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
                    schedule: diffusion.Schedule, dcfg: DiffusionConfig) -> jax.Array:
     """(B, H, A) normalised actions: the condition is encoded once, then the sampler of
