@@ -21,11 +21,8 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from sfcrp_jax.nn.fused_norm import EPS, check_norm_impl, group_norm_mish_jnp, mish
-
-
-def _pow2(n: int) -> bool:
-    return n > 0 and n & (n - 1) == 0
+from sfcrp_jax.nn.fused_norm import (EPS, check_norm_impl, group_norm_mish_jnp, is_pow2, mish,
+                                     run_pallas)
 
 
 def _film(film, offset: int, c: int):
@@ -105,7 +102,6 @@ def _kernel(*refs, n_taps: int, length: int, pad: int, channels: int,
 def _epilogue_pallas(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res,
                      res_tap, res_bias, out_dtype):
     from jax.experimental import pallas as pl
-    from jax.experimental.pallas import triton as pltriton
 
     b, lp, t, c = taps.shape
     cg = c // groups
@@ -129,8 +125,7 @@ def _epilogue_pallas(taps, n_taps, bias, scale, gbias, groups, pad, film, film_o
         pl.pallas_call, kernel, out_shape=jax.ShapeDtypeStruct((b, lp, c), out_dtype),
         grid=(b, groups), in_specs=specs,
         out_specs=pl.BlockSpec((1, lp, cg), lambda i, g: (i, 0, g)))
-    triton = call(compiler_params=pltriton.CompilerParams(num_warps=4, num_stages=1))
-    return jax.lax.platform_dependent(*args, cuda=triton, default=call(interpret=True))
+    return run_pallas(call, *args)
 
 
 def conv_block_epilogue(impl: str, taps, n_taps: int, bias, scale, gbias, groups: int,
@@ -154,7 +149,7 @@ def conv_block_epilogue(impl: str, taps, n_taps: int, bias, scale, gbias, groups
         raise ValueError(f"conv_block_epilogue: FiLM width {film.shape[1]} < offset "
                          f"{film_offset} + 2 x {c} channels")
     fn = _epilogue_jnp
-    if check_norm_impl(impl) == "pallas" and _pow2(c // groups):
+    if check_norm_impl(impl) == "pallas" and is_pow2(c // groups):
         fn = _epilogue_pallas
     return fn(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res, res_tap,
               res_bias, out_dtype)

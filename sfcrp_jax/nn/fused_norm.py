@@ -57,10 +57,18 @@ def _kernel(y_ref, s_ref, b_ref, m_ref, a_ref, o_ref):
     o_ref[...] = (mish(h) * m_ref[...] + a_ref[...]).astype(o_ref.dtype)
 
 
+def run_pallas(call, *args):
+    """``call(**kw)(*args)`` for a ``functools.partial`` of ``pl.pallas_call``: lowered for
+    CUDA with Triton compiler params, for any other platform in Pallas' interpreter."""
+    from jax.experimental.pallas import triton as pltriton
+
+    triton = call(compiler_params=pltriton.CompilerParams(num_warps=4, num_stages=1))
+    return jax.lax.platform_dependent(*args, cuda=triton, default=call(interpret=True))
+
+
 def _pallas_one(y, scale, bias, mul, add, groups: int):
     """One sequence: y (L, C), scale/bias/mul (1, C), add (1 or L, C) -> (L, C) float32."""
     from jax.experimental import pallas as pl
-    from jax.experimental.pallas import triton as pltriton
 
     length, c = y.shape
     cg = c // groups
@@ -72,9 +80,7 @@ def _pallas_one(y, scale, bias, mul, add, groups: int):
                   pl.BlockSpec((1, cg), col), pl.BlockSpec((1, cg), col),
                   pl.BlockSpec((add.shape[0], cg), col)],
         out_specs=pl.BlockSpec((length, cg), col))
-    triton = call(compiler_params=pltriton.CompilerParams(num_warps=4, num_stages=1))
-    return jax.lax.platform_dependent(y, scale, bias, mul, add, cuda=triton,
-                                      default=call(interpret=True))
+    return run_pallas(call, y, scale, bias, mul, add)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
@@ -99,7 +105,7 @@ def _fused_bwd(groups, res, g):
 _fused.defvjp(_fused_fwd, _fused_bwd)
 
 
-def _pow2(n: int) -> bool:
+def is_pow2(n: int) -> bool:
     return n > 0 and n & (n - 1) == 0
 
 
@@ -117,7 +123,7 @@ def group_norm_mish(impl: str, y, scale, bias, groups: int, mul=None, add=None) 
     add = jnp.zeros((b, 1, c), jnp.float32) if add is None else f32(add)
     add = add.reshape(b, 1, c) if add.ndim == 2 else add
     scale, bias = f32(scale).reshape(1, c), f32(bias).reshape(1, c)
-    if check_norm_impl(impl) == "xla" or not (_pow2(length) and _pow2(c // groups)):
+    if check_norm_impl(impl) == "xla" or not (is_pow2(length) and is_pow2(c // groups)):
         return group_norm_mish_jnp(y, scale, bias, groups, mul, add)
     return _fused(y, scale, bias, mul, add, groups)
 
