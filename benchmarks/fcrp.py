@@ -54,8 +54,8 @@ from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
 from sfcrp_jax.nn.fcrp import UNET_INFERS, FCrPNet
 from sfcrp_jax.nn.fused_norm import NORM_IMPLS
-from sfcrp_jax.policy import (COMMAND_BUFFERS, act_compiler_options, inference_params,
-                              init_params, make_act_fn, make_loss_fn)
+from sfcrp_jax.policy import (COMMAND_BUFFERS, act_compiler_options, init_params, make_act_fn,
+                              make_loss_fn, prepared_params)
 from sfcrp_jax.train.optim import make_optimizer
 from sfcrp_jax.train.state import create_train_state, make_train_step
 
@@ -170,8 +170,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
         if "act" in args.cases:
             # bf16: cast the float32 params once here, as a deployed policy would; the act
             # function then reads 2-byte weights (with --no-precast it casts on every call)
-            act_params = (jax.jit(lambda p: inference_params(p, cfg))(params)
-                          if args.precast else params)
+            act_params = prepared_params(params, cfg) if args.precast else params
             p_dtype = "bf16" if cfg.bf16 and args.precast else "fp32"
 
             def act_row(b, batch, act, act_params, unroll, cb) -> dict:
