@@ -155,5 +155,9 @@ def test_bad_settings_are_clear_errors():
     u = ConditionalUnet1D(4, (16, 32), n_groups=4, step_embed_dim=8, kernel_size=4)
     with pytest.raises(ValueError, match="kernel_size must be odd"):
         apply_packed({"blocks": []}, u, jnp.zeros((1, 8, 5)), ())
+    deep = _unet((16, 32, 64), "xla")
+    n_films = len(deep.block_features())
     with pytest.raises(ValueError, match="horizon 6 must be divisible by 4"):
-        apply_packed({"blocks": []}, _unet((16, 32, 64), "xla"), jnp.zeros((1, 6, 5)), ())
+        apply_packed({"blocks": []}, deep, jnp.zeros((1, 6, 5)), (None,) * n_films)
+    with pytest.raises(ValueError, match=f"11 FiLM projections for {n_films} blocks"):
+        apply_packed({"blocks": []}, deep, jnp.zeros((1, 8, 5)), (None,) * 11)

@@ -108,6 +108,18 @@ class ConditionalUnet1D(nn.Module):
         ups = [dims[i - 1] for i in reversed(range(1, len(dims)))]
         return [d for d in dims + [dims[-1]] + ups for _ in range(2)]
 
+    def check_inputs(self, horizon: int, n_films: int) -> None:
+        """ValueError unless the horizon survives the down-sampling and there is one FiLM
+        projection per residual block (shared by ``nn.unet1d_packed``)."""
+        n_blocks = len(self.block_features())
+        if n_films != n_blocks:
+            raise ValueError(f"ConditionalUnet1D: {n_films} FiLM projections for "
+                             f"{n_blocks} blocks")
+        factor = 2 ** (len(self.down_dims) - 1)
+        if horizon % factor:
+            raise ValueError(f"ConditionalUnet1D: horizon {horizon} must be divisible by "
+                             f"{factor} (down_dims={tuple(self.down_dims)})")
+
     @nn.compact
     def __call__(self, x, timesteps, global_cond, films=None):
         """x (B, H, Cin); timesteps (B,) or () int; global_cond (B, D) -> (B, H, out_channels).
@@ -133,14 +145,7 @@ class ConditionalUnet1D(nn.Module):
             films = tuple(blk(None, cond) for blk in blocks)
         if x is None:
             return films
-        if len(films) != len(blocks):
-            raise ValueError(f"ConditionalUnet1D: {len(films)} FiLM projections for "
-                             f"{len(blocks)} blocks")
-        h = x.shape[1]
-        factor = 2 ** (len(self.down_dims) - 1)
-        if h % factor:
-            raise ValueError(f"ConditionalUnet1D: horizon {h} must be divisible by {factor} "
-                             f"(down_dims={tuple(self.down_dims)})")
+        self.check_inputs(x.shape[1], len(films))
         step = iter(zip(blocks, films))
 
         def res_block(x):

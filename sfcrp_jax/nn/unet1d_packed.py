@@ -89,13 +89,8 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
     k, dt, impl, groups = unet.kernel_size, unet.dtype, unet.norm_impl, unet.n_groups
     if k % 2 == 0:
         raise ValueError(f"apply_packed: kernel_size must be odd, got {k}")
+    unet.check_inputs(x.shape[1], len(films))
     pad, n = k // 2, len(unet.down_dims)
-    if x.shape[1] % 2 ** (n - 1):
-        raise ValueError(f"apply_packed: horizon {x.shape[1]} must be divisible by "
-                         f"{2 ** (n - 1)} (down_dims={tuple(unet.down_dims)})")
-    if len(films) != len(packed["blocks"]):
-        raise ValueError(f"apply_packed: {len(films)} FiLM projections for "
-                         f"{len(packed['blocks'])} blocks")
     # every block's FiLM (scale | bias) side by side: one array per step feeds all epilogues
     film_all = jnp.concatenate(films, axis=-1)
     offsets = [0]
