@@ -252,7 +252,9 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                 emit(row, args)
 
 
-def main() -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line (``sys.argv[1:]`` when ``argv`` is None); an unknown flag or value
+    is an error."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--modes", nargs="+", default=["fcrp", "dp3"], choices=["fcrp", "dp3"])
     p.add_argument("--dims", nargs="+", default=["default", "dp3"], choices=list(DIMS))
@@ -285,16 +287,22 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--small", action="store_true", help="tiny sizes for a CPU check")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     if args.small:
         args.act_batches = [min(b, 8) for b in args.act_batches][:2]
         args.train_batches = [min(b, 8) for b in args.train_batches][:1]
         args.iters, args.warmup = min(args.iters, 3), 1
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     traced: list = []
     for mode in args.modes:
         # the default UNet dims are only ours; DP3's mode is compared at DP3's dims
         for dims in (args.dims if mode == "fcrp" else ["dp3"]):
             bench_mode(mode, dims, args, traced)
+
 
 if __name__ == "__main__":
     main()

@@ -35,6 +35,7 @@ SLOW_FIRST = [
     "test_sfcr_model.py",
     "test_fused_norm.py",
     "test_unet_packed.py",
+    "test_bench_fcrp.py",
     "test_diffusion.py",
     "test_conv1d.py",
     "test_sim_camera.py",

@@ -1,0 +1,52 @@
+"""benchmarks/fcrp.py: the GPU commands written in benchmarks/README.md parse (a wrong flag
+there wastes a scarce GPU call), and a --small run gives error-free rows in which the packed
+sampler agrees with the flax module on the same params, batch and key."""
+import importlib.util
+import json
+import pathlib
+import re
+import shlex
+import sys
+
+import pytest
+
+_ROOT = pathlib.Path(__file__).resolve().parents[1]
+# the script imports its sibling modules (trace_summary, common) as run from benchmarks/
+sys.path.insert(0, str(_ROOT / "benchmarks"))
+_spec = importlib.util.spec_from_file_location("bench_fcrp", _ROOT / "benchmarks" / "fcrp.py")
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+
+
+def _readme_commands() -> list[list[str]]:
+    """Every ``python benchmarks/fcrp.py ...`` command of benchmarks/README.md (continuation
+    lines joined, comments dropped), as argv lists."""
+    text = (_ROOT / "benchmarks" / "README.md").read_text().replace("\\\n", " ")
+    return [shlex.split(m, comments=True)
+            for m in re.findall(r"^python3? benchmarks/fcrp\.py([^\n]*)$", text, re.M)]
+
+
+def test_readme_commands_parse():
+    cmds = _readme_commands()
+    assert len(cmds) >= 5, cmds
+    for argv in cmds:
+        bench.parse_args(argv)  # argparse exits (SystemExit) on a flag or value it rejects
+
+
+def test_bad_flag_rejected():
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--unet", "fused"])
+
+
+def test_small_run_rows(capsys):
+    bench.main(["--small", "--modes", "dp3", "--dtypes", "fp32", "--cases", "act", "train",
+                "--act-batches", "2", "--train-batches", "2", "--unet", "module", "packed",
+                "--iters", "1"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line]
+    assert [(r["case"], r["unet"]) for r in rows] == [
+        ("act", "module"), ("train", "module"), ("act", "packed")]
+    for r in rows:
+        assert "error" not in r, r
+        assert r["ms"] > 0 and r["batch"] == 2
+    diff = [v for k, v in rows[2].items() if k.startswith("max_abs_diff_vs_")]
+    assert len(diff) == 1 and diff[0] < 1e-4, rows[2]  # metres
