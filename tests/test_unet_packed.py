@@ -108,6 +108,33 @@ def test_packed_unet_is_the_flax_unet(norm_impl, dims, horizon):
                                   np.asarray(first["Conv1dBlock_0"]["Conv_0"]["kernel"][2]))
 
 
+@pytest.mark.parametrize("norm_impl", ["xla", "pallas"])
+def test_bf16_packed_is_as_accurate_as_the_bf16_module(norm_impl):
+    """bf16: the GEMMs store their taps in bf16 (half the bytes; the module's convs store
+    bf16 outputs too) and the epilogues sum them in float32, so against the float32 UNet the
+    packed path is no less accurate than the bf16 module."""
+    dims, horizon = (16, 32, 64), 16
+    u32, ub = _unet(dims, "xla"), _unet(dims, norm_impl, jnp.bfloat16)
+    r = np.random.default_rng(7)
+    x = jnp.asarray(r.normal(size=(2, horizon, 5)), jnp.float32)
+    t, g = jnp.array([3, 50]), jnp.asarray(r.normal(size=(2, 12)), jnp.float32)
+    params = random_params(u32, x, t, g, seed=3)
+    want = np.asarray(u32.apply({"params": params}, x, t, g))
+    pb = jax.tree.map(lambda a: a.astype(jnp.bfloat16), params)
+    films = ub.apply({"params": pb}, None, t, g)
+    module_err = np.abs(np.asarray(ub.apply({"params": pb}, x, t, g, films)) - want).max()
+    packed = pack_unet(pb, ub)
+    fn = lambda pk, x_, f: apply_packed(pk, ub, x_, f)  # noqa: E731
+    packed_err = np.abs(np.asarray(jax.jit(fn)(packed, x, films)) - want).max()
+    assert 0 < packed_err <= 1.25 * module_err < 0.05 * np.abs(want).max()
+    dots = [e for e in jax.make_jaxpr(fn)(packed, x, films).jaxpr.eqns
+            if e.primitive.name == "dot_general"]
+    out_dtypes = [e.outvars[0].aval.dtype for e in dots]
+    # every conv's taps in bf16; only the output projection (4 channels) in float32
+    assert out_dtypes[:-1] == [jnp.bfloat16] * (len(dots) - 1)
+    assert out_dtypes[-1] == jnp.float32
+
+
 def test_packed_sampler_gives_the_module_actions_and_packs_once():
     model = FCrPNet(TINY)
     x, t = jnp.zeros((2, TINY.horizon, 4)), jnp.array([3, 70])

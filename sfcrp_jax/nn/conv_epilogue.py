@@ -36,7 +36,7 @@ def _film(film, offset: int, c: int):
 def _epilogue_jnp(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res,
                   res_tap, res_bias, out_dtype):
     length, c = taps.shape[1] - 2 * pad, taps.shape[-1]
-    y = sum(taps[:, k:k + length, k] for k in range(n_taps)) + bias
+    y = sum(taps[:, k:k + length, k].astype(jnp.float32) for k in range(n_taps)) + bias
     mul, add = _film(film, film_offset, c)
     h = group_norm_mish_jnp(y, scale.reshape(1, c), gbias.reshape(1, c), groups, mul, add)
     if res is not None:
@@ -70,9 +70,9 @@ def _kernel(*refs, n_taps: int, length: int, pad: int, channels: int,
     cg = o_ref.shape[-1]
 
     def conv_rows(start, size):  # (size, C / groups) rows of one group of one sequence
-        y = t_ref[0, pl.ds(start, size), 0, :]
+        y = t_ref[0, pl.ds(start, size), 0, :].astype(jnp.float32)
         for k in range(1, n_taps):
-            y = y + t_ref[0, pl.ds(start + k, size), k, :]
+            y = y + t_ref[0, pl.ds(start + k, size), k, :].astype(jnp.float32)
         return y + b_ref[...]
 
     chunks = pow2_chunks(length)
@@ -135,12 +135,12 @@ def conv_block_epilogue(impl: str, taps, n_taps: int, bias, scale, gbias, groups
     mish(GroupNorm(sum_k taps[:, k:k + L, k] + bias)) * mul + add + res[:, pad:pad + L, res_tap]
     + res_bias, the other rows zero.
 
-    taps (B, L + 2 pad, T, C) float32 (T >= n_taps); bias, scale, gbias (C,) float32 (the conv
-    bias and the norm's affine); film (B, F) or None (mul 1, add 0): FiLM projections of
-    several blocks side by side, this block's mul = film[:, film_offset:film_offset + C] and
-    add the next C columns (so one array per step feeds every block, no per-block slices);
-    res (B, L + 2 pad, Tr, C) or None (a padded sequence or another GEMM's taps); res_bias
-    (C,) float32 or None.
+    taps (B, L + 2 pad, T, C) float32 or bfloat16 (T >= n_taps; summed in float32); bias,
+    scale, gbias (C,) float32 (the conv bias and the norm's affine); film (B, F) or None
+    (mul 1, add 0): FiLM projections of several blocks side by side, this block's
+    mul = film[:, film_offset:film_offset + C] and add the next C columns (so one array per
+    step feeds every block, no per-block slices); res (B, L + 2 pad, Tr, C) or None (a
+    padded sequence or another GEMM's taps); res_bias (C,) float32 or None.
     """
     b, lp, _, c = taps.shape
     if c % groups:

@@ -70,9 +70,12 @@ def pack_unet(params, unet: ConditionalUnet1D) -> dict:
                 out=resample(params[f"Conv_{n - 1}"]))
 
 
-def _gemm(x, w, n_taps: int) -> jax.Array:
-    """x (B, Lp, Cin) @ w (Cin, T * Cout) -> (B, Lp, T, Cout) float32."""
-    y = lax.dot_general(x, w, (((2,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+def _gemm(x, w, n_taps: int, dtype) -> jax.Array:
+    """x (B, Lp, Cin) @ w (Cin, T * Cout) -> (B, Lp, T, Cout) in ``dtype``: the compute
+    dtype, as the module's convs store their outputs (accumulated in float32 either way), so
+    in bf16 the tap tensor, T times the conv's output, costs half the bytes; its readers sum
+    it in float32."""
+    y = lax.dot_general(x, w, (((2,), (0,)), ((), ())), preferred_element_type=dtype)
     return y.reshape(x.shape[:2] + (n_taps, -1))
 
 
@@ -105,23 +108,23 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
     def res_block(xp):
         blk, film_offset = next(step)
         c1, c2 = blk["c1"], blk["c2"]
-        t1 = _gemm(xp, c1["w"], c1["w"].shape[1] // c2["w"].shape[0])
+        t1 = _gemm(xp, c1["w"], c1["w"].shape[1] // c2["w"].shape[0], dt)
         h = epilogue(c1, t1, film=film_all, film_offset=film_offset)
         if "res_b" in c1:  # the residual 1x1 conv is tap K of the first GEMM
             res, res_tap, res_b = t1, k, c1["res_b"]
         else:
             res, res_tap, res_b = xp[:, :, None], 0, None
-        return epilogue(c2, _gemm(h, c2["w"], k), res=res, res_tap=res_tap, res_bias=res_b)
+        return epilogue(c2, _gemm(h, c2["w"], k, dt), res=res, res_tap=res_tap, res_bias=res_b)
 
     def down(p, xp):  # Conv(3, stride 2, padding 1): out[i] = sum_j x[2i + j - 1] W[j]
-        t = _gemm(xp, p["w"], 3)
+        t = _gemm(xp, p["w"], 3, dt).astype(jnp.float32)
         lo = (xp.shape[1] - 2 * pad) // 2
         y = sum(t[:, pad - 1 + j:pad - 1 + j + 2 * lo - 1:2, j] for j in range(3)) + p["b"]
         return _pad(y, pad, dt)
 
     def up(p, xp):  # ConvTranspose(4, stride 2, 'SAME'): out[2i + r] = sum x[i + d] W[k]
         kt = p["w"].shape[1] // p["b"].shape[0]
-        t = _gemm(xp, p["w"], kt)
+        t = _gemm(xp, p["w"], kt, dt).astype(jnp.float32)
         length, (lo, _) = xp.shape[1] - 2 * pad, conv_transpose_padding(kt, 2, "SAME")
         phases = []
         for r in range(2):
@@ -143,6 +146,6 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
         xp = res_block(res_block(jnp.concatenate([xp, skips[i]], axis=-1)))
         xp = up(packed["up"][j], xp)
     fin = packed["final"]
-    xp = epilogue(fin, _gemm(xp, fin["w"], k))
-    y = _gemm(xp, packed["out"]["w"], 1)[:, pad:pad + h, 0] + packed["out"]["b"]
+    xp = epilogue(fin, _gemm(xp, fin["w"], k, dt))
+    y = _gemm(xp, packed["out"]["w"], 1, jnp.float32)[:, pad:pad + h, 0] + packed["out"]["b"]
     return y.astype(jnp.float32)
