@@ -119,10 +119,11 @@ def test_bf16_packed_is_as_accurate_as_the_bf16_module(norm_impl):
     x = jnp.asarray(r.normal(size=(2, horizon, 5)), jnp.float32)
     t, g = jnp.array([3, 50]), jnp.asarray(r.normal(size=(2, 12)), jnp.float32)
     params = random_params(u32, x, t, g, seed=3)
-    want = np.asarray(u32.apply({"params": params}, x, t, g))
+    want = np.asarray(jax.jit(u32.apply)({"params": params}, x, t, g))
     pb = jax.tree.map(lambda a: a.astype(jnp.bfloat16), params)
     films = ub.apply({"params": pb}, None, t, g)
-    module_err = np.abs(np.asarray(ub.apply({"params": pb}, x, t, g, films)) - want).max()
+    module = jax.jit(ub.apply)({"params": pb}, x, t, g, films)
+    module_err = np.abs(np.asarray(module) - want).max()
     packed = pack_unet(pb, ub)
     fn = lambda pk, x_, f: apply_packed(pk, ub, x_, f)  # noqa: E731
     packed_err = np.abs(np.asarray(jax.jit(fn)(packed, x, films)) - want).max()
