@@ -148,4 +148,4 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
     fin = packed["final"]
     xp = epilogue(fin, _gemm(xp, fin["w"], k, dt))
     y = _gemm(xp, packed["out"]["w"], 1, jnp.float32)[:, pad:pad + h, 0] + packed["out"]["b"]
-    return y.astype(jnp.float32)
+    return y
