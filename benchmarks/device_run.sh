@@ -12,15 +12,18 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import jax, flax, optax, orbax.checkpoint, numpy; print(jax.__version__, flax.__version__, optax.__version__, numpy.__version__, jax.devices())"
 python3 - <<'PY'
-import importlib.util
-need = ["omegaconf", "yaml", "mujoco", "mujoco.mjx", "zarr", "numcodecs", "grain", "tqdm",
-        "tensorboardX", "cv2"]
+# Every runtime dependency in pyproject.toml, by its import name, so the list cannot drift.
+import importlib.util, re, tomllib
+IMPORT_NAME = {"orbax-checkpoint": "orbax.checkpoint", "opencv-python-headless": "cv2",
+               "mujoco-mjx": "mujoco.mjx", "pyyaml": "yaml"}
+deps = tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]
+names = [re.match(r"[A-Za-z0-9_.-]+", d).group(0) for d in deps]
 def have(m):
     try:
         return importlib.util.find_spec(m) is not None
     except Exception:  # a parent package that fails to import
         return False
-missing = [m for m in need if not have(m)]
+missing = [n for n in names if not have(IMPORT_NAME.get(n, n.replace("-", "_")))]
 print("missing on this machine (add wheels to .whl/):", " ".join(missing) if missing else "none")
 PY
 run() { name=$1; lim=$2; shift 2; echo "== $name"; timeout $lim "$@" > $OUT/$name.jsonl 2> $OUT/$name.err; echo "rc=$?"; cat $OUT/$name.jsonl; tail -3 $OUT/$name.err; }
