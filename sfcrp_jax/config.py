@@ -166,7 +166,8 @@ class FCrPConfig:
     # the UNet inside the sampler: "module" (the flax module, conv_impl / norm_impl) | "packed"
     # (nn/unet1d_packed.py: weights repacked once by policy.inference_params, one GEMM + one
     # fused epilogue per conv block; norm_impl picks the epilogue). Training always uses the
-    # module; same params and actions either way
+    # module; same params and actions either way. H100, DP3 dims, bf16: packed 4.6 vs 6.2 ms at
+    # batch 1 (set it, with norm_impl=pallas, for a deployed policy), 20.7 vs 17.3 ms at 256
     unet_infer: str = "module"
 
 
