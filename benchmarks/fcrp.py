@@ -27,7 +27,8 @@ the DDIM while loop); unroll and cmdbuf are act-only (train rows carry null). bf
 use params cast to bf16 once before timing (params_dtype "bf16"; --no-precast: cast inside
 every call).
 --trace DIR profiles the smallest-batch act of the first --trace-configs configs into
-DIR/<config>/ and adds the kernel summary of benchmarks/trace_summary.py to that row.
+DIR/<config>/ and adds the kernel summary of benchmarks/trace_summary.py to that row (trace
+with --cmdbuf off: under "all" the profiler misses the kernels of the DDIM loop's CUDA graph).
 
   python benchmarks/fcrp.py                       # everything (GPU)
   python benchmarks/fcrp.py --modes dp3 --dims dp3  # the like-for-like rows only
@@ -202,6 +203,10 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                         row["hlo"] = hlo
                         row.update(trace_act(call, args.trace_calls,
                                              os.path.join(args.trace, tag), args.trace_top))
+                        if cb == "all":  # H100: 132 of 785 kernels per call seen under "all"
+                            row["trace_note"] = ("the DDIM loop runs as a CUDA graph, whose "
+                                                 "kernels the profiler misses: trace with "
+                                                 "--cmdbuf off")
                     except Exception as e:  # noqa: BLE001
                         row["trace_error"] = f"{type(e).__name__}: {e}"[:300]
                 return row
