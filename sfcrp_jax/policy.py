@@ -21,6 +21,7 @@ from sfcrp_jax import diffusion, normalizer as nz
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig
 from sfcrp_jax.nn.fcrp import FCrPNet, denoiser_input, unet_from_config
 from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_unet
+from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
 from sfcrp_jax.policy_obs import PolicyObs, absolute_actions, build_batch, relative_actions
 
 
@@ -62,17 +63,23 @@ def denoising_loss(params, model: FCrPNet, obs: PolicyObs, actions: jax.Array,
     return loss, {"denoise_mse": loss}
 
 
+# the inference UNets on repacked weights: FCrPConfig.unet_infer -> (pack, apply); the packed
+# weights live under "unet_<unet_infer>"
+REPACKED = {"packed": (pack_unet, apply_packed), "stream": (pack_stream, apply_stream)}
+
+
 def inference_params(params, cfg: FCrPConfig):
     """The params the sampler computes with, prepared once (call it outside the jitted act
     function, as a deployed agent does, so no call re-does it):
 
     - with ``cfg.bf16`` every floating leaf as bfloat16 (bfloat16 leaves pass through), so
       the act function reads 2-byte weights;
-    - with ``cfg.unet_infer = "packed"`` the UNet's conv weights repacked for
-      ``nn.unet1d_packed`` under ``"unet_packed"``; ``"unet"`` keeps only what the FiLM
-      projections read (the Dense layers). Params already packed pass through.
+    - with ``cfg.unet_infer = "packed"`` / ``"stream"`` the UNet's conv weights repacked for
+      ``nn.unet1d_packed`` / ``nn.unet1d_stream`` under ``"unet_packed"`` / ``"unet_stream"``;
+      ``"unet"`` keeps only what the FiLM projections read (the Dense layers). Params already
+      repacked pass through.
     Without either, ``params`` unchanged."""
-    if "unet_packed" in params:
+    if any(f"unet_{k}" in params for k in REPACKED):
         return params
     if cfg.bf16:
         def cast(p):
@@ -82,12 +89,13 @@ def inference_params(params, cfg: FCrPConfig):
 
         params = jax.tree.map(cast, params)
     unet = unet_from_config(cfg)  # validates cfg.unet_infer
-    if cfg.unet_infer == "packed":
+    if cfg.unet_infer in REPACKED:
         p = params["unet"]
         dense = {k: v for k, v in p.items() if k.startswith("Dense_")}
         dense.update({k: {"Dense_0": v["Dense_0"]} for k, v in p.items()
                       if k.startswith("ConditionalResidualBlock1D_")})
-        params = dict(params, unet=dense, unet_packed=pack_unet(p, unet))
+        pack = REPACKED[cfg.unet_infer][0]
+        params = dict(params, unet=dense, **{f"unet_{cfg.unet_infer}": pack(p, unet)})
     return params
 
 
@@ -107,11 +115,12 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
     before the sampling loop and scanned with it. With ``cfg.bf16`` float32 params are cast to
     bfloat16 once per call, not inside every denoising step (inference only; training keeps
     float32 master weights); params already cast by ``inference_params`` pass through. With
-    ``cfg.unet_infer = "packed"`` the UNet runs on packed weights (``nn.unet1d_packed``)."""
+    ``cfg.unet_infer = "packed"`` / ``"stream"`` the UNet runs on repacked weights
+    (``nn.unet1d_packed`` / ``nn.unet1d_stream``)."""
     cfg = model.cfg
     params = inference_params(params, cfg)
     variables = {"params": params}
-    packed = unet_from_config(cfg) if cfg.unet_infer == "packed" else None
+    packed = unet_from_config(cfg) if cfg.unet_infer in REPACKED else None
     cond = model.apply(variables, obs, method=FCrPNet.encode)
     shape = (cfg.horizon, cfg.action_dim)
     ts = jnp.asarray(diffusion.timesteps_from_config(dcfg))
@@ -128,7 +137,8 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
             if films is None:
                 films = model.apply(variables, t[None], c_[None], method=FCrPNet.films)
             x = denoiser_input(cfg, x[None], exec_mask[None])
-            return apply_packed(params["unet_packed"], packed, x, films)[0]
+            apply = REPACKED[cfg.unet_infer][1]
+            return apply(params[f"unet_{cfg.unet_infer}"], packed, x, films)[0]
 
         step_films = None
         if cfg.film_precompute:  # tuple of (S, 2 C_block), S inference steps

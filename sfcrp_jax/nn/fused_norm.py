@@ -57,12 +57,14 @@ def _kernel(y_ref, s_ref, b_ref, m_ref, a_ref, o_ref):
     o_ref[...] = (mish(h) * m_ref[...] + a_ref[...]).astype(o_ref.dtype)
 
 
-def run_pallas(call, *args):
+def run_pallas(call, *args, warps: int = 4, stages: int = 1):
     """``call(**kw)(*args)`` for a ``functools.partial`` of ``pl.pallas_call``: lowered for
-    CUDA with Triton compiler params, for any other platform in Pallas' interpreter."""
+    CUDA with Triton compiler params (``warps`` per program, ``stages`` of software
+    pipelining), for any other platform in Pallas' interpreter."""
     from jax.experimental.pallas import triton as pltriton
 
-    triton = call(compiler_params=pltriton.CompilerParams(num_warps=4, num_stages=1))
+    triton = call(compiler_params=pltriton.CompilerParams(num_warps=warps,
+                                                          num_stages=stages))
     return jax.lax.platform_dependent(*args, cuda=triton, default=call(interpret=True))
 
 

@@ -40,33 +40,37 @@ def _f32(v) -> jax.Array:
     return jnp.asarray(v, jnp.float32)
 
 
-def _conv_block(p, dtype, res=None) -> dict:
+def _conv_block(p, dtype, res=None, lay=None) -> dict:
     """A Conv1dBlock's params {Conv_0, GroupNorm_0} (+ a residual 1x1 conv) packed; the
-    vectors in float32, as the epilogue computes (no cast inside the sampling loop)."""
+    vectors in float32, as the epilogue computes (no cast inside the sampling loop).
+    lay(kernels, dtype): the weights' layout (default: the taps side by side)."""
     kernels = [p["Conv_0"]["kernel"]] + ([res["kernel"]] if res is not None else [])
-    out = dict(w=_taps(*kernels, dtype=dtype), b=_f32(p["Conv_0"]["bias"]),
+    lay = lay or (lambda ks, dt: _taps(*ks, dtype=dt))
+    out = dict(w=lay(kernels, dtype), b=_f32(p["Conv_0"]["bias"]),
                scale=_f32(p["GroupNorm_0"]["scale"]), gbias=_f32(p["GroupNorm_0"]["bias"]))
     if res is not None:
         out["res_b"] = _f32(res["bias"])
     return out
 
 
-def pack_unet(params, unet: ConditionalUnet1D) -> dict:
+def pack_unet(params, unet: ConditionalUnet1D, lay=None) -> dict:
     """The packed inference weights of ``unet``'s params (its ``{"params": ...}`` contents):
     conv kernels in the module's compute dtype, biases and norm affines in float32. Pure
-    (jittable): run it once, outside the sampler."""
+    (jittable): run it once, outside the sampler. lay(kernels, dtype): the residual blocks'
+    and final block's weight layout (``nn.unet1d_stream`` tiles them); resampling convs and
+    the output projection keep the taps side by side."""
     dt = unet.dtype
     blocks = []
     for i in range(len(unet.block_features())):
         p = params[BLOCK.format(i)]
-        blocks.append(dict(c1=_conv_block(p["Conv1dBlock_0"], dt, p.get("Conv_0")),
-                           c2=_conv_block(p["Conv1dBlock_1"], dt)))
+        blocks.append(dict(c1=_conv_block(p["Conv1dBlock_0"], dt, p.get("Conv_0"), lay),
+                           c2=_conv_block(p["Conv1dBlock_1"], dt, lay=lay)))
     n = len(unet.down_dims)
     resample = lambda q: dict(w=_taps(q["kernel"], dtype=dt), b=_f32(q["bias"]))  # noqa: E731
     return dict(blocks=blocks,
                 down=[resample(params[f"Conv_{i}"]) for i in range(n - 1)],
                 up=[resample(params[f"ConvTranspose_{i}"]) for i in range(n - 1)],
-                final=_conv_block(params["Conv1dBlock_0"], dt),
+                final=_conv_block(params["Conv1dBlock_0"], dt, lay=lay),
                 out=resample(params[f"Conv_{n - 1}"]))
 
 
@@ -83,6 +87,38 @@ def _pad(y, pad: int, dtype) -> jax.Array:
     return jnp.pad(y.astype(dtype), ((0, 0), (pad, pad), (0, 0)))
 
 
+def down_conv(p, xp, pad: int, dtype) -> jax.Array:
+    """The down-sampling Conv(3, stride 2, padding 1) of a padded sequence xp (B, L + 2 pad,
+    C) -> (B, L / 2 + 2 pad, C): out[i] = sum_j x[2i + j - 1] W[j], a GEMM plus one fusion."""
+    t = _gemm(xp, p["w"], 3, dtype).astype(jnp.float32)
+    lo = (xp.shape[1] - 2 * pad) // 2
+    y = sum(t[:, pad - 1 + j:pad - 1 + j + 2 * lo - 1:2, j] for j in range(3)) + p["b"]
+    return _pad(y, pad, dtype)
+
+
+def up_conv(p, xp, pad: int, dtype) -> jax.Array:
+    """The up-sampling ConvTranspose(4, stride 2, 'SAME') of xp (B, L + 2 pad, C) ->
+    (B, 2 L + 2 pad, C): out[2i + r] = sum x[i + d] W[k], a GEMM plus one fusion."""
+    kt = p["w"].shape[1] // p["b"].shape[0]
+    t = _gemm(xp, p["w"], kt, dtype).astype(jnp.float32)
+    length, (lo, _) = xp.shape[1] - 2 * pad, conv_transpose_padding(kt, 2, "SAME")
+    phases = []
+    for r in range(2):
+        terms = [(kk, (r + kk - lo) // 2) for kk in range(kt) if (r + kk - lo) % 2 == 0]
+        phases.append(sum(t[:, pad + d:pad + d + length, kk] for kk, d in terms))
+    y = jnp.stack(phases, axis=2).reshape(xp.shape[0], 2 * length, -1) + p["b"]
+    return _pad(y, pad, dtype)
+
+
+def film_offsets(films) -> list[int]:
+    """Where each block's FiLM (scale | bias) starts in ``concatenate(films, -1)``: one array
+    per step feeds every epilogue."""
+    offsets = [0]
+    for f in films[:-1]:
+        offsets.append(offsets[-1] + f.shape[-1])
+    return offsets
+
+
 def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> jax.Array:
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``.
 
@@ -94,12 +130,8 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
         raise ValueError(f"apply_packed: kernel_size must be odd, got {k}")
     unet.check_inputs(x.shape[1], len(films))
     pad, n = k // 2, len(unet.down_dims)
-    # every block's FiLM (scale | bias) side by side: one array per step feeds all epilogues
+    step = iter(zip(packed["blocks"], film_offsets(films)))
     film_all = jnp.concatenate(films, axis=-1)
-    offsets = [0]
-    for f in films:
-        offsets.append(offsets[-1] + f.shape[-1])
-    step = iter(zip(packed["blocks"], offsets))
 
     def epilogue(p, taps, **kw):
         return conv_block_epilogue(impl, taps, k, p["b"], p["scale"], p["gbias"], groups, pad,
@@ -116,23 +148,6 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
             res, res_tap, res_b = xp[:, :, None], 0, None
         return epilogue(c2, _gemm(h, c2["w"], k, dt), res=res, res_tap=res_tap, res_bias=res_b)
 
-    def down(p, xp):  # Conv(3, stride 2, padding 1): out[i] = sum_j x[2i + j - 1] W[j]
-        t = _gemm(xp, p["w"], 3, dt).astype(jnp.float32)
-        lo = (xp.shape[1] - 2 * pad) // 2
-        y = sum(t[:, pad - 1 + j:pad - 1 + j + 2 * lo - 1:2, j] for j in range(3)) + p["b"]
-        return _pad(y, pad, dt)
-
-    def up(p, xp):  # ConvTranspose(4, stride 2, 'SAME'): out[2i + r] = sum x[i + d] W[k]
-        kt = p["w"].shape[1] // p["b"].shape[0]
-        t = _gemm(xp, p["w"], kt, dt).astype(jnp.float32)
-        length, (lo, _) = xp.shape[1] - 2 * pad, conv_transpose_padding(kt, 2, "SAME")
-        phases = []
-        for r in range(2):
-            terms = [(kk, (r + kk - lo) // 2) for kk in range(kt) if (r + kk - lo) % 2 == 0]
-            phases.append(sum(t[:, pad + d:pad + d + length, kk] for kk, d in terms))
-        y = jnp.stack(phases, axis=2).reshape(xp.shape[0], 2 * length, -1) + p["b"]
-        return _pad(y, pad, dt)
-
     h = x.shape[1]
     xp = _pad(x, pad, dt)
     skips = []
@@ -140,11 +155,11 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
         xp = res_block(res_block(xp))
         skips.append(xp)
         if i < n - 1:
-            xp = down(packed["down"][i], xp)
+            xp = down_conv(packed["down"][i], xp, pad, dt)
     xp = res_block(res_block(xp))
     for j, i in enumerate(reversed(range(1, n))):
         xp = res_block(res_block(jnp.concatenate([xp, skips[i]], axis=-1)))
-        xp = up(packed["up"][j], xp)
+        xp = up_conv(packed["up"][j], xp, pad, dt)
     fin = packed["final"]
     xp = epilogue(fin, _gemm(xp, fin["w"], k, dt))
     y = _gemm(xp, packed["out"]["w"], 1, jnp.float32)[:, pad:pad + h, 0] + packed["out"]["b"]

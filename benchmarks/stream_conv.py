@@ -1,0 +1,135 @@
+"""Weight-streaming conv kernel (``sfcrp_jax/nn/stream_conv.py``) against XLA's GEMM on the
+DP3 UNet's conv shapes at batch 1: microseconds per conv and weight bytes per second.
+
+For each conv of the UNet (Cin -> Cout, K = 5 taps, + residual 1x1 conv where the block
+changes width, L rows per sequence) it times ``n`` calls in one jitted function on ``n``
+different weight copies (together > 4x the L2 cache, so every call reads HBM), for
+  xla     the packed path's GEMM (``nn/unet1d_packed._gemm``: a Triton/cuBLAS GEMM chosen by
+          XLA's autotuner, split-K reduction included; taps written in the compute dtype);
+  stream  ``stream_taps`` at every tiling of a sweep (bn output channels per program, split,
+          bk, Triton stages and warps): phase 1 sweeps (bn, split, bk), phase 2 the stages and
+          warps of the two best.
+The default tiling (``default_tiles``, what ``nn/unet1d_stream`` runs) is timed first. One
+JSON line per (shape, variant); --budget-s (per dtype) stops the sweep early (rows say so).
+
+  python benchmarks/stream_conv.py --dtypes bf16 fp32          # GPU
+  python benchmarks/stream_conv.py --small                     # quick CPU check (interpreter)
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import emit, time_fn  # noqa: E402
+
+from sfcrp_jax.nn.stream_conv import (RowLayout, Tiles, default_tiles, stream_taps,  # noqa: E402
+                                      tile_cols, tile_weights)
+from sfcrp_jax.nn.unet1d_packed import _gemm, _taps  # noqa: E402
+
+K = 5
+# (Cin, Cout, residual 1x1 conv, L, convs of this shape per UNet evaluation) of the DP3 UNet
+# (down dims 512, 1024, 2048) at horizon 16
+DP3_SHAPES = [(512, 512, False, 16, 6), (512, 1024, True, 8, 1), (1024, 1024, False, 8, 5),
+              (1024, 2048, True, 4, 1), (2048, 2048, False, 4, 7), (4096, 1024, True, 8, 1),
+              (2048, 512, True, 16, 1)]
+SMALL_SHAPES = [(32, 32, False, 16, 1), (32, 64, True, 8, 1)]
+L2_BYTES = 50 * 2 ** 20
+
+
+def copies(cin, cout, t, itemsize, small) -> int:
+    if small:
+        return 2
+    return int(min(64, max(4, np.ceil(4 * L2_BYTES / (cin * cout * t * itemsize)))))
+
+
+def sweep(cin, cout, small):
+    """Phase-1 tilings (bn, Tiles) of a Cin -> Cout conv."""
+    out = []
+    for bn, split, bk in itertools.product((16, 32, 64), (1, 2, 4, 8, 16), (16, 32, 64, 128)):
+        if bn > cout or cin % split or (cin // split) % bk or cin // split < bk:
+            continue
+        if not small and (bk == 16 or not 128 <= (cout // bn) * split <= 1024):
+            continue
+        out.append((bn, Tiles(split=split, bk=bk)))
+    # most promising first (~2 programs per SM), so a --budget-s cut keeps the likely best
+    out.sort(key=lambda bt: abs(np.log2((cout // bt[0]) * bt[1].split / 256)))
+    return out[:2] if small else out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dtypes", nargs="+", default=["bf16"], choices=["bf16", "fp32"])
+    p.add_argument("--budget-s", type=float, default=400.0, help="stop sweeping after this")
+    p.add_argument("--iters", type=int, default=10)
+    p.add_argument("--small", action="store_true", help="tiny shapes (CPU check)")
+    args = p.parse_args()
+    shapes = SMALL_SHAPES if args.small else DP3_SHAPES
+    r = np.random.default_rng(0)
+    for dt_name in args.dtypes:
+        dt = jnp.bfloat16 if dt_name == "bf16" else jnp.float32
+        t_start = time.perf_counter()
+        for cin, cout, res, length, per_eval in shapes:
+            t = K + res
+            lay = RowLayout(1, length, K // 2)
+            n = copies(cin, cout, t, jnp.dtype(dt).itemsize, args.small)
+            kernels = [jnp.asarray(0.02 * r.standard_normal((n, t, cin, cout), np.float32), dt)[i]
+                       for i in range(n)]
+            a = jnp.asarray(r.normal(size=(lay.rows, cin)), dt)
+            xp = lay.to_padded(a)
+            w_bytes = cin * cout * t * jnp.dtype(dt).itemsize
+            base = dict(bench="stream_conv", dtype=dt_name, cin=cin, cout=cout, res=res,
+                        length=length, convs_per_eval=per_eval, weight_MB=w_bytes / 1e6,
+                        copies=n)
+
+            def row(variant, fn, ws, **extra):
+                ms = time_fn(jax.jit(fn), ws, iters=args.iters)
+                us = ms * 1e3 / n
+                emit(**base, variant=variant, us=round(us, 2),
+                     GB_s=round(w_bytes / us / 1e3, 1), **extra)
+                return us
+
+            taps = [_taps(w, dtype=dt) for w in kernels]
+            row("xla", lambda ws: [_gemm(xp, w, t, dt) for w in ws], taps)
+            results = []
+            tiled = {}
+            d = default_tiles(cin, cout)
+            for bn, tiles in [(tile_cols(cout), d)] + sweep(cin, cout, args.small):
+                if time.perf_counter() - t_start > args.budget_s:
+                    emit(**base, variant="stream", stopped="budget")
+                    break
+                if bn not in tiled:
+                    tiled[bn] = [tile_weights([w], dt, bn)
+                                 for w in kernels]
+                fn = lambda ws, tl=tiles: [stream_taps(a, w, lay, res, tl) for w in ws]  # noqa
+                try:
+                    us = row("stream", fn, tiled[bn], bn=bn, split=tiles.split, bk=tiles.bk,
+                             stages=tiles.stages, warps=tiles.warps,
+                             default=(bn, tiles) == (tile_cols(cout), d))
+                    results.append((us, bn, tiles))
+                except Exception as e:  # a tiling Triton rejects (shared memory, ...)
+                    emit(**base, variant="stream", bn=bn, split=tiles.split, bk=tiles.bk,
+                         error=str(e)[:200])
+            for _, bn, tiles in sorted(results, key=lambda x: x[0])[:2]:
+                for stages, warps in ((2, 4), (4, 4), (3, 2), (3, 8)):
+                    if time.perf_counter() - t_start > args.budget_s or args.small:
+                        break
+                    tl = Tiles(tiles.split, tiles.bk, warps, stages)
+                    fn = lambda ws, tl=tl: [stream_taps(a, w, lay, res, tl) for w in ws]  # noqa
+                    try:
+                        row("stream", fn, tiled[bn], bn=bn, split=tl.split, bk=tl.bk,
+                            stages=stages, warps=warps)
+                    except Exception as e:
+                        emit(**base, variant="stream", bn=bn, split=tl.split, bk=tl.bk,
+                             stages=stages, warps=warps, error=str(e)[:200])
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+"""``ConditionalUnet1D`` for small-batch inference on weight-streaming convolutions
+(``nn/stream_conv.py``): per conv block one Pallas kernel streams the pre-tiled weights and sums
+the taps (plus the residual 1x1 conv), one epilogue kernel adds the K-split partials and applies
+bias, GroupNorm, Mish, FiLM and the residual.
+
+Against ``nn/unet1d_packed.py`` (same parameters, same function): no split-K reduction
+kernels and no tap tensor between the GEMM and its epilogue. Activations stay in the flat row
+layout (``stream_conv.RowLayout``) between blocks; the down- and up-sampling convs and the
+output projection are the packed path's (XLA GEMMs), on the same rows viewed as padded
+sequences. Meant for a policy deployed at batch 1 (``FCrPConfig.unet_infer = "stream"``); at
+large batch the weight reads amortise and the module path is faster.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from sfcrp_jax.nn.stream_conv import RowLayout, stream_epilogue, stream_taps, tile_weights
+from sfcrp_jax.nn.unet1d import ConditionalUnet1D
+from sfcrp_jax.nn.unet1d_packed import down_conv, film_offsets, pack_unet, up_conv
+
+
+def pack_stream(params, unet: ConditionalUnet1D) -> dict:
+    """``pack_unet`` with the conv blocks' weights tiled for ``stream_taps``. Run it once,
+    outside the sampler."""
+    return pack_unet(params, unet, lay=tile_weights)
+
+
+def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> jax.Array:
+    """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``.
+
+    films: the FiLM projections of every block ((B, 2 C_i) each). ``unet.norm_impl`` picks
+    the epilogue ("pallas": one kernel per conv block, "xla": jnp).
+    """
+    k, dt, impl, groups = unet.kernel_size, unet.dtype, unet.norm_impl, unet.n_groups
+    if k % 2 == 0:
+        raise ValueError(f"apply_stream: kernel_size must be odd, got {k}")
+    unet.check_inputs(x.shape[1], len(films))
+    pad, n, (b, h, cin) = k // 2, len(unet.down_dims), x.shape
+    step = iter(zip(packed["blocks"], film_offsets(films)))
+    film_all = jnp.concatenate(films, axis=-1)
+
+    def epilogue(p, parts, lay, **kw):
+        return stream_epilogue(impl, parts, p["b"], p["scale"], p["gbias"], groups, lay,
+                               out_dtype=dt, **kw)
+
+    def res_block(a, lay):
+        blk, film_offset = next(step)
+        c1, c2 = blk["c1"], blk["c2"]
+        has_res = "res_b" in c1
+        p1 = stream_taps(a, c1["w"], lay, res_tap=has_res)
+        hid = epilogue(c1, p1, lay, film=film_all, film_offset=film_offset)
+        res, res_b = (p1, c1["res_b"]) if has_res else (a, None)
+        return epilogue(c2, stream_taps(hid, c2["w"], lay), lay, res=res, res_bias=res_b)
+
+    def resample(conv, p, a, lay):
+        y = conv(p, lay.to_padded(a), pad, dt)
+        new = RowLayout(b, y.shape[1] - 2 * pad, pad)
+        return new.to_flat(y[:, pad:pad + new.length]), new
+
+    lay = RowLayout(b, h, pad)
+    cin_w = packed["blocks"][0]["c1"]["w"].shape[1]  # the input channels, zero-padded
+    a = lay.to_flat(jnp.pad(x, ((0, 0), (0, 0), (0, cin_w - cin))).astype(dt))
+    skips = []
+    for i in range(n):
+        a = res_block(res_block(a, lay), lay)
+        skips.append((a, lay))
+        if i < n - 1:
+            a, lay = resample(down_conv, packed["down"][i], a, lay)
+    a = res_block(res_block(a, lay), lay)
+    for j, i in enumerate(reversed(range(1, n))):
+        skip, _ = skips[i]
+        a = res_block(res_block(jnp.concatenate([a, skip], axis=-1), lay), lay)
+        a, lay = resample(up_conv, packed["up"][j], a, lay)
+    fin = packed["final"]
+    a = epilogue(fin, stream_taps(a, fin["w"], lay), lay)
+    seqs = lay.to_padded(a)[:, pad:pad + h]
+    out = packed["out"]
+    y = jax.lax.dot_general(seqs, out["w"], (((2,), (0,)), ((), ())),
+                            preferred_element_type=jnp.float32)
+    return y + out["b"]

@@ -1,0 +1,163 @@
+"""The weight-streaming conv path (``nn/stream_conv.py``, ``nn/unet1d_stream.py``): numpy
+references for the taps kernel and its epilogue, the flax UNet, the sampler, the CUDA lowering.
+Off the GPU the Pallas kernels run in Pallas' interpreter."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from lowering import TRITON, lowered_text
+
+from sfcrp_jax import diffusion
+from sfcrp_jax.config import DiffusionConfig
+from sfcrp_jax.nn.fcrp import FCrPNet
+from sfcrp_jax.nn.stream_conv import (RowLayout, Tiles, default_tiles, stream_epilogue,
+                                      stream_taps, tile_weights)
+from sfcrp_jax.nn.unet1d import ConditionalUnet1D
+from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
+from sfcrp_jax.policy import inference_params, sample_actions
+from test_fcrp import TINY, _obs, random_params
+from test_unet_packed import numpy_epilogue
+
+
+def test_row_layout_reads_every_shift_in_bounds():
+    for b, length, pad in [(1, 16, 2), (1, 4, 2), (2, 12, 2), (3, 48, 1)]:
+        lay = RowLayout(b, length, pad)
+        rows = lay.out_rows
+        assert rows >= 16 and rows & (rows - 1) == 0
+        assert rows >= b * lay.seq - 2 * pad and lay.rows >= rows + 2 * pad
+        x = np.random.default_rng(b).normal(size=(b, length, 3)).astype(np.float32)
+        flat = np.asarray(lay.to_flat(jnp.asarray(x)))
+        assert flat.shape == (lay.rows, 3) and not flat[b * lay.seq:].any()
+        np.testing.assert_array_equal(np.asarray(lay.to_padded(flat))[:, pad:pad + length], x)
+
+
+@pytest.mark.parametrize("b,length,res_tap,tiles", [
+    (1, 4, True, None), (2, 6, False, Tiles(split=2, bk=16)), (1, 16, True, Tiles(1, 32))])
+def test_stream_taps_is_the_shifted_tap_sum(b, length, res_tap, tiles):
+    r = np.random.default_rng(length)
+    cin, cout, k = 32, 64, 5
+    lay = RowLayout(b, length, k // 2)
+    x = r.normal(size=(b, length, cin)).astype(np.float32)
+    kernels = r.normal(size=(k + res_tap, cin, cout)).astype(np.float32)
+    a = lay.to_flat(jnp.asarray(x))
+    w = tile_weights([jnp.asarray(kernels)], jnp.float32, bn=16)
+    assert w.shape == (cout // 16, cin, k + res_tap, 16)
+    parts = np.asarray(jax.jit(lambda a_, w_: stream_taps(a_, w_, lay, res_tap, tiles))(a, w))
+    split = (tiles or default_tiles(cin, cout)).split
+    assert parts.shape == (split, lay.out_rows, 1 + res_tap, cout)
+    total = parts.sum(0)
+    xp = np.pad(x, ((0, 0), (2, 2), (0, 0)))
+    for i in range(b):  # sequence i's outputs are rows i * seq + l
+        rows = total[i * lay.seq:i * lay.seq + length]
+        want = sum(xp[i, j:j + length] @ kernels[j] for j in range(k))
+        np.testing.assert_allclose(rows[:, 0], want, rtol=1e-4, atol=1e-4)
+        if res_tap:
+            np.testing.assert_allclose(rows[:, 1], x[i] @ kernels[k], rtol=1e-4, atol=1e-4)
+    if split > 1:  # each partial holds only its own K slice's products
+        np.testing.assert_allclose(parts[0, :length, 0], sum(
+            xp[0, j:j + length, :cin // split] @ kernels[j, :cin // split] for j in range(k)),
+            rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("impl", ["pallas", "xla"])
+@pytest.mark.parametrize("res", ["parts", "act", None])
+def test_stream_epilogue_matches_numpy(impl, res):
+    r = np.random.default_rng(3)
+    b, length, pad, c, groups, split = 2, 6, 2, 32, 4, 2
+    lay = RowLayout(b, length, pad)
+    parts = r.normal(0.5, 2.0, (split, lay.out_rows, 2, c)).astype(np.float32)
+    bias, scale, gbias = (r.normal(m, sd, c).astype(np.float32) for m, sd in
+                          [(0, 1), (1, .3), (0, .3)])
+    mul, add = r.normal(1, .5, (b, c)), r.normal(0, 1, (b, c))
+    film = np.concatenate([r.normal(size=(b, 8)), mul, add], 1).astype(np.float32)
+    act = np.asarray(lay.to_flat(jnp.asarray(r.normal(size=(b, length, c)), jnp.float32)))
+    res_arr = {"parts": parts, "act": act, None: None}[res]
+    res_bias = r.normal(size=c).astype(np.float32) if res == "parts" else None
+    got = np.asarray(jax.jit(lambda *a: stream_epilogue(
+        impl, a[0], a[1], a[2], a[3], groups, lay, film=a[4], film_offset=8, res=a[5],
+        res_bias=a[6]))(parts, bias, scale, gbias, film, res_arr, res_bias))
+    # the same values through the packed path's reference: the conv as one tap at rows l
+    total = parts.sum(0)  # out_rows (16) < b * seq (20): the last border rows are not computed
+    total = np.pad(total, ((0, b * lay.seq - len(total)), (0, 0), (0, 0)))
+    total = total.reshape(b, lay.seq, 2, c)
+    ref_res = {"parts": np.pad(total[:, :, 1:], ((0, 0), (pad, 0), (0, 0), (0, 0)))[:, :lay.seq],
+               "act": lay.to_padded(act)[:, :, None], None: None}[res]
+    want = numpy_epilogue(total[:, :, :1], 1, bias, scale, gbias, groups, pad, mul, add,
+                          ref_res, 0, 0.0 if res_bias is None else res_bias)
+    assert got.shape == (lay.rows, c)
+    np.testing.assert_allclose(np.asarray(lay.to_padded(got)), want, rtol=3e-5, atol=3e-5)
+    assert not got[b * lay.seq:].any()  # the slack rows stay zero
+
+
+def _unet(dims, norm_impl, dtype=jnp.float32):
+    return ConditionalUnet1D(4, dims, n_groups=4, step_embed_dim=8, dtype=dtype,
+                             conv_impl="matmul", norm_impl=norm_impl)
+
+
+@pytest.mark.parametrize("norm_impl,dims,horizon,b", [
+    ("pallas", (16, 32, 64), 16, 1), ("pallas", (16, 32), 12, 2), ("xla", (16, 32), 12, 2)])
+def test_stream_unet_is_the_flax_unet(norm_impl, dims, horizon, b):
+    u = _unet(dims, norm_impl)
+    r = np.random.default_rng(horizon)
+    x = jnp.asarray(r.normal(size=(b, horizon, 5)), jnp.float32)
+    t, g = jnp.array([3, 50][:b]), jnp.asarray(r.normal(size=(b, 12)), jnp.float32)
+    params = random_params(u, x, t, g, seed=len(dims))
+    films = u.apply({"params": params}, None, t, g)
+    want = u.apply({"params": params}, x, t, g, films)
+    packed = pack_stream(params, u)
+    # the first block's 5 input channels padded to 16 zero rows; 5 taps + the residual conv
+    assert packed["blocks"][0]["c1"]["w"].shape == (1, 16, 6, 16)
+    got = jax.jit(lambda pk, x_, f: apply_stream(pk, u, x_, f))(packed, x, films)
+    assert got.shape == (b, horizon, 4)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
+
+
+def test_stream_sampler_gives_the_module_actions():
+    model = FCrPNet(TINY)
+    x, t = jnp.zeros((2, TINY.horizon, 4)), jnp.array([3, 70])
+    params = random_params(model, x, t, _obs())
+    dcfg = DiffusionConfig(num_inference_steps=2)
+    sched, key = diffusion.schedule_from_config(dcfg), jax.random.key(4)
+    acts = {}
+    for infer in ["module", "stream"]:
+        cfg = dataclasses.replace(TINY, unet_infer=infer)
+        p = inference_params(params, cfg)
+        if infer == "stream":
+            assert "unet_stream" in p and inference_params(p, cfg) is p
+        m = FCrPNet(cfg)
+        acts[infer] = np.asarray(jax.jit(
+            lambda p, o: sample_actions(p, m, o, key, sched, dcfg))(p, _obs()))
+    np.testing.assert_allclose(acts["stream"], acts["module"], rtol=1e-5, atol=1e-5)
+
+
+def test_lowered_for_cuda_two_triton_kernels_per_conv_block():
+    dims = (16, 32, 64)
+    u = _unet(dims, "pallas", jnp.bfloat16)
+    x, t, g = jnp.zeros((1, 16, 5)), jnp.array([3]), jnp.zeros((1, 12))
+    params = jax.eval_shape(u.init, jax.random.key(0), x, t, g)["params"]
+    packed = jax.eval_shape(lambda p: pack_stream(p, u), params)
+    films = jax.eval_shape(lambda p: u.apply({"params": p}, None, t, g), params)
+    fn = lambda pk, f: apply_stream(pk, u, x, f)  # noqa: E731
+    cuda = lowered_text(fn, packed, films, platform="cuda")
+    conv_blocks = 2 * len(u.block_features()) + 1
+    assert cuda.count(f"custom_call @{TRITON}") == 2 * conv_blocks  # taps + epilogue
+    # XLA GEMMs only for the down- and up-sampling and the output projection
+    assert cuda.count("stablehlo.dot_general") == 2 * (len(dims) - 1) + 1
+    assert TRITON not in lowered_text(fn, packed, films, platform="cpu")
+
+
+def test_bad_inputs_are_clear_errors():
+    lay = RowLayout(1, 8, 2)
+    w = jnp.zeros((2, 32, 5, 16))
+    with pytest.raises(ValueError, match=r"activations \(20, 16\), expected \(20, 32\)"):
+        stream_taps(jnp.zeros((20, 16)), w, lay)
+    with pytest.raises(ValueError, match="5 taps for padding 1"):
+        stream_taps(jnp.zeros((RowLayout(1, 8, 1).rows, 32)), w, RowLayout(1, 8, 1))
+    with pytest.raises(ValueError, match="does not tile 32 input channels"):
+        stream_taps(jnp.zeros((20, 32)), w, lay, tiles=Tiles(split=4, bk=16))
+    with pytest.raises(ValueError, match="48 output channels in tiles of 32"):
+        tile_weights([jnp.zeros((5, 16, 48))], jnp.float32, bn=32)
+    with pytest.raises(ValueError, match="32 channels not divisible by 5 groups"):
+        stream_epilogue("xla", jnp.zeros((1, 16, 1, 32)), *[jnp.zeros(32)] * 3, 5, lay)
