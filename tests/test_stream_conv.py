@@ -12,8 +12,8 @@ from lowering import TRITON, lowered_text
 from sfcrp_jax import diffusion
 from sfcrp_jax.config import DiffusionConfig
 from sfcrp_jax.nn.fcrp import FCrPNet
-from sfcrp_jax.nn.stream_conv import (RowLayout, Tiles, default_tiles, stream_epilogue,
-                                      stream_taps, tile_weights)
+from sfcrp_jax.nn.stream_conv import (RowLayout, Tiles, counters_for, default_tiles,
+                                      stream_conv, stream_epilogue, stream_taps, tile_weights)
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
 from sfcrp_jax.policy import inference_params, sample_actions
@@ -61,34 +61,64 @@ def test_stream_taps_is_the_shifted_tap_sum(b, length, res_tap, tiles):
             rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("impl", ["pallas", "xla"])
-@pytest.mark.parametrize("res", ["parts", "act", None])
-def test_stream_epilogue_matches_numpy(impl, res):
-    r = np.random.default_rng(3)
-    b, length, pad, c, groups, split = 2, 6, 2, 32, 4, 2
+def _epilogue_case(res, b=2, length=6, c=32, groups=4, split=2, seed=3):
+    """Random partials, vectors, FiLM and residual of one conv block, and the numpy result
+    (through the packed path's reference: the conv as one tap at rows l)."""
+    r = np.random.default_rng(seed)
+    pad = 2
     lay = RowLayout(b, length, pad)
     parts = r.normal(0.5, 2.0, (split, lay.out_rows, 2, c)).astype(np.float32)
-    bias, scale, gbias = (r.normal(m, sd, c).astype(np.float32) for m, sd in
-                          [(0, 1), (1, .3), (0, .3)])
+    vecs = [r.normal(m, sd, c).astype(np.float32) for m, sd in [(0, 1), (1, .3), (0, .3)]]
     mul, add = r.normal(1, .5, (b, c)), r.normal(0, 1, (b, c))
     film = np.concatenate([r.normal(size=(b, 8)), mul, add], 1).astype(np.float32)
     act = np.asarray(lay.to_flat(jnp.asarray(r.normal(size=(b, length, c)), jnp.float32)))
     res_arr = {"parts": parts, "act": act, None: None}[res]
     res_bias = r.normal(size=c).astype(np.float32) if res == "parts" else None
-    got = np.asarray(jax.jit(lambda *a: stream_epilogue(
-        impl, a[0], a[1], a[2], a[3], groups, lay, film=a[4], film_offset=8, res=a[5],
-        res_bias=a[6]))(parts, bias, scale, gbias, film, res_arr, res_bias))
-    # the same values through the packed path's reference: the conv as one tap at rows l
     total = parts.sum(0)  # out_rows (16) < b * seq (20): the last border rows are not computed
     total = np.pad(total, ((0, b * lay.seq - len(total)), (0, 0), (0, 0)))
     total = total.reshape(b, lay.seq, 2, c)
     ref_res = {"parts": np.pad(total[:, :, 1:], ((0, 0), (pad, 0), (0, 0), (0, 0)))[:, :lay.seq],
                "act": lay.to_padded(act)[:, :, None], None: None}[res]
-    want = numpy_epilogue(total[:, :, :1], 1, bias, scale, gbias, groups, pad, mul, add,
-                          ref_res, 0, 0.0 if res_bias is None else res_bias)
-    assert got.shape == (lay.rows, c)
+    want = numpy_epilogue(total[:, :, :1], 1, *vecs, groups, pad, mul, add, ref_res, 0,
+                          0.0 if res_bias is None else res_bias)
+    return lay, parts, vecs, film, res_arr, res_bias, want
+
+
+@pytest.mark.parametrize("res", ["parts", "act", None])
+def test_stream_epilogue_matches_numpy(res):
+    lay, parts, vecs, film, res_arr, res_bias, want = _epilogue_case(res)
+    got = np.asarray(jax.jit(lambda *a: stream_epilogue(
+        *a[:4], 4, lay, film=a[4], film_offset=8, res=a[5], res_bias=a[6]))(
+        parts, *vecs, film, res_arr, res_bias))
+    assert got.shape == (lay.rows, 32)
     np.testing.assert_allclose(np.asarray(lay.to_padded(got)), want, rtol=3e-5, atol=3e-5)
-    assert not got[b * lay.seq:].any()  # the slack rows stay zero
+    assert not got[2 * lay.seq:].any()  # the slack rows stay zero
+
+
+@pytest.mark.parametrize("res,groups,bn", [("act", 4, 16), ("parts", 8, 16), (None, 1, 16)])
+def test_stream_conv_is_taps_then_epilogue(res, groups, bn):
+    """One kernel: the taps, then the epilogue run by whichever program completes a unit
+    (groups of 8 channels < the 16-channel tiles; 4 groups of 8 = one unit per group; one
+    group over 2 tiles). Same result as stream_taps + stream_epilogue; counters re-zeroed."""
+    r = np.random.default_rng(groups)
+    b, length, cin, c = 1, 8, 32, 32
+    lay = RowLayout(b, length, 2)
+    a = lay.to_flat(jnp.asarray(r.normal(size=(b, length, cin)), jnp.float32))
+    w = tile_weights([jnp.asarray(r.normal(size=(6, cin, c)), jnp.float32)], jnp.float32, bn)
+    vecs = [jnp.asarray(r.normal(m, .3, c), jnp.float32) for m in (0, 1, 0)]
+    film = jnp.asarray(r.normal(size=(b, 2 * c + 4)), jnp.float32)
+    tiles = Tiles(split=2, bk=16)
+    res_p = stream_taps(a, w, lay, True, tiles)
+    res_arr = {"parts": res_p, "act": a, None: None}[res]
+    res_bias = vecs[0] if res == "parts" else None
+    kw = dict(film=film, film_offset=4, res=res_arr, res_bias=res_bias)
+    want = stream_epilogue(res_p, *vecs, groups, lay, **kw)
+    out, parts, cnt = jax.jit(lambda a_, w_, cn: stream_conv(
+        a_, w_, *vecs, groups, lay, cn, res_tap=True, tiles=tiles, **kw))(
+        a, w, counters_for(c))
+    np.testing.assert_allclose(np.asarray(out), np.asarray(want), rtol=3e-5, atol=3e-5)
+    np.testing.assert_allclose(np.asarray(parts), np.asarray(res_p), rtol=1e-6, atol=1e-5)
+    assert cnt.shape == (2,) and not np.asarray(cnt).any()
 
 
 def _unet(dims, norm_impl, dtype=jnp.float32):
@@ -132,7 +162,7 @@ def test_stream_sampler_gives_the_module_actions():
     np.testing.assert_allclose(acts["stream"], acts["module"], rtol=1e-5, atol=1e-5)
 
 
-def test_lowered_for_cuda_two_triton_kernels_per_conv_block():
+def test_lowered_for_cuda_one_triton_kernel_per_conv_block():
     dims = (16, 32, 64)
     u = _unet(dims, "pallas", jnp.bfloat16)
     x, t, g = jnp.zeros((1, 16, 5)), jnp.array([3]), jnp.zeros((1, 12))
@@ -142,7 +172,7 @@ def test_lowered_for_cuda_two_triton_kernels_per_conv_block():
     fn = lambda pk, f: apply_stream(pk, u, x, f)  # noqa: E731
     cuda = lowered_text(fn, packed, films, platform="cuda")
     conv_blocks = 2 * len(u.block_features()) + 1
-    assert cuda.count(f"custom_call @{TRITON}") == 2 * conv_blocks  # taps + epilogue
+    assert cuda.count(f"custom_call @{TRITON}") == conv_blocks  # taps + epilogue in one
     # XLA GEMMs only for the down- and up-sampling and the output projection
     assert cuda.count("stablehlo.dot_general") == 2 * (len(dims) - 1) + 1
     assert TRITON not in lowered_text(fn, packed, films, platform="cpu")
@@ -160,4 +190,12 @@ def test_bad_inputs_are_clear_errors():
     with pytest.raises(ValueError, match="48 output channels in tiles of 32"):
         tile_weights([jnp.zeros((5, 16, 48))], jnp.float32, bn=32)
     with pytest.raises(ValueError, match="32 channels not divisible by 5 groups"):
-        stream_epilogue("xla", jnp.zeros((1, 16, 1, 32)), *[jnp.zeros(32)] * 3, 5, lay)
+        stream_epilogue(jnp.zeros((1, 16, 1, 32)), *[jnp.zeros(32)] * 3, 5, lay)
+    a, v = jnp.zeros((20, 32)), jnp.zeros(32)
+    with pytest.raises(ValueError, match="group size 6 is not a power of two"):
+        stream_conv(a, jnp.zeros((3, 32, 5, 16)), *[jnp.zeros(48)] * 3, 8, lay,
+                    counters_for(48))
+    with pytest.raises(ValueError, match="1 counters < 2 units"):
+        stream_conv(a, w, v, v, v, 4, lay, jnp.zeros((1,), jnp.int32))
+    with pytest.raises(ValueError, match="FiLM width 40 < offset 0 \\+ 2 x 32"):
+        stream_conv(a, w, v, v, v, 4, lay, counters_for(32), film=jnp.zeros((1, 40)))

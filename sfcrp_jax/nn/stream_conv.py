@@ -113,11 +113,10 @@ def tile_weights(kernels, dtype, bn: int | None = None) -> jax.Array:
     return jnp.transpose(w.reshape(t, cin, cout // bn, bn), (2, 1, 0, 3)).astype(dtype)
 
 
-def _taps_kernel(a_ref, w_ref, o_ref, *, shifts, slots, rows, per_split, bk):
+def _tap_sums(a_ref, w_ref, s0, shifts, slots, rows, per_split, bk, n_slots, bn):
+    """Per slot (rows, bn) float32: sum over the taps and input channels [s0, s0 +
+    per_split) of a[shift + r] @ W[tap], read bk channels at a time."""
     from jax.experimental import pallas as pl
-
-    s0 = pl.program_id(1) * per_split
-    n_slots = o_ref.shape[2]
 
     def body(i, accs):
         c0 = s0 + i * bk
@@ -128,10 +127,47 @@ def _taps_kernel(a_ref, w_ref, o_ref, *, shifts, slots, rows, per_split, bk):
                                   preferred_element_type=jnp.float32)
         return tuple(accs)
 
-    init = tuple(jnp.zeros((rows, o_ref.shape[-1]), jnp.float32) for _ in range(n_slots))
-    accs = jax.lax.fori_loop(0, per_split // bk, body, init)
-    for slot in range(n_slots):
-        o_ref[0, :, slot, :] = accs[slot]
+    init = tuple(jnp.zeros((rows, bn), jnp.float32) for _ in range(n_slots))
+    return jax.lax.fori_loop(0, per_split // bk, body, init)
+
+
+def _taps_kernel(a_ref, w_ref, o_ref, *, shifts, slots, rows, per_split, bk):
+    from jax.experimental import pallas as pl
+
+    accs = _tap_sums(a_ref, w_ref, pl.program_id(1) * per_split, shifts, slots, rows,
+                     per_split, bk, o_ref.shape[2], o_ref.shape[-1])
+    for slot, acc in enumerate(accs):
+        o_ref[0, :, slot, :] = acc
+
+
+@dataclasses.dataclass(frozen=True)
+class _Plan:
+    tiles: Tiles
+    per_split: int
+    shifts: tuple
+    slots: tuple
+    rows: int
+
+
+def _plan(a, w, layout: RowLayout, res_tap: bool, tiles: Tiles | None, who: str) -> _Plan:
+    n_tiles, cin, t, bn = w.shape
+    if a.shape != (layout.rows, cin):
+        raise ValueError(f"{who}: activations {a.shape}, expected {(layout.rows, cin)} "
+                         f"for {layout} and the weights' {cin} input channels")
+    k = t - res_tap
+    if k != 2 * layout.pad + 1:
+        raise ValueError(f"{who}: {k} taps for padding {layout.pad}")
+    tiles = tiles or default_tiles(cin, n_tiles * bn)
+    per_split = cin // tiles.split
+    if cin % tiles.split or per_split % tiles.bk or not is_pow2(tiles.bk) or tiles.bk < MIN_DOT:
+        raise ValueError(f"{who}: {tiles} does not tile {cin} input channels")
+    return _Plan(tiles, per_split, tuple(range(k)) + ((layout.pad,) if res_tap else ()),
+                 (0,) * k + ((1,) if res_tap else ()), layout.out_rows)
+
+
+def _parts_shape(plan: _Plan, w, res_tap: bool) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct((plan.tiles.split, plan.rows, 1 + res_tap,
+                                 w.shape[0] * w.shape[-1]), jnp.float32)
 
 
 def stream_taps(a, w, layout: RowLayout, res_tap: bool = False,
@@ -145,30 +181,17 @@ def stream_taps(a, w, layout: RowLayout, res_tap: bool = False,
     """
     from jax.experimental import pallas as pl
 
-    n_tiles, cin, t, bn = w.shape
-    if a.shape != (layout.rows, cin):
-        raise ValueError(f"stream_taps: activations {a.shape}, expected {(layout.rows, cin)} "
-                         f"for {layout} and the weights' {cin} input channels")
-    k = t - res_tap
-    if k != 2 * layout.pad + 1:
-        raise ValueError(f"stream_taps: {k} taps for padding {layout.pad}")
-    tiles = tiles or default_tiles(cin, n_tiles * bn)
-    per_split = cin // tiles.split
-    if cin % tiles.split or per_split % tiles.bk or not is_pow2(tiles.bk) or tiles.bk < MIN_DOT:
-        raise ValueError(f"stream_taps: {tiles} does not tile {cin} input channels")
-    shifts = tuple(range(k)) + ((layout.pad,) if res_tap else ())
-    slots = (0,) * k + ((1,) if res_tap else ())
-    rows = layout.out_rows
-    kernel = functools.partial(_taps_kernel, shifts=shifts, slots=slots, rows=rows,
-                               per_split=per_split, bk=tiles.bk)
+    plan = _plan(a, w, layout, res_tap, tiles, "stream_taps")
+    _, cin, t, bn = w.shape
+    kernel = functools.partial(_taps_kernel, shifts=plan.shifts, slots=plan.slots,
+                               rows=plan.rows, per_split=plan.per_split, bk=plan.tiles.bk)
     call = functools.partial(
-        pl.pallas_call, kernel, grid=(n_tiles, tiles.split),
-        out_shape=jax.ShapeDtypeStruct((tiles.split, rows, 1 + res_tap, n_tiles * bn),
-                                       jnp.float32),
+        pl.pallas_call, kernel, grid=(w.shape[0], plan.tiles.split),
+        out_shape=_parts_shape(plan, w, res_tap),
         in_specs=[pl.BlockSpec(a.shape, lambda j, s: (0, 0)),
                   pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0))],
-        out_specs=pl.BlockSpec((1, rows, 1 + res_tap, bn), lambda j, s: (s, 0, 0, j)))
-    return run_pallas(call, a, w, warps=tiles.warps, stages=tiles.stages)
+        out_specs=pl.BlockSpec((1, plan.rows, 1 + res_tap, bn), lambda j, s: (s, 0, 0, j)))
+    return run_pallas(call, a, w, warps=plan.tiles.warps, stages=plan.tiles.stages)
 
 
 def _film(film, offset, c, b):
@@ -198,93 +221,155 @@ def _epilogue_jnp(parts, bias, scale, gbias, groups, layout, film, film_offset, 
     return layout.to_flat(h.astype(out_dtype))
 
 
-def _epilogue_kernel(*refs, layout: RowLayout, channels: int, film_offset, res_kind,
-                     res_bias: bool):
+def _epilogue_group(p_ref, b_ref, s_ref, g_ref, f_ref, r_ref, rb_ref, o_ref, *, col0, cg,
+                    layout: RowLayout, channels: int, film_offset, res_kind):
+    """One group's epilogue, channels [col0, col0 + cg) of every sequence: p_ref holds the
+    conv's partials (S, out_rows, slots, C), read past L1 (other programs wrote them); the
+    others are whole-array refs (vectors (1, C), film (B, F), res, out (rows, C))."""
     from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as pltriton
 
-    refs = list(refs)
-    p_ref, b_ref, s_ref, g_ref = refs[:4]
-    f_ref = refs.pop(4) if film_offset is not None else None
-    r_ref = refs.pop(4) if res_kind is not None else None
-    rb_ref = refs.pop(4) if res_bias else None
-    o_ref = refs[4]
-    cg, pad, length, seq = o_ref.shape[-1], layout.pad, layout.length, layout.seq
+    pad, length, seq = layout.pad, layout.length, layout.seq
+    cols = pl.ds(col0, cg)
     chunks = pow2_chunks(length)
-    zero_rows = []  # (start, count): borders of every sequence, then the slack rows
+    vec = lambda ref: ref[:, cols]  # noqa: E731  (1, cg)
     for i in range(layout.batch):
         row0 = i * seq
-        ys = [jnp.sum(p_ref[:, pl.ds(row0 + st, sz), 0, :], axis=0) + b_ref[...]
+        ys = [jnp.sum(pltriton.load(p_ref.at[:, pl.ds(row0 + st, sz), pl.ds(0, 1), cols],
+                                    volatile=True), axis=(0, 2)) + vec(b_ref)
               for st, sz in chunks]
         mean = sum(jnp.sum(y) for y in ys) / (length * cg)
         var = jnp.maximum(sum(jnp.sum(y * y) for y in ys) / (length * cg) - mean * mean, 0.0)
         rstd = jax.lax.rsqrt(var + EPS)
         if f_ref is not None:
-            c0 = film_offset + pl.program_id(0) * cg
-            mul = f_ref[pl.ds(i, 1), pl.ds(c0, cg)].astype(jnp.float32)
-            add = f_ref[pl.ds(i, 1), pl.ds(c0 + channels, cg)].astype(jnp.float32)
+            mul = f_ref[pl.ds(i, 1), pl.ds(film_offset + col0, cg)].astype(jnp.float32)
+            add = f_ref[pl.ds(i, 1), pl.ds(film_offset + channels + col0, cg)].astype(
+                jnp.float32)
         for (st, sz), y in zip(chunks, ys):
-            h = mish((y - mean) * rstd * s_ref[...] + g_ref[...])
+            h = mish((y - mean) * rstd * vec(s_ref) + vec(g_ref))
             if f_ref is not None:
                 h = h * mul + add
             if res_kind == "act":  # the block input: same rows, shifted by the padding
-                h = h + r_ref[pl.ds(row0 + pad + st, sz), :].astype(jnp.float32)
+                h = h + r_ref[pl.ds(row0 + pad + st, sz), cols].astype(jnp.float32)
             elif res_kind == "parts":  # a residual 1x1 conv's partials
-                h = h + jnp.sum(r_ref[:, pl.ds(row0 + st, sz), 1, :], axis=0)
+                h = h + jnp.sum(r_ref[:, pl.ds(row0 + st, sz), 1, cols], axis=0)
             if rb_ref is not None:
-                h = h + rb_ref[...]
-            o_ref[pl.ds(row0 + pad + st, sz), :] = h.astype(o_ref.dtype)
-        zero_rows += [(row0, pad), (row0 + pad + length, pad)]
+                h = h + vec(rb_ref)
+            o_ref[pl.ds(row0 + pad + st, sz), cols] = h.astype(o_ref.dtype)
+    zero_rows = [(i * seq + off, pad) for i in range(layout.batch)
+                 for off in (0, pad + length)]  # every sequence's borders, then the slack
     zero_rows.append((layout.batch * seq, layout.rows - layout.batch * seq))
     for start, count in zero_rows:
         for st, sz in pow2_chunks(count):
-            o_ref[pl.ds(start + st, sz), :] = jnp.zeros((sz, cg), o_ref.dtype)
+            o_ref[pl.ds(start + st, sz), cols] = jnp.zeros((sz, cg), o_ref.dtype)
 
 
-def stream_epilogue(impl: str, parts, bias, scale, gbias, groups: int, layout: RowLayout,
-                    film=None, film_offset: int = 0, res=None, res_bias=None,
-                    out_dtype=jnp.float32) -> jax.Array:
-    """The next conv's input (layout.rows, C) in ``out_dtype``: sequence rows
-    mish(GroupNorm(conv + bias)) * mul + add + residual, zero border and slack rows.
+def _conv_kernel(*refs, shifts, slots, rows, per_split, bk, groups_per_unit, cg, target,
+                 layout, channels, film_offset, res_kind, res_bias):
+    """Taps of one (output tile, K split), stored as a partial; the program that completes
+    an epilogue unit (a group, or the groups of one tile) then runs its epilogue."""
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as pltriton
 
-    parts (S, out_rows, slots, C) float32 from ``stream_taps`` (the conv is slot 0); bias,
-    scale, gbias (C,) float32; film (B, F) or None: several blocks' FiLM projections side by
-    side, this block's mul = film[:, film_offset:+C], add the next C columns; res None, the
-    block input (layout.rows, C) (identity residual) or another conv's partials (slot 1: its
-    residual 1x1 conv); res_bias (C,) or None. impl "pallas": one program per group (needs a
-    power-of-two C / groups); "xla": jnp.
-    """
-    c = parts.shape[-1]
+    refs = list(refs)
+    a_ref, w_ref, b_ref, s_ref, g_ref = refs[:5]
+    f_ref = refs.pop(5) if film_offset is not None else None
+    r_ref = refs.pop(5) if res_kind is not None else None
+    rb_ref = refs.pop(5) if res_bias else None
+    _, o_ref, p_ref, c_ref = refs[5:]  # counters in (aliased to c_ref), out, partials
+    bn = w_ref.shape[-1]
+    j, s = pl.program_id(0), pl.program_id(1)
+    accs = _tap_sums(a_ref, w_ref, s * per_split, shifts, slots, rows, per_split, bk,
+                     p_ref.shape[2], bn)
+    for slot, acc in enumerate(accs):
+        p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
+    unit = j * bn // (groups_per_unit * cg)
+    # acq_rel: this program's partials are visible to whichever program counts last
+    done = pltriton.atomic_add(c_ref, (pl.ds(unit, 1),), jnp.ones((1,), jnp.int32))[0]
+
+    @pl.when(done == target - 1)
+    def _():
+        for gi in range(groups_per_unit):
+            _epilogue_group(p_ref, b_ref, s_ref, g_ref, f_ref, r_ref, rb_ref, o_ref,
+                            col0=(unit * groups_per_unit + gi) * cg, cg=cg, layout=layout,
+                            channels=channels, film_offset=film_offset, res_kind=res_kind)
+        c_ref[pl.ds(unit, 1)] = jnp.zeros((1,), jnp.int32)  # ready for the next conv
+
+
+def _check_epilogue(who, c, groups, film, film_offset):
     if c % groups:
-        raise ValueError(f"stream_epilogue: {c} channels not divisible by {groups} groups")
+        raise ValueError(f"{who}: {c} channels not divisible by {groups} groups")
     if film is not None and film.shape[1] < film_offset + 2 * c:
-        raise ValueError(f"stream_epilogue: FiLM width {film.shape[1]} < offset "
-                         f"{film_offset} + 2 x {c} channels")
-    if impl != "pallas" or not is_pow2(c // groups):
-        return _epilogue_jnp(parts, bias, scale, gbias, groups, layout, film, film_offset,
-                             res, res_bias, out_dtype)
+        raise ValueError(f"{who}: FiLM width {film.shape[1]} < offset {film_offset} + 2 x "
+                         f"{c} channels")
+
+
+def stream_epilogue(parts, bias, scale, gbias, groups: int, layout: RowLayout, film=None,
+                    film_offset: int = 0, res=None, res_bias=None,
+                    out_dtype=jnp.float32) -> jax.Array:
+    """The next conv's input (layout.rows, C) in ``out_dtype`` from ``stream_taps``'
+    partials, in jnp (XLA fuses it): sequence rows mish(GroupNorm(conv + bias)) * mul + add
+    + residual, zero border and slack rows. ``stream_conv`` does the same inside its kernel.
+
+    parts (S, out_rows, slots, C) float32 (the conv is slot 0); bias, scale, gbias (C,)
+    float32; film (B, F) or None: several blocks' FiLM projections side by side, this
+    block's mul = film[:, film_offset:+C], add the next C columns; res None, the block input
+    (layout.rows, C) (identity residual) or another conv's partials (slot 1: its residual 1x1
+    conv); res_bias (C,) or None.
+    """
+    _check_epilogue("stream_epilogue", parts.shape[-1], groups, film, film_offset)
+    return _epilogue_jnp(parts, bias, scale, gbias, groups, layout, film, film_offset, res,
+                         res_bias, out_dtype)
+
+
+def counters_for(channels: int) -> jax.Array:
+    """The zeroed int32 counters ``stream_conv`` needs for convs of up to ``channels``
+    outputs (thread the ones it returns through the next convs: it leaves them zeroed)."""
+    return jnp.zeros((channels // MIN_DOT,), jnp.int32)
+
+
+def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counters,
+                film=None, film_offset: int = 0, res=None, res_bias=None,
+                res_tap: bool = False, out_dtype=jnp.float32, tiles: Tiles | None = None):
+    """One conv block in one kernel: ``stream_taps`` then ``stream_epilogue``. Every program
+    stores its partial and bumps the counter of its epilogue unit (a GroupNorm group, or the
+    groups of one output tile); the program that completes a unit runs its epilogue from all
+    the unit's partials and re-zeroes the counter. Needs a power-of-two C / groups.
+
+    Returns (out (layout.rows, C) in ``out_dtype``, the partials (S, out_rows, 1 + res_tap,
+    C) float32 (slot 1: the residual 1x1 conv, for the block's second conv), counters).
+    Arguments as ``stream_taps`` and ``stream_epilogue``; counters from ``counters_for``.
+    """
     from jax.experimental import pallas as pl
 
+    plan = _plan(a, w, layout, res_tap, tiles, "stream_conv")
+    n_tiles, cin, t, bn = w.shape
+    c = n_tiles * bn
+    _check_epilogue("stream_conv", c, groups, film, film_offset)
     cg = c // groups
-    chan = pl.BlockSpec((1, cg), lambda g: (0, g))
-    args = [parts, bias.reshape(1, c), scale.reshape(1, c), gbias.reshape(1, c)]
-    specs = [pl.BlockSpec(parts.shape[:3] + (cg,), lambda g: (0, 0, 0, g)), chan, chan, chan]
-    if film is not None:
-        args.append(film)
-        specs.append(pl.BlockSpec(film.shape, lambda g: (0, 0)))
-    res_kind = None if res is None else ("parts" if res.ndim == 4 else "act")
-    if res is not None:
-        args.append(res)
-        specs.append(pl.BlockSpec(res.shape[:-1] + (cg,),
-                                  lambda g: (0,) * (res.ndim - 1) + (g,)))
-    if res_bias is not None:
-        args.append(res_bias.reshape(1, c))
-        specs.append(chan)
+    if not is_pow2(cg):
+        raise ValueError(f"stream_conv: group size {cg} is not a power of two")
+    unit = max(bn, cg)
+    if counters.shape[0] < c // unit:
+        raise ValueError(f"stream_conv: {counters.shape[0]} counters < {c // unit} units")
+    whole = lambda x: pl.BlockSpec(x.shape, lambda j, s: (0,) * x.ndim)  # noqa: E731
+    vecs = [v.reshape(1, c) for v in (bias, scale, gbias)]
+    args = [a, w, *vecs] + [x for x in (film, res) if x is not None]
+    args += [res_bias.reshape(1, c)] if res_bias is not None else []
+    specs = [whole(a), pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0))]
+    specs += [whole(x) for x in args[2:]] + [whole(counters)]
+    parts = _parts_shape(plan, w, res_tap)
+    out = jax.ShapeDtypeStruct((layout.rows, c), out_dtype)
     kernel = functools.partial(
-        _epilogue_kernel, layout=layout, channels=c,
-        film_offset=None if film is None else film_offset, res_kind=res_kind,
+        _conv_kernel, shifts=plan.shifts, slots=plan.slots, rows=plan.rows,
+        per_split=plan.per_split, bk=plan.tiles.bk, groups_per_unit=unit // cg, cg=cg,
+        target=plan.tiles.split * (unit // bn), layout=layout, channels=c,
+        film_offset=None if film is None else film_offset,
+        res_kind=None if res is None else ("parts" if res.ndim == 4 else "act"),
         res_bias=res_bias is not None)
     call = functools.partial(
-        pl.pallas_call, kernel, grid=(groups,), in_specs=specs,
-        out_shape=jax.ShapeDtypeStruct((layout.rows, c), out_dtype),
-        out_specs=pl.BlockSpec((layout.rows, cg), lambda g: (0, g)))
-    return run_pallas(call, *args)
+        pl.pallas_call, kernel, grid=(n_tiles, plan.tiles.split), in_specs=specs,
+        out_shape=(out, parts, jax.ShapeDtypeStruct(counters.shape, jnp.int32)),
+        out_specs=[whole(out), whole(parts), whole(counters)],
+        input_output_aliases={len(args): 2})
+    return run_pallas(call, *args, counters, warps=plan.tiles.warps, stages=plan.tiles.stages)

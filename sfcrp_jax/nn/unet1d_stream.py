@@ -15,7 +15,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from sfcrp_jax.nn.stream_conv import RowLayout, stream_epilogue, stream_taps, tile_weights
+from sfcrp_jax.nn.fused_norm import check_norm_impl, is_pow2
+from sfcrp_jax.nn.stream_conv import (RowLayout, counters_for, stream_conv, stream_epilogue,
+                                      stream_taps, tile_weights)
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 from sfcrp_jax.nn.unet1d_packed import down_conv, film_offsets, pack_unet, up_conv
 
@@ -29,8 +31,9 @@ def pack_stream(params, unet: ConditionalUnet1D) -> dict:
 def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> jax.Array:
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``.
 
-    films: the FiLM projections of every block ((B, 2 C_i) each). ``unet.norm_impl`` picks
-    the epilogue ("pallas": one kernel per conv block, "xla": jnp).
+    films: the FiLM projections of every block ((B, 2 C_i) each). ``unet.norm_impl``
+    "pallas": one kernel per conv block (``stream_conv``: taps and epilogue; needs
+    power-of-two group sizes, else as "xla"), "xla": the taps kernel then a jnp epilogue.
     """
     k, dt, impl, groups = unet.kernel_size, unet.dtype, unet.norm_impl, unet.n_groups
     if k % 2 == 0:
@@ -40,18 +43,27 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
     step = iter(zip(packed["blocks"], film_offsets(films)))
     film_all = jnp.concatenate(films, axis=-1)
 
-    def epilogue(p, parts, lay, **kw):
-        return stream_epilogue(impl, parts, p["b"], p["scale"], p["gbias"], groups, lay,
-                               out_dtype=dt, **kw)
+    widths = unet.block_features()
+    fused = check_norm_impl(impl) == "pallas" and all(is_pow2(c // groups) for c in widths)
+    counters = [counters_for(max(widths))]  # threaded through every fused conv
+
+    def conv(p, a, lay, res_tap=False, **kw):
+        """(next input, the conv's partials)."""
+        vecs = (p["b"], p["scale"], p["gbias"])
+        if fused:
+            out, parts, counters[0] = stream_conv(a, p["w"], *vecs, groups, lay, counters[0],
+                                                  res_tap=res_tap, out_dtype=dt, **kw)
+            return out, parts
+        parts = stream_taps(a, p["w"], lay, res_tap)
+        return stream_epilogue(parts, *vecs, groups, lay, out_dtype=dt, **kw), parts
 
     def res_block(a, lay):
         blk, film_offset = next(step)
         c1, c2 = blk["c1"], blk["c2"]
         has_res = "res_b" in c1
-        p1 = stream_taps(a, c1["w"], lay, res_tap=has_res)
-        hid = epilogue(c1, p1, lay, film=film_all, film_offset=film_offset)
+        hid, p1 = conv(c1, a, lay, has_res, film=film_all, film_offset=film_offset)
         res, res_b = (p1, c1["res_b"]) if has_res else (a, None)
-        return epilogue(c2, stream_taps(hid, c2["w"], lay), lay, res=res, res_bias=res_b)
+        return conv(c2, hid, lay, res=res, res_bias=res_b)[0]
 
     def resample(conv, p, a, lay):
         y = conv(p, lay.to_padded(a), pad, dt)
@@ -73,7 +85,7 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
         a = res_block(res_block(jnp.concatenate([a, skip], axis=-1), lay), lay)
         a, lay = resample(up_conv, packed["up"][j], a, lay)
     fin = packed["final"]
-    a = epilogue(fin, stream_taps(a, fin["w"], lay), lay)
+    a = conv(fin, a, lay)[0]
     seqs = lay.to_padded(a)[:, pad:pad + h]
     out = packed["out"]
     y = jax.lax.dot_general(seqs, out["w"], (((2,), (0,)), ((), ())),
