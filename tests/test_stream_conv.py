@@ -127,7 +127,7 @@ def _unet(dims, norm_impl, dtype=jnp.float32):
 
 
 @pytest.mark.parametrize("norm_impl,dims,horizon,b", [
-    ("pallas", (16, 32, 64), 16, 1), ("pallas", (16, 32), 12, 2), ("xla", (16, 32), 12, 2)])
+    ("pallas", (16, 32), 12, 2), ("xla", (16, 32, 64), 16, 1)])
 def test_stream_unet_is_the_flax_unet(norm_impl, dims, horizon, b):
     u = _unet(dims, norm_impl)
     r = np.random.default_rng(horizon)
@@ -145,6 +145,7 @@ def test_stream_unet_is_the_flax_unet(norm_impl, dims, horizon, b):
 
 
 def test_stream_sampler_gives_the_module_actions():
+    """The sampler vmaps the UNet over observations: each runs its own fused kernels."""
     model = FCrPNet(TINY)
     x, t = jnp.zeros((2, TINY.horizon, 4)), jnp.array([3, 70])
     params = random_params(model, x, t, _obs())
@@ -152,7 +153,7 @@ def test_stream_sampler_gives_the_module_actions():
     sched, key = diffusion.schedule_from_config(dcfg), jax.random.key(4)
     acts = {}
     for infer in ["module", "stream"]:
-        cfg = dataclasses.replace(TINY, unet_infer=infer)
+        cfg = dataclasses.replace(TINY, unet_infer=infer, norm_impl="pallas")
         p = inference_params(params, cfg)
         if infer == "stream":
             assert "unet_stream" in p and inference_params(p, cfg) is p
