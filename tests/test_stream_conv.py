@@ -12,9 +12,12 @@ from lowering import TRITON, lowered_text
 from sfcrp_jax import diffusion
 from sfcrp_jax.config import DiffusionConfig
 from sfcrp_jax.nn.fcrp import FCrPNet
-from sfcrp_jax.nn.stream_conv import (RowLayout, Tiles, counters_for, default_tiles,
-                                      stream_conv, stream_epilogue, stream_taps, tile_weights)
+from sfcrp_jax.nn.stream_conv import (RowLayout, Tiles, counters_for, default_tiles, down_spec,
+                                      resample_epilogue, resampled, stream_conv,
+                                      stream_epilogue, stream_resample, stream_taps,
+                                      tile_weights, up_spec)
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
+from sfcrp_jax.nn.unet1d_packed import _taps, down_conv, up_conv
 from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
 from sfcrp_jax.policy import inference_params, sample_actions
 from test_fcrp import TINY, _obs, random_params
@@ -121,6 +124,36 @@ def test_stream_conv_is_taps_then_epilogue(res, groups, bn):
     assert cnt.shape == (2,) and not np.asarray(cnt).any()
 
 
+@pytest.mark.parametrize("kind,taps", [("down", 3), ("up", 4)])
+def test_resampling_convs_are_the_packed_paths(kind, taps):
+    """Down (stride-2 reads) and up (phases stored interleaved) against the packed path's
+    XLA versions, in the taps + jnp and the one-kernel forms, two sequences."""
+    r = np.random.default_rng(taps)
+    b, length, pad, cin, c = 2, 8, 2, 32, 32
+    lay = RowLayout(b, length, pad)
+    x = jnp.asarray(r.normal(size=(b, length, cin)), jnp.float32)
+    kernel = jnp.asarray(r.normal(size=(taps, cin, c)), jnp.float32)
+    bias = jnp.asarray(r.normal(size=c), jnp.float32)
+    xp = jnp.pad(x, ((0, 0), (pad, pad), (0, 0)))
+    conv = down_conv if kind == "down" else up_conv
+    want = conv(dict(w=_taps(kernel, dtype=jnp.float32), b=bias), xp, pad, jnp.float32)
+    dst = resampled(lay, kind)
+    w = tile_weights([kernel], jnp.float32, bn=16)
+    spec = down_spec(pad) if kind == "down" else up_spec(taps, pad)
+    tiles = Tiles(split=2, bk=16)
+    two = resample_epilogue(stream_taps(lay.to_flat(x), w, lay, tiles=tiles, spec=spec), bias,
+                            lay, kind)
+    one, cnt = jax.jit(lambda a_, w_, cn: stream_resample(a_, w_, bias, lay, kind, cn,
+                                                          tiles=tiles))(
+        lay.to_flat(x), w, counters_for(c))
+    for got in (two, one):
+        assert got.shape == (dst.rows, c)
+        np.testing.assert_allclose(np.asarray(dst.to_padded(got)), np.asarray(want),
+                                   rtol=1e-4, atol=1e-4)
+        assert not np.asarray(got)[b * dst.seq:].any()
+    assert not np.asarray(cnt).any()
+
+
 def _unet(dims, norm_impl, dtype=jnp.float32):
     return ConditionalUnet1D(4, dims, n_groups=4, step_embed_dim=8, dtype=dtype,
                              conv_impl="matmul", norm_impl=norm_impl)
@@ -173,26 +206,32 @@ def test_lowered_for_cuda_one_triton_kernel_per_conv_block():
     fn = lambda pk, f: apply_stream(pk, u, x, f)  # noqa: E731
     cuda = lowered_text(fn, packed, films, platform="cuda")
     conv_blocks = 2 * len(u.block_features()) + 1
-    assert cuda.count(f"custom_call @{TRITON}") == conv_blocks  # taps + epilogue in one
-    # XLA GEMMs only for the down- and up-sampling and the output projection
-    assert cuda.count("stablehlo.dot_general") == 2 * (len(dims) - 1) + 1
+    # one kernel per conv block (taps + epilogue) and per down- and up-sampling conv
+    assert cuda.count(f"custom_call @{TRITON}") == conv_blocks + 2 * (len(dims) - 1)
+    assert cuda.count("stablehlo.dot_general") == 1  # the output projection
     assert TRITON not in lowered_text(fn, packed, films, platform="cpu")
 
 
 def test_bad_inputs_are_clear_errors():
     lay = RowLayout(1, 8, 2)
+    n = lay.rows  # 36: the down conv's 16 rows read 2 r + 3
     w = jnp.zeros((2, 32, 5, 16))
-    with pytest.raises(ValueError, match=r"activations \(20, 16\), expected \(20, 32\)"):
-        stream_taps(jnp.zeros((20, 16)), w, lay)
-    with pytest.raises(ValueError, match="5 taps for padding 1"):
+    with pytest.raises(ValueError, match=r"activations \(36, 16\), expected \(36, 32\)"):
+        stream_taps(jnp.zeros((n, 16)), w, lay)
+    with pytest.raises(ValueError, match="5 weight taps for ConvSpec"):
         stream_taps(jnp.zeros((RowLayout(1, 8, 1).rows, 32)), w, RowLayout(1, 8, 1))
     with pytest.raises(ValueError, match="does not tile 32 input channels"):
-        stream_taps(jnp.zeros((20, 32)), w, lay, tiles=Tiles(split=4, bk=16))
+        stream_taps(jnp.zeros((n, 32)), w, lay, tiles=Tiles(split=4, bk=16))
+    with pytest.raises(ValueError, match="reads beyond padding 2"):
+        stream_taps(jnp.zeros((n, 32)), jnp.zeros((2, 32, 3, 16)), lay,
+                    spec=down_spec(4))
+    with pytest.raises(ValueError, match="resample kind 'left'"):
+        resampled(lay, "left")
     with pytest.raises(ValueError, match="48 output channels in tiles of 32"):
         tile_weights([jnp.zeros((5, 16, 48))], jnp.float32, bn=32)
     with pytest.raises(ValueError, match="32 channels not divisible by 5 groups"):
         stream_epilogue(jnp.zeros((1, 16, 1, 32)), *[jnp.zeros(32)] * 3, 5, lay)
-    a, v = jnp.zeros((20, 32)), jnp.zeros(32)
+    a, v = jnp.zeros((n, 32)), jnp.zeros(32)
     with pytest.raises(ValueError, match="group size 6 is not a power of two"):
         stream_conv(a, jnp.zeros((3, 32, 5, 16)), *[jnp.zeros(48)] * 3, 8, lay,
                     counters_for(48))

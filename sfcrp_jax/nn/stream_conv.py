@@ -29,6 +29,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from sfcrp_jax.nn.conv1d import conv_transpose_padding
 from sfcrp_jax.nn.conv_epilogue import pow2_chunks
 from sfcrp_jax.nn.fused_norm import EPS, group_norm_mish_jnp, is_pow2, mish, run_pallas
 
@@ -56,8 +57,13 @@ class RowLayout:
         return next_pow2(max(MIN_DOT, self.batch * self.seq - 2 * self.pad))
 
     @property
-    def rows(self) -> int:  # rows of the flat array: every shifted read in bounds
-        return max(self.batch * self.seq, self.out_rows + 2 * self.pad)
+    def half_rows(self) -> int:  # rows a stride-2 conv computes (a power of two, >= 16)
+        return next_pow2(max(MIN_DOT, self.batch * self.seq // 2 - self.pad))
+
+    @property
+    def rows(self) -> int:  # rows of the flat array: every shifted (strided) read in bounds
+        return max(self.batch * self.seq, self.out_rows + 2 * self.pad,
+                   2 * self.half_rows + 2 * self.pad)
 
     def to_flat(self, x: jax.Array) -> jax.Array:
         """(B, L, C) -> (rows, C): zero-padded sequences, then zero slack rows."""
@@ -113,29 +119,72 @@ def tile_weights(kernels, dtype, bn: int | None = None) -> jax.Array:
     return jnp.transpose(w.reshape(t, cin, cout // bn, bn), (2, 1, 0, 3)).astype(dtype)
 
 
-def _tap_sums(a_ref, w_ref, s0, shifts, slots, rows, per_split, bk, n_slots, bn):
+@dataclasses.dataclass(frozen=True)
+class ConvSpec:
+    """Which rows each weight tap reads and which output (slot) it adds to: output row r of
+    slot ``slots[t]`` sums a[stride * r + shifts[t]] @ W[t] over the taps t."""
+
+    shifts: tuple
+    slots: tuple
+    stride: int = 1
+
+    @property
+    def n_slots(self) -> int:
+        return max(self.slots) + 1
+
+    def rows(self, layout: RowLayout) -> int:
+        return layout.out_rows if self.stride == 1 else layout.half_rows
+
+
+def conv_spec(k: int, res_tap: bool = False) -> ConvSpec:
+    """A stride-1 conv of K taps (padding K // 2) in slot 0, then optionally a residual 1x1
+    conv of the same input in slot 1."""
+    pad = k // 2
+    return ConvSpec(tuple(range(k)) + ((pad,) if res_tap else ()),
+                    (0,) * k + ((1,) if res_tap else ()))
+
+
+def down_spec(pad: int) -> ConvSpec:
+    """The UNet's down-sampling Conv(3, stride 2, padding 1): out[i] = sum_j x[2i + j - 1]
+    W[j], i.e. padded rows 2r + pad - 1 + j (virtual row r = b * seq / 2 + i)."""
+    return ConvSpec(tuple(pad - 1 + j for j in range(3)), (0, 0, 0), stride=2)
+
+
+def up_spec(kt: int, pad: int) -> ConvSpec:
+    """The up-sampling ConvTranspose(kt, stride 2, 'SAME'): phase r (slot r) of output
+    2i + r sums x[i + d] W[kk] over the taps kk of that phase."""
+    lo = conv_transpose_padding(kt, 2, "SAME")[0]
+    shifts, slots = [], []
+    for kk in range(kt):
+        r = (kk - lo) % 2
+        shifts.append(pad + (r + kk - lo) // 2)
+        slots.append(r)
+    return ConvSpec(tuple(shifts), tuple(slots))
+
+
+def _tap_sums(a_ref, w_ref, s0, spec: ConvSpec, rows, per_split, bk, bn):
     """Per slot (rows, bn) float32: sum over the taps and input channels [s0, s0 +
-    per_split) of a[shift + r] @ W[tap], read bk channels at a time."""
+    per_split) of a[stride * r + shift] @ W[tap], read bk channels at a time."""
     from jax.experimental import pallas as pl
 
     def body(i, accs):
         c0 = s0 + i * bk
         accs = list(accs)
-        for t, (shift, slot) in enumerate(zip(shifts, slots)):
-            a = a_ref[pl.ds(shift, rows), pl.ds(c0, bk)]
-            accs[slot] += jnp.dot(a, w_ref[0, pl.ds(c0, bk), t, :],
+        for t, (shift, slot) in enumerate(zip(spec.shifts, spec.slots)):
+            r = pl.ds(shift, rows) if spec.stride == 1 else pl.ds(shift, rows, spec.stride)
+            accs[slot] += jnp.dot(a_ref[r, pl.ds(c0, bk)], w_ref[0, pl.ds(c0, bk), t, :],
                                   preferred_element_type=jnp.float32)
         return tuple(accs)
 
-    init = tuple(jnp.zeros((rows, bn), jnp.float32) for _ in range(n_slots))
+    init = tuple(jnp.zeros((rows, bn), jnp.float32) for _ in range(spec.n_slots))
     return jax.lax.fori_loop(0, per_split // bk, body, init)
 
 
-def _taps_kernel(a_ref, w_ref, o_ref, *, shifts, slots, rows, per_split, bk):
+def _taps_kernel(a_ref, w_ref, o_ref, *, spec, rows, per_split, bk):
     from jax.experimental import pallas as pl
 
-    accs = _tap_sums(a_ref, w_ref, pl.program_id(1) * per_split, shifts, slots, rows,
-                     per_split, bk, o_ref.shape[2], o_ref.shape[-1])
+    accs = _tap_sums(a_ref, w_ref, pl.program_id(1) * per_split, spec, rows, per_split, bk,
+                     o_ref.shape[-1])
     for slot, acc in enumerate(accs):
         o_ref[0, :, slot, :] = acc
 
@@ -144,53 +193,53 @@ def _taps_kernel(a_ref, w_ref, o_ref, *, shifts, slots, rows, per_split, bk):
 class _Plan:
     tiles: Tiles
     per_split: int
-    shifts: tuple
-    slots: tuple
     rows: int
 
 
-def _plan(a, w, layout: RowLayout, res_tap: bool, tiles: Tiles | None, who: str) -> _Plan:
+def _plan(a, w, layout: RowLayout, spec: ConvSpec, tiles: Tiles | None, who: str) -> _Plan:
     n_tiles, cin, t, bn = w.shape
     if a.shape != (layout.rows, cin):
         raise ValueError(f"{who}: activations {a.shape}, expected {(layout.rows, cin)} "
                          f"for {layout} and the weights' {cin} input channels")
-    k = t - res_tap
-    if k != 2 * layout.pad + 1:
-        raise ValueError(f"{who}: {k} taps for padding {layout.pad}")
+    if t != len(spec.shifts):
+        raise ValueError(f"{who}: {t} weight taps for {spec}")
+    if max(spec.shifts) > 2 * layout.pad:
+        raise ValueError(f"{who}: {spec} reads beyond padding {layout.pad}")
     tiles = tiles or default_tiles(cin, n_tiles * bn)
     per_split = cin // tiles.split
     if cin % tiles.split or per_split % tiles.bk or not is_pow2(tiles.bk) or tiles.bk < MIN_DOT:
         raise ValueError(f"{who}: {tiles} does not tile {cin} input channels")
-    return _Plan(tiles, per_split, tuple(range(k)) + ((layout.pad,) if res_tap else ()),
-                 (0,) * k + ((1,) if res_tap else ()), layout.out_rows)
+    return _Plan(tiles, per_split, spec.rows(layout))
 
 
-def _parts_shape(plan: _Plan, w, res_tap: bool) -> jax.ShapeDtypeStruct:
-    return jax.ShapeDtypeStruct((plan.tiles.split, plan.rows, 1 + res_tap,
+def _parts_shape(plan: _Plan, w, spec: ConvSpec) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct((plan.tiles.split, plan.rows, spec.n_slots,
                                  w.shape[0] * w.shape[-1]), jnp.float32)
 
 
-def stream_taps(a, w, layout: RowLayout, res_tap: bool = False,
-                tiles: Tiles | None = None) -> jax.Array:
-    """Partial conv outputs (split, out_rows, 1 + res_tap, Cout) float32: summed over the
-    first axis, [:, :, 0] is sum_k a[r + k] @ W[k] (the conv, no bias) and [:, :, 1] (with
-    ``res_tap``) a[r + p] @ W[K], the residual 1x1 conv of the same input.
+def stream_taps(a, w, layout: RowLayout, res_tap: bool = False, tiles: Tiles | None = None,
+                spec: ConvSpec | None = None) -> jax.Array:
+    """Partial conv outputs (split, rows, slots, Cout) float32: summed over the first axis,
+    [:, :, 0] is sum_k a[r + k] @ W[k] (the conv, no bias) and [:, :, 1] (with ``res_tap``)
+    a[r + p] @ W[K], the residual 1x1 conv of the same input; with ``spec`` (a resampling
+    conv) its taps and slots instead.
 
     a (layout.rows, Cin) in the compute dtype; w (Cout / bn, Cin, T, bn) from
-    ``tile_weights`` (T = K + res_tap taps).
+    ``tile_weights``.
     """
     from jax.experimental import pallas as pl
 
-    plan = _plan(a, w, layout, res_tap, tiles, "stream_taps")
+    spec = spec or conv_spec(2 * layout.pad + 1, res_tap)
+    plan = _plan(a, w, layout, spec, tiles, "stream_taps")
     _, cin, t, bn = w.shape
-    kernel = functools.partial(_taps_kernel, shifts=plan.shifts, slots=plan.slots,
-                               rows=plan.rows, per_split=plan.per_split, bk=plan.tiles.bk)
+    kernel = functools.partial(_taps_kernel, spec=spec, rows=plan.rows,
+                               per_split=plan.per_split, bk=plan.tiles.bk)
     call = functools.partial(
         pl.pallas_call, kernel, grid=(w.shape[0], plan.tiles.split),
-        out_shape=_parts_shape(plan, w, res_tap),
+        out_shape=_parts_shape(plan, w, spec),
         in_specs=[pl.BlockSpec(a.shape, lambda j, s: (0, 0)),
                   pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0))],
-        out_specs=pl.BlockSpec((1, plan.rows, 1 + res_tap, bn), lambda j, s: (s, 0, 0, j)))
+        out_specs=pl.BlockSpec((1, plan.rows, spec.n_slots, bn), lambda j, s: (s, 0, 0, j)))
     return run_pallas(call, a, w, warps=plan.tiles.warps, stages=plan.tiles.stages)
 
 
@@ -256,16 +305,24 @@ def _epilogue_group(p_ref, b_ref, s_ref, g_ref, f_ref, r_ref, rb_ref, o_ref, *, 
             if rb_ref is not None:
                 h = h + vec(rb_ref)
             o_ref[pl.ds(row0 + pad + st, sz), cols] = h.astype(o_ref.dtype)
+    _zero_borders(o_ref, layout, cols, cg)
+
+
+def _zero_borders(o_ref, layout: RowLayout, cols, width: int):
+    """Zero every sequence's border rows, then the slack rows, of columns ``cols``."""
+    from jax.experimental import pallas as pl
+
+    seq, pad = layout.seq, layout.pad
     zero_rows = [(i * seq + off, pad) for i in range(layout.batch)
-                 for off in (0, pad + length)]  # every sequence's borders, then the slack
+                 for off in (0, pad + layout.length)]
     zero_rows.append((layout.batch * seq, layout.rows - layout.batch * seq))
     for start, count in zero_rows:
         for st, sz in pow2_chunks(count):
-            o_ref[pl.ds(start + st, sz), cols] = jnp.zeros((sz, cg), o_ref.dtype)
+            o_ref[pl.ds(start + st, sz), cols] = jnp.zeros((sz, width), o_ref.dtype)
 
 
-def _conv_kernel(*refs, shifts, slots, rows, per_split, bk, groups_per_unit, cg, target,
-                 layout, channels, film_offset, res_kind, res_bias):
+def _conv_kernel(*refs, spec, rows, per_split, bk, groups_per_unit, cg, target, layout,
+                 channels, film_offset, res_kind, res_bias):
     """Taps of one (output tile, K split), stored as a partial; the program that completes
     an epilogue unit (a group, or the groups of one tile) then runs its epilogue."""
     from jax.experimental import pallas as pl
@@ -279,8 +336,7 @@ def _conv_kernel(*refs, shifts, slots, rows, per_split, bk, groups_per_unit, cg,
     _, o_ref, p_ref, c_ref = refs[5:]  # counters in (aliased to c_ref), out, partials
     bn = w_ref.shape[-1]
     j, s = pl.program_id(0), pl.program_id(1)
-    accs = _tap_sums(a_ref, w_ref, s * per_split, shifts, slots, rows, per_split, bk,
-                     p_ref.shape[2], bn)
+    accs = _tap_sums(a_ref, w_ref, s * per_split, spec, rows, per_split, bk, bn)
     for slot, acc in enumerate(accs):
         p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
     unit = j * bn // (groups_per_unit * cg)
@@ -342,7 +398,8 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
     """
     from jax.experimental import pallas as pl
 
-    plan = _plan(a, w, layout, res_tap, tiles, "stream_conv")
+    spec = conv_spec(2 * layout.pad + 1, res_tap)
+    plan = _plan(a, w, layout, spec, tiles, "stream_conv")
     n_tiles, cin, t, bn = w.shape
     c = n_tiles * bn
     _check_epilogue("stream_conv", c, groups, film, film_offset)
@@ -358,10 +415,10 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
     args += [res_bias.reshape(1, c)] if res_bias is not None else []
     specs = [whole(a), pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0))]
     specs += [whole(x) for x in args[2:]] + [whole(counters)]
-    parts = _parts_shape(plan, w, res_tap)
+    parts = _parts_shape(plan, w, spec)
     out = jax.ShapeDtypeStruct((layout.rows, c), out_dtype)
     kernel = functools.partial(
-        _conv_kernel, shifts=plan.shifts, slots=plan.slots, rows=plan.rows,
+        _conv_kernel, spec=spec, rows=plan.rows,
         per_split=plan.per_split, bk=plan.tiles.bk, groups_per_unit=unit // cg, cg=cg,
         target=plan.tiles.split * (unit // bn), layout=layout, channels=c,
         film_offset=None if film is None else film_offset,
@@ -373,3 +430,107 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
         out_specs=[whole(out), whole(parts), whole(counters)],
         input_output_aliases={len(args): 2})
     return run_pallas(call, *args, counters, warps=plan.tiles.warps, stages=plan.tiles.stages)
+
+
+RESAMPLE = ("down", "up")
+
+
+def resampled(layout: RowLayout, kind: str) -> RowLayout:
+    """The layout after the down- (L / 2) or up-sampling (2 L) conv."""
+    if kind not in RESAMPLE:
+        raise ValueError(f"resample kind {kind!r}: expected one of {RESAMPLE}")
+    length = layout.length // 2 if kind == "down" else 2 * layout.length
+    return RowLayout(layout.batch, length, layout.pad)
+
+
+def _moves(kind: str, src: RowLayout, dst: RowLayout):
+    """(slot, first virtual row, rows, first output row, output row stride) of every
+    sequence's outputs: the down conv's virtual row b * seq / 2 + i is output i; the up
+    conv's phase r of virtual row b * seq + i is output 2 i + r."""
+    out = []
+    for b in range(src.batch):
+        d0 = b * dst.seq + dst.pad
+        if kind == "down":
+            out += [(0, b * src.seq // 2 + st, sz, d0 + st, 1)
+                    for st, sz in pow2_chunks(src.length // 2)]
+        else:
+            out += [(r, b * src.seq + st, sz, d0 + 2 * st + r, 2)
+                    for r in range(2) for st, sz in pow2_chunks(src.length)]
+    return out
+
+
+def _resample_kernel(a_ref, w_ref, b_ref, _, o_ref, p_ref, c_ref, *, spec, rows, per_split,
+                     bk, target, moves, dst):
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as pltriton
+
+    bn = w_ref.shape[-1]
+    j, s = pl.program_id(0), pl.program_id(1)
+    accs = _tap_sums(a_ref, w_ref, s * per_split, spec, rows, per_split, bk, bn)
+    for slot, acc in enumerate(accs):
+        p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
+    done = pltriton.atomic_add(c_ref, (pl.ds(j, 1),), jnp.ones((1,), jnp.int32))[0]
+
+    @pl.when(done == target - 1)  # this tile's last K split: bias, then the new layout
+    def _():
+        cols = pl.ds(j * bn, bn)
+        for slot, v0, sz, d0, stride in moves:
+            y = jnp.sum(pltriton.load(p_ref.at[:, pl.ds(v0, sz), pl.ds(slot, 1), cols],
+                                      volatile=True), axis=(0, 2)) + b_ref[:, cols]
+            r = pl.ds(d0, sz) if stride == 1 else pl.ds(d0, sz, stride)
+            o_ref[r, cols] = y.astype(o_ref.dtype)
+        _zero_borders(o_ref, dst, cols, bn)
+        c_ref[pl.ds(j, 1)] = jnp.zeros((1,), jnp.int32)
+
+
+def _resample_spec(kind: str, taps: int, pad: int) -> ConvSpec:
+    return down_spec(pad) if kind == "down" else up_spec(taps, pad)
+
+
+def resample_epilogue(parts, bias, layout: RowLayout, kind: str,
+                      out_dtype=jnp.float32) -> jax.Array:
+    """jnp: the resampled sequences (resampled(layout, kind).rows, C) from ``stream_taps``'
+    partials of a down (``down_spec``) or up (``up_spec``) conv, + bias."""
+    dst = resampled(layout, kind)
+    b, c, total = layout.batch, parts.shape[-1], parts.sum(0)
+    rows = jnp.pad(total, ((0, max(0, b * layout.seq - total.shape[0])), (0, 0), (0, 0)))
+    if kind == "down":
+        y = rows[:b * layout.seq // 2, 0].reshape(b, layout.seq // 2, c)[:, :dst.length]
+    else:
+        y = rows[:b * layout.seq].reshape(b, layout.seq, -1, c)[:, :layout.length, :2]
+        y = y.reshape(b, dst.length, c)
+    return dst.to_flat((y + bias).astype(out_dtype))
+
+
+def stream_resample(a, w, bias, layout: RowLayout, kind: str, counters,
+                    out_dtype=jnp.float32, tiles: Tiles | None = None):
+    """The UNet's down- (Conv(3, stride 2)) or up-sampling (ConvTranspose(kt, stride 2))
+    conv in one kernel: taps as ``stream_taps`` with ``down_spec`` / ``up_spec``, then the
+    program completing an output tile adds the bias and writes the resampled layout.
+    a (layout.rows, Cin), w from ``tile_weights`` of the (taps, Cin, Cout) kernel, bias (C,)
+    float32. Returns (out (resampled(layout, kind).rows, C) in ``out_dtype``, counters)."""
+    from jax.experimental import pallas as pl
+
+    dst = resampled(layout, kind)
+    n_tiles, cin, t, bn = w.shape
+    spec = _resample_spec(kind, t, layout.pad)
+    plan = _plan(a, w, layout, spec, tiles, "stream_resample")
+    c = n_tiles * bn
+    if counters.shape[0] < n_tiles:
+        raise ValueError(f"stream_resample: {counters.shape[0]} counters < {n_tiles} tiles")
+    whole = lambda x: pl.BlockSpec(x.shape, lambda j, s: (0,) * x.ndim)  # noqa: E731
+    bias = bias.reshape(1, c)
+    out = jax.ShapeDtypeStruct((dst.rows, c), out_dtype)
+    parts = _parts_shape(plan, w, spec)
+    kernel = functools.partial(
+        _resample_kernel, spec=spec, rows=plan.rows, per_split=plan.per_split,
+        bk=plan.tiles.bk, target=plan.tiles.split, moves=_moves(kind, layout, dst), dst=dst)
+    call = functools.partial(
+        pl.pallas_call, kernel, grid=(n_tiles, plan.tiles.split),
+        in_specs=[whole(a), pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0)),
+                  whole(bias), whole(counters)],
+        out_shape=(out, parts, jax.ShapeDtypeStruct(counters.shape, jnp.int32)),
+        out_specs=[whole(out), whole(parts), whole(counters)], input_output_aliases={3: 2})
+    out, _, counters = run_pallas(call, a, w, bias, counters, warps=plan.tiles.warps,
+                                  stages=plan.tiles.stages)
+    return out, counters

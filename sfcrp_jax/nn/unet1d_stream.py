@@ -1,14 +1,17 @@
 """``ConditionalUnet1D`` for small-batch inference on weight-streaming convolutions
-(``nn/stream_conv.py``): per conv block one Pallas kernel streams the pre-tiled weights and sums
-the taps (plus the residual 1x1 conv), one epilogue kernel adds the K-split partials and applies
-bias, GroupNorm, Mish, FiLM and the residual.
+(``nn/stream_conv.py``): one Pallas kernel per conv. It streams the conv's pre-tiled weights,
+sums the taps (plus the residual 1x1 conv) in registers, stores one float32 partial per K split,
+and the program that completes a GroupNorm unit adds the unit's partials and applies bias,
+GroupNorm, Mish, FiLM and the residual; the down- and up-sampling convs end with the bias and
+the resampled row layout instead.
 
-Against ``nn/unet1d_packed.py`` (same parameters, same function): no split-K reduction
-kernels and no tap tensor between the GEMM and its epilogue. Activations stay in the flat row
-layout (``stream_conv.RowLayout``) between blocks; the down- and up-sampling convs and the
-output projection are the packed path's (XLA GEMMs), on the same rows viewed as padded
-sequences. Meant for a policy deployed at batch 1 (``FCrPConfig.unet_infer = "stream"``); at
-large batch the weight reads amortise and the module path is faster.
+Against ``nn/unet1d_packed.py`` (same parameters, same function): one kernel per conv instead
+of a GEMM, its split-K reduction, an epilogue and (resampling) a slicing fusion, and no tap
+tensor. Activations stay in the flat row layout (``stream_conv.RowLayout``) between blocks;
+only the skip concatenations and the output projection (a few output channels) are XLA ops.
+Meant for a policy deployed at batch 1 (``FCrPConfig.unet_infer = "stream"``); at large batch
+the weight reads amortise and the module path is faster. With ``norm_impl = "xla"`` (or group
+sizes that are not powers of two) the taps kernels are followed by jnp epilogues.
 """
 from __future__ import annotations
 
@@ -16,10 +19,11 @@ import jax
 import jax.numpy as jnp
 
 from sfcrp_jax.nn.fused_norm import check_norm_impl, is_pow2
-from sfcrp_jax.nn.stream_conv import (RowLayout, counters_for, stream_conv, stream_epilogue,
-                                      stream_taps, tile_weights)
+from sfcrp_jax.nn.stream_conv import (RowLayout, counters_for, down_spec, resample_epilogue,
+                                      resampled, stream_conv, stream_epilogue, stream_resample,
+                                      stream_taps, tile_weights, up_spec)
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
-from sfcrp_jax.nn.unet1d_packed import down_conv, film_offsets, pack_unet, up_conv
+from sfcrp_jax.nn.unet1d_packed import film_offsets, pack_unet
 
 
 def pack_stream(params, unet: ConditionalUnet1D) -> dict:
@@ -65,10 +69,15 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
         res, res_b = (p1, c1["res_b"]) if has_res else (a, None)
         return conv(c2, hid, lay, res=res, res_bias=res_b)[0]
 
-    def resample(conv, p, a, lay):
-        y = conv(p, lay.to_padded(a), pad, dt)
-        new = RowLayout(b, y.shape[1] - 2 * pad, pad)
-        return new.to_flat(y[:, pad:pad + new.length]), new
+    def resample(kind, p, a, lay):
+        if fused:
+            out, counters[0] = stream_resample(a, p["w"], p["b"], lay, kind, counters[0],
+                                               out_dtype=dt)
+        else:
+            spec = (down_spec(pad) if kind == "down" else up_spec(p["w"].shape[2], pad))
+            parts = stream_taps(a, p["w"], lay, spec=spec)
+            out = resample_epilogue(parts, p["b"], lay, kind, out_dtype=dt)
+        return out, resampled(lay, kind)
 
     lay = RowLayout(b, h, pad)
     cin_w = packed["blocks"][0]["c1"]["w"].shape[1]  # the input channels, zero-padded
@@ -78,12 +87,12 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
         a = res_block(res_block(a, lay), lay)
         skips.append((a, lay))
         if i < n - 1:
-            a, lay = resample(down_conv, packed["down"][i], a, lay)
+            a, lay = resample("down", packed["down"][i], a, lay)
     a = res_block(res_block(a, lay), lay)
     for j, i in enumerate(reversed(range(1, n))):
         skip, _ = skips[i]
         a = res_block(res_block(jnp.concatenate([a, skip], axis=-1), lay), lay)
-        a, lay = resample(up_conv, packed["up"][j], a, lay)
+        a, lay = resample("up", packed["up"][j], a, lay)
     fin = packed["final"]
     a = conv(fin, a, lay)[0]
     seqs = lay.to_padded(a)[:, pad:pad + h]
