@@ -19,8 +19,9 @@ UNet's convolutions: lax conv, im2col + matmul or shifted per-tap products,
 FCrPConfig.conv_impl), --film pre inline (FiLM projections of all DDIM steps before the loop
 or inside each step, FCrPConfig.film_precompute),
 --norm xla pallas (GroupNorm-Mish-FiLM/residual by XLA or one Pallas kernel, .norm_impl),
---unet module packed (the sampler's UNet: the flax module or the packed inference path, one
-GEMM + one fused epilogue per conv block, .unet_infer; act only: packed rows run no train),
+--unet module packed stream (the sampler's UNet: the flax module, the packed inference path
+with one GEMM + one fused epilogue per conv block, or the weight-streaming path with one
+kernel per conv, nn/unet1d_stream.py; .unet_infer; act only: packed/stream rows run no train),
 --unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off all (XLA command buffers,
 i.e. CUDA graphs, as jit compiler_options: XLA's default set, none, or everything including
 the DDIM while loop); unroll and cmdbuf are act-only (train rows carry null). bf16 act rows
@@ -278,7 +279,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--norm", nargs="+", default=[FCrPConfig().norm_impl], choices=NORM_IMPLS,
                    help="UNet GroupNorm-Mish epilogues (FCrPConfig.norm_impl)")
     p.add_argument("--unet", nargs="+", default=[FCrPConfig().unet_infer], choices=UNET_INFERS,
-                   help="the sampler's UNet: flax module or packed inference path (act only)")
+                   help="the sampler's UNet: flax module, packed or streaming path (act only)")
     p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(COMMAND_BUFFERS),
                    help="XLA command buffers (CUDA graphs) of the act function")
     p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,

@@ -124,6 +124,22 @@ def test_stream_conv_is_taps_then_epilogue(res, groups, bn):
     assert cnt.shape == (2,) and not np.asarray(cnt).any()
 
 
+def test_stream_conv_reads_a_skip_connection_next_to_its_input():
+    r = np.random.default_rng(9)
+    lay = RowLayout(1, 4, 2)
+    a, skip = (lay.to_flat(jnp.asarray(r.normal(size=(1, 4, 32)), jnp.float32))
+               for _ in range(2))
+    w = tile_weights([jnp.asarray(r.normal(size=(6, 64, 16)), jnp.float32)], jnp.float32)
+    vecs = [jnp.asarray(r.normal(m, .3, 16), jnp.float32) for m in (0, 1, 0)]
+    tiles = Tiles(split=4, bk=16)  # splits 0-1 read a, 2-3 read skip
+    run = jax.jit(lambda *x, **kw: stream_conv(*x, *vecs, 2, lay, counters_for(16),
+                                               res_tap=True, tiles=tiles, **kw))
+    want = run(jnp.concatenate([a, skip], -1), w)
+    got = run(a, w, skip=skip)
+    for g, wnt in zip(got[:2], want[:2]):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(wnt), rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("kind,taps", [("down", 3), ("up", 4)])
 def test_resampling_convs_are_the_packed_paths(kind, taps):
     """Down (stride-2 reads) and up (phases stored interleaved) against the packed path's

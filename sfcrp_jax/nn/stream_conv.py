@@ -162,17 +162,27 @@ def up_spec(kt: int, pad: int) -> ConvSpec:
     return ConvSpec(tuple(shifts), tuple(slots))
 
 
-def _tap_sums(a_ref, w_ref, s0, spec: ConvSpec, rows, per_split, bk, bn):
+def _tap_sums(a_ref, w_ref, s0, spec: ConvSpec, rows, per_split, bk, bn, skip_ref=None):
     """Per slot (rows, bn) float32: sum over the taps and input channels [s0, s0 +
-    per_split) of a[stride * r + shift] @ W[tap], read bk channels at a time."""
+    per_split) of a[stride * r + shift] @ W[tap], read bk channels at a time. With
+    ``skip_ref`` the input is [a, skip] along channels (the UNet's skip connections, never
+    concatenated in memory): both are read in bounds and the right one kept."""
     from jax.experimental import pallas as pl
+
+    c1 = a_ref.shape[1]
+
+    def read(r, c0):
+        if skip_ref is None:
+            return a_ref[r, pl.ds(c0, bk)]
+        x = a_ref[r, pl.ds(jnp.minimum(c0, c1 - bk), bk)]
+        return jnp.where(c0 < c1, x, skip_ref[r, pl.ds(jnp.maximum(c0 - c1, 0), bk)])
 
     def body(i, accs):
         c0 = s0 + i * bk
         accs = list(accs)
         for t, (shift, slot) in enumerate(zip(spec.shifts, spec.slots)):
             r = pl.ds(shift, rows) if spec.stride == 1 else pl.ds(shift, rows, spec.stride)
-            accs[slot] += jnp.dot(a_ref[r, pl.ds(c0, bk)], w_ref[0, pl.ds(c0, bk), t, :],
+            accs[slot] += jnp.dot(read(r, c0), w_ref[0, pl.ds(c0, bk), t, :],
                                   preferred_element_type=jnp.float32)
         return tuple(accs)
 
@@ -322,13 +332,14 @@ def _zero_borders(o_ref, layout: RowLayout, cols, width: int):
 
 
 def _conv_kernel(*refs, spec, rows, per_split, bk, groups_per_unit, cg, target, layout,
-                 channels, film_offset, res_kind, res_bias):
+                 channels, film_offset, res_kind, res_bias, skip):
     """Taps of one (output tile, K split), stored as a partial; the program that completes
     an epilogue unit (a group, or the groups of one tile) then runs its epilogue."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
     refs = list(refs)
+    skip_ref = refs.pop(1) if skip else None
     a_ref, w_ref, b_ref, s_ref, g_ref = refs[:5]
     f_ref = refs.pop(5) if film_offset is not None else None
     r_ref = refs.pop(5) if res_kind is not None else None
@@ -336,7 +347,7 @@ def _conv_kernel(*refs, spec, rows, per_split, bk, groups_per_unit, cg, target, 
     _, o_ref, p_ref, c_ref = refs[5:]  # counters in (aliased to c_ref), out, partials
     bn = w_ref.shape[-1]
     j, s = pl.program_id(0), pl.program_id(1)
-    accs = _tap_sums(a_ref, w_ref, s * per_split, spec, rows, per_split, bk, bn)
+    accs = _tap_sums(a_ref, w_ref, s * per_split, spec, rows, per_split, bk, bn, skip_ref)
     for slot, acc in enumerate(accs):
         p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
     unit = j * bn // (groups_per_unit * cg)
@@ -386,7 +397,8 @@ def counters_for(channels: int) -> jax.Array:
 
 def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counters,
                 film=None, film_offset: int = 0, res=None, res_bias=None,
-                res_tap: bool = False, out_dtype=jnp.float32, tiles: Tiles | None = None):
+                res_tap: bool = False, out_dtype=jnp.float32, tiles: Tiles | None = None,
+                skip=None):
     """One conv block in one kernel: ``stream_taps`` then ``stream_epilogue``. Every program
     stores its partial and bumps the counter of its epilogue unit (a GroupNorm group, or the
     groups of one output tile); the program that completes a unit runs its epilogue from all
@@ -394,12 +406,18 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
 
     Returns (out (layout.rows, C) in ``out_dtype``, the partials (S, out_rows, 1 + res_tap,
     C) float32 (slot 1: the residual 1x1 conv, for the block's second conv), counters).
-    Arguments as ``stream_taps`` and ``stream_epilogue``; counters from ``counters_for``.
+    Arguments as ``stream_taps`` and ``stream_epilogue``; counters from ``counters_for``;
+    skip (layout.rows, C2) or None: the input is [a, skip] along channels.
     """
     from jax.experimental import pallas as pl
 
     spec = conv_spec(2 * layout.pad + 1, res_tap)
-    plan = _plan(a, w, layout, spec, tiles, "stream_conv")
+    whole_in = a if skip is None else jax.ShapeDtypeStruct(
+        (a.shape[0], a.shape[1] + skip.shape[1]), a.dtype)
+    plan = _plan(whole_in, w, layout, spec, tiles, "stream_conv")
+    if skip is not None and (skip.shape[0] != a.shape[0] or a.shape[1] % plan.tiles.bk):
+        raise ValueError(f"stream_conv: skip {skip.shape} next to activations {a.shape} "
+                         f"read {plan.tiles.bk} channels at a time")
     n_tiles, cin, t, bn = w.shape
     c = n_tiles * bn
     _check_epilogue("stream_conv", c, groups, film, film_offset)
@@ -411,10 +429,11 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
         raise ValueError(f"stream_conv: {counters.shape[0]} counters < {c // unit} units")
     whole = lambda x: pl.BlockSpec(x.shape, lambda j, s: (0,) * x.ndim)  # noqa: E731
     vecs = [v.reshape(1, c) for v in (bias, scale, gbias)]
-    args = [a, w, *vecs] + [x for x in (film, res) if x is not None]
+    args = [a] + ([skip] if skip is not None else []) + [w, *vecs]
+    args += [x for x in (film, res) if x is not None]
     args += [res_bias.reshape(1, c)] if res_bias is not None else []
-    specs = [whole(a), pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0))]
-    specs += [whole(x) for x in args[2:]] + [whole(counters)]
+    w_spec = pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0))
+    specs = [w_spec if x is w else whole(x) for x in args] + [whole(counters)]
     parts = _parts_shape(plan, w, spec)
     out = jax.ShapeDtypeStruct((layout.rows, c), out_dtype)
     kernel = functools.partial(
@@ -423,7 +442,7 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
         target=plan.tiles.split * (unit // bn), layout=layout, channels=c,
         film_offset=None if film is None else film_offset,
         res_kind=None if res is None else ("parts" if res.ndim == 4 else "act"),
-        res_bias=res_bias is not None)
+        res_bias=res_bias is not None, skip=skip is not None)
     call = functools.partial(
         pl.pallas_call, kernel, grid=(n_tiles, plan.tiles.split), in_specs=specs,
         out_shape=(out, parts, jax.ShapeDtypeStruct(counters.shape, jnp.int32)),

@@ -7,8 +7,9 @@ the resampled row layout instead.
 
 Against ``nn/unet1d_packed.py`` (same parameters, same function): one kernel per conv instead
 of a GEMM, its split-K reduction, an epilogue and (resampling) a slicing fusion, and no tap
-tensor. Activations stay in the flat row layout (``stream_conv.RowLayout``) between blocks;
-only the skip concatenations and the output projection (a few output channels) are XLA ops.
+tensor, and the skip connections are read next to the activations, not concatenated.
+Activations stay in the flat row layout (``stream_conv.RowLayout``) between blocks; only the
+output projection (a few output channels) is an XLA GEMM.
 Meant for a policy deployed at batch 1 (``FCrPConfig.unet_infer = "stream"``); at large batch
 the weight reads amortise and the module path is faster. With ``norm_impl = "xla"`` (or group
 sizes that are not powers of two) the taps kernels are followed by jnp epilogues.
@@ -61,11 +62,14 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
         parts = stream_taps(a, p["w"], lay, res_tap)
         return stream_epilogue(parts, *vecs, groups, lay, out_dtype=dt, **kw), parts
 
-    def res_block(a, lay):
+    def res_block(a, lay, skip=None):
         blk, film_offset = next(step)
         c1, c2 = blk["c1"], blk["c2"]
         has_res = "res_b" in c1
-        hid, p1 = conv(c1, a, lay, has_res, film=film_all, film_offset=film_offset)
+        if skip is not None and not (fused and has_res):  # identity residual: [a, skip]
+            a, skip = jnp.concatenate([a, skip], axis=-1), None
+        kw = dict(skip=skip) if skip is not None else {}
+        hid, p1 = conv(c1, a, lay, has_res, film=film_all, film_offset=film_offset, **kw)
         res, res_b = (p1, c1["res_b"]) if has_res else (a, None)
         return conv(c2, hid, lay, res=res, res_bias=res_b)[0]
 
@@ -91,7 +95,7 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
     a = res_block(res_block(a, lay), lay)
     for j, i in enumerate(reversed(range(1, n))):
         skip, _ = skips[i]
-        a = res_block(res_block(jnp.concatenate([a, skip], axis=-1), lay), lay)
+        a = res_block(res_block(a, lay, skip), lay)
         a, lay = resample("up", packed["up"][j], a, lay)
     fin = packed["final"]
     a = conv(fin, a, lay)[0]
