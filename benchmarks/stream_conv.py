@@ -100,7 +100,7 @@ def main() -> None:
             row("xla", lambda ws: [_gemm(xp, w, t, dt) for w in ws], taps)
             results = []
             tiled = {}
-            d = default_tiles(cin, cout)
+            d = default_tiles(cin, cout, t, jnp.dtype(dt).itemsize)
             for bn, tiles in [(tile_cols(cout), d)] + sweep(cin, cout, args.small):
                 if time.perf_counter() - t_start > args.budget_s:
                     emit(**base, variant="stream", stopped="budget")

@@ -48,7 +48,7 @@ def test_stream_taps_is_the_shifted_tap_sum(b, length, res_tap, tiles):
     w = tile_weights([jnp.asarray(kernels)], jnp.float32, bn=16)
     assert w.shape == (cout // 16, cin, k + res_tap, 16)
     parts = np.asarray(jax.jit(lambda a_, w_: stream_taps(a_, w_, lay, res_tap, tiles))(a, w))
-    split = (tiles or default_tiles(cin, cout)).split
+    split = (tiles or default_tiles(cin, cout, k + res_tap, 4)).split
     assert parts.shape == (split, lay.out_rows, 1 + res_tap, cout)
     total = parts.sum(0)
     xp = np.pad(x, ((0, 0), (2, 2), (0, 0)))

@@ -84,7 +84,7 @@ class Tiles:
     split: int
     bk: int
     warps: int = 4
-    stages: int = 3
+    stages: int = 2
 
 
 TARGET_PROGRAMS = 256  # ~2 per SM of an H100 (132 SMs): enough weight bytes in flight
@@ -95,12 +95,16 @@ def tile_cols(cout: int) -> int:
     return min(cout, 32)
 
 
-def default_tiles(cin: int, cout: int) -> Tiles:
+STAGE_BYTES = 32 * 1024  # weights per pipeline stage: 2 stages leave room for 2+ programs/SM
+
+
+def default_tiles(cin: int, cout: int, taps: int = 5, itemsize: int = 2) -> Tiles:
     """A split of Cin giving ~TARGET_PROGRAMS programs, at most 8 partials for the
-    epilogue to add, and >= 16 channels per read."""
-    n_tiles = cout // tile_cols(cout)
-    split = min(8, max(1, cin // MIN_DOT), next_pow2(-(-TARGET_PROGRAMS // n_tiles)))
-    return Tiles(split=split, bk=min(64, cin // split))
+    epilogue to add, >= 16 channels per read and <= STAGE_BYTES of weights per stage."""
+    bn = tile_cols(cout)
+    split = min(8, max(1, cin // MIN_DOT), next_pow2(-(-TARGET_PROGRAMS // (cout // bn))))
+    fit = 1 << (STAGE_BYTES // (taps * bn * itemsize)).bit_length() - 1
+    return Tiles(split=split, bk=max(MIN_DOT, min(64, cin // split, fit)), stages=2)
 
 
 def tile_weights(kernels, dtype, bn: int | None = None) -> jax.Array:
@@ -215,7 +219,7 @@ def _plan(a, w, layout: RowLayout, spec: ConvSpec, tiles: Tiles | None, who: str
         raise ValueError(f"{who}: {t} weight taps for {spec}")
     if max(spec.shifts) > 2 * layout.pad:
         raise ValueError(f"{who}: {spec} reads beyond padding {layout.pad}")
-    tiles = tiles or default_tiles(cin, n_tiles * bn)
+    tiles = tiles or default_tiles(cin, n_tiles * bn, t, jnp.dtype(w.dtype).itemsize)
     per_split = cin // tiles.split
     if cin % tiles.split or per_split % tiles.bk or not is_pow2(tiles.bk) or tiles.bk < MIN_DOT:
         raise ValueError(f"{who}: {tiles} does not tile {cin} input channels")
