@@ -6,6 +6,8 @@ changes width, L rows per sequence) it times ``n`` calls in one jitted function 
 different weight copies (together > 4x the L2 cache, so every call reads HBM), for
   xla     the packed path's GEMM (``nn/unet1d_packed._gemm``: a Triton/cuBLAS GEMM chosen by
           XLA's autotuner, split-K reduction included; taps written in the compute dtype);
+  xla+epilogue   that GEMM and the packed path's Pallas epilogue: a whole conv block;
+  stream_conv    the same block as one ``stream_conv`` kernel (default tiling);
   stream  ``stream_taps`` at every tiling of a sweep (bn output channels per program, split,
           bk, Triton stages and warps): phase 1 sweeps (bn, split, bk), phase 2 the stages and
           warps of the two best.
@@ -30,8 +32,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import emit, time_fn  # noqa: E402
 
-from sfcrp_jax.nn.stream_conv import (RowLayout, Tiles, default_tiles, stream_taps,  # noqa: E402
-                                      tile_cols, tile_weights)
+from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue  # noqa: E402
+from sfcrp_jax.nn.stream_conv import (RowLayout, Tiles, counters_for, default_tiles,  # noqa: E402
+                                      stream_conv, stream_taps, tile_cols, tile_weights)
 from sfcrp_jax.nn.unet1d_packed import _gemm, _taps  # noqa: E402
 
 K = 5
@@ -80,8 +83,8 @@ def main() -> None:
             t = K + res
             lay = RowLayout(1, length, K // 2)
             n = copies(cin, cout, t, jnp.dtype(dt).itemsize, args.small)
-            kernels = [jnp.asarray(0.02 * r.standard_normal((n, t, cin, cout), np.float32), dt)[i]
-                       for i in range(n)]
+            w_all = 0.02 * r.standard_normal((n, t, cin, cout), np.float32)
+            kernels = [jnp.asarray(w_all[i], dt) for i in range(n)]
             a = jnp.asarray(r.normal(size=(lay.rows, cin)), dt)
             xp = lay.to_padded(a)
             w_bytes = cin * cout * t * jnp.dtype(dt).itemsize
@@ -98,9 +101,25 @@ def main() -> None:
 
             taps = [_taps(w, dtype=dt) for w in kernels]
             row("xla", lambda ws: [_gemm(xp, w, t, dt) for w in ws], taps)
+            vecs = [jnp.full((cout,), v, jnp.float32) for v in (0.0, 1.0, 0.0)]
+            # the whole conv block: GEMM + the packed path's Pallas epilogue (GroupNorm 8)
+            row("xla+epilogue", lambda ws: [conv_block_epilogue(
+                "pallas", _gemm(xp, w, t, dt), K, *vecs, 8, K // 2, out_dtype=dt) for w in ws],
+                taps)
+
+            def fused(ws):  # the same block as one stream_conv kernel, counters threaded
+                outs, cnt = [], counters_for(cout)
+                for w in ws:
+                    out, _, cnt = stream_conv(a, w, *vecs, 8, lay, cnt, res_tap=res,
+                                              out_dtype=dt)
+                    outs.append(out)
+                return outs
             results = []
             tiled = {}
             d = default_tiles(cin, cout, t, jnp.dtype(dt).itemsize)
+            tiled[tile_cols(cout)] = [tile_weights([w], dt) for w in kernels]
+            row("stream_conv", fused, tiled[tile_cols(cout)], bn=tile_cols(cout),
+                split=d.split, bk=d.bk, stages=d.stages, warps=d.warps)
             for bn, tiles in [(tile_cols(cout), d)] + sweep(cin, cout, args.small):
                 if time.perf_counter() - t_start > args.budget_s:
                     emit(**base, variant="stream", stopped="budget")
