@@ -1,27 +1,21 @@
 """The weight-streaming conv path (``nn/stream_conv.py``, ``nn/unet1d_stream.py``): numpy
-references for the taps kernel and its epilogue, the flax UNet, the sampler, the CUDA lowering.
+references for the taps kernel and its epilogue, the flax UNet, the CUDA lowering (the sampler:
+``test_unet_packed.py``).
 Off the GPU the Pallas kernels run in Pallas' interpreter."""
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from lowering import TRITON, lowered_text
+from lowering import TRITON
 
-from sfcrp_jax import diffusion
-from sfcrp_jax.config import DiffusionConfig
-from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.nn.stream_conv import (RowLayout, Tiles, counters_for, default_tiles, down_spec,
                                       resample_epilogue, resampled, stream_conv,
                                       stream_epilogue, stream_resample, stream_taps,
                                       tile_weights, up_spec)
-from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 from sfcrp_jax.nn.unet1d_packed import _taps, down_conv, up_conv
 from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
-from sfcrp_jax.policy import inference_params, sample_actions
-from test_fcrp import TINY, _obs, random_params
-from test_unet_packed import numpy_epilogue
+from test_fcrp import random_params
+from test_unet_packed import _unet, lowered_unet, numpy_epilogue
 
 
 def test_row_layout_reads_every_shift_in_bounds():
@@ -170,11 +164,6 @@ def test_resampling_convs_are_the_packed_paths(kind, taps):
     assert not np.asarray(cnt).any()
 
 
-def _unet(dims, norm_impl, dtype=jnp.float32):
-    return ConditionalUnet1D(4, dims, n_groups=4, step_embed_dim=8, dtype=dtype,
-                             conv_impl="matmul", norm_impl=norm_impl)
-
-
 @pytest.mark.parametrize("norm_impl,dims,horizon,b", [
     ("pallas", (16, 32), 12, 2), ("xla", (16, 32, 64), 16, 1)])
 def test_stream_unet_is_the_flax_unet(norm_impl, dims, horizon, b):
@@ -193,39 +182,13 @@ def test_stream_unet_is_the_flax_unet(norm_impl, dims, horizon, b):
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
 
 
-def test_stream_sampler_gives_the_module_actions():
-    """The sampler vmaps the UNet over observations: each runs its own fused kernels."""
-    model = FCrPNet(TINY)
-    x, t = jnp.zeros((2, TINY.horizon, 4)), jnp.array([3, 70])
-    params = random_params(model, x, t, _obs())
-    dcfg = DiffusionConfig(num_inference_steps=2)
-    sched, key = diffusion.schedule_from_config(dcfg), jax.random.key(4)
-    acts = {}
-    for infer in ["module", "stream"]:
-        cfg = dataclasses.replace(TINY, unet_infer=infer, norm_impl="pallas")
-        p = inference_params(params, cfg)
-        if infer == "stream":
-            assert "unet_stream" in p and inference_params(p, cfg) is p
-        m = FCrPNet(cfg)
-        acts[infer] = np.asarray(jax.jit(
-            lambda p, o: sample_actions(p, m, o, key, sched, dcfg))(p, _obs()))
-    np.testing.assert_allclose(acts["stream"], acts["module"], rtol=1e-5, atol=1e-5)
-
-
 def test_lowered_for_cuda_one_triton_kernel_per_conv_block():
-    dims = (16, 32, 64)
-    u = _unet(dims, "pallas", jnp.bfloat16)
-    x, t, g = jnp.zeros((1, 16, 5)), jnp.array([3]), jnp.zeros((1, 12))
-    params = jax.eval_shape(u.init, jax.random.key(0), x, t, g)["params"]
-    packed = jax.eval_shape(lambda p: pack_stream(p, u), params)
-    films = jax.eval_shape(lambda p: u.apply({"params": p}, None, t, g), params)
-    fn = lambda pk, f: apply_stream(pk, u, x, f)  # noqa: E731
-    cuda = lowered_text(fn, packed, films, platform="cuda")
+    u, cuda, cpu = lowered_unet(pack_stream, apply_stream)
     conv_blocks = 2 * len(u.block_features()) + 1
     # one kernel per conv block (taps + epilogue) and per down- and up-sampling conv
-    assert cuda.count(f"custom_call @{TRITON}") == conv_blocks + 2 * (len(dims) - 1)
+    assert cuda.count(f"custom_call @{TRITON}") == conv_blocks + 2 * (len(u.down_dims) - 1)
     assert cuda.count("stablehlo.dot_general") == 1  # the output projection
-    assert TRITON not in lowered_text(fn, packed, films, platform="cpu")
+    assert TRITON not in cpu
 
 
 def test_bad_inputs_are_clear_errors():

@@ -136,37 +136,48 @@ def test_bf16_packed_is_as_accurate_as_the_bf16_module(norm_impl):
     assert out_dtypes[-1] == jnp.float32
 
 
-def test_packed_sampler_gives_the_module_actions_and_packs_once():
+def test_repacked_samplers_give_the_module_actions_and_pack_once():
+    """packed (FiLMs precomputed or not) and stream (``nn/unet1d_stream``: the sampler vmaps
+    its fused kernels over the observations) against the module."""
     model = FCrPNet(TINY)
     x, t = jnp.zeros((2, TINY.horizon, 4)), jnp.array([3, 70])
     params = random_params(model, x, t, _obs())
     dcfg = DiffusionConfig(num_inference_steps=3)
     sched, key = diffusion.schedule_from_config(dcfg), jax.random.key(4)
     acts = {}
-    for infer, pre in [("module", True), ("packed", True), ("packed", False)]:
-        cfg = dataclasses.replace(TINY, unet_infer=infer, film_precompute=pre)
+    runs = [("module", True), ("packed", True), ("packed", False), ("stream", True)]
+    for infer, pre in runs:
+        cfg = dataclasses.replace(TINY, unet_infer=infer, film_precompute=pre,
+                                  norm_impl="pallas" if infer == "stream" else "xla")
         p = inference_params(params, cfg)
-        if infer == "packed":
-            assert inference_params(p, cfg) is p  # packed params pass through
+        if infer != "module":
+            assert f"unet_{infer}" in p and inference_params(p, cfg) is p  # packed once
             kept = {jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_leaves_with_path(
                 p["unet"])}
             assert kept and all("Dense_" in k for k in kept)  # only what the FiLMs read
         m = FCrPNet(cfg)
         acts[infer, pre] = np.asarray(jax.jit(
             lambda p, o: sample_actions(p, m, o, key, sched, dcfg))(p, _obs()))
-    for k in [("packed", True), ("packed", False)]:
+    for k in runs[1:]:
         np.testing.assert_allclose(acts[k], acts["module", True], rtol=1e-5, atol=1e-5)
 
 
-def test_lowered_for_cuda_one_gemm_and_one_triton_epilogue_per_conv_block():
-    dims = (16, 32, 64)
+def lowered_unet(pack, apply, dims=(16, 32, 64)):
+    """(the bf16 Pallas UNet of ``dims``, its batch-1 evaluation on weights repacked by
+    ``pack`` and run by ``apply`` lowered for CUDA, and for CPU), as StableHLO texts."""
     u = _unet(dims, "pallas", jnp.bfloat16)
     x, t, g = jnp.zeros((1, 16, 5)), jnp.array([3]), jnp.zeros((1, 12))
     params = jax.eval_shape(u.init, jax.random.key(0), x, t, g)["params"]
-    packed = jax.eval_shape(lambda p: pack_unet(p, u), params)
+    packed = jax.eval_shape(lambda p: pack(p, u), params)
     films = jax.eval_shape(lambda p: u.apply({"params": p}, None, t, g), params)
-    fn = lambda pk, f: apply_packed(pk, u, x, f)  # noqa: E731
-    cuda = lowered_text(fn, packed, films, platform="cuda")
+    fn = lambda pk, f: apply(pk, u, x, f)  # noqa: E731
+    return (u, lowered_text(fn, packed, films, platform="cuda"),
+            lowered_text(fn, packed, films, platform="cpu"))
+
+
+def test_lowered_for_cuda_one_gemm_and_one_triton_epilogue_per_conv_block():
+    u, cuda, cpu = lowered_unet(pack_unet, apply_packed)
+    dims = u.down_dims
     conv_blocks = 2 * len(u.block_features()) + 1
     assert cuda.count(f"custom_call @{TRITON}") == conv_blocks
     # GEMMs: conv blocks + down- and up-sampling + the output projection; no im2col concat
@@ -174,7 +185,7 @@ def test_lowered_for_cuda_one_gemm_and_one_triton_epilogue_per_conv_block():
     assert cuda.count("stablehlo.dot_general") == conv_blocks + 2 * (n - 1) + 1
     # the skip connections, the up-samplings' phase interleave and the FiLMs side by side
     assert cuda.count("stablehlo.concatenate") == 2 * (n - 1) + 1
-    assert TRITON not in lowered_text(fn, packed, films, platform="cpu")
+    assert TRITON not in cpu
 
 
 def test_bad_settings_are_clear_errors():
