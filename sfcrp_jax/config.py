@@ -165,9 +165,11 @@ class FCrPConfig:
     command_buffers: str = "xla"
     # the UNet inside the sampler: "module" (the flax module, conv_impl / norm_impl) | "packed"
     # (nn/unet1d_packed.py: weights repacked once by policy.inference_params, one GEMM + one
-    # fused epilogue per conv block; norm_impl picks the epilogue). Training always uses the
-    # module; same params and actions either way. H100, DP3 dims, bf16: packed 4.6 vs 6.2 ms at
-    # batch 1 (set it, with norm_impl=pallas, for a deployed policy), 20.7 vs 17.3 ms at 256
+    # fused epilogue per conv block; norm_impl picks the epilogue) | "stream" (nn/unet1d_stream
+    # .py: weights tiled once, one weight-streaming Pallas kernel per conv, epilogue included
+    # with norm_impl=pallas; for small batches). Training always uses the module; same params
+    # and actions either way. H100, DP3 dims, bf16: packed 4.6 vs 6.2 ms at batch 1, 20.7 vs
+    # 17.3 ms at 256 (benchmarks/README.md, "FCrP")
     unet_infer: str = "module"
 
 
