@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from lowering import TRITON
 
-from sfcrp_jax.nn.stream_conv import (RowLayout, Tiles, counters_for, default_tiles, down_spec,
-                                      resample_epilogue, resampled, stream_conv,
-                                      stream_epilogue, stream_resample, stream_taps,
-                                      tile_weights, up_spec)
+from sfcrp_jax.nn.stream_conv import (STAGE_BYTES, RowLayout, Tiles, counters_for,
+                                      default_tiles, down_spec, resample_epilogue, resampled,
+                                      stream_conv, stream_epilogue, stream_resample,
+                                      stream_taps, tile_cols, tile_weights, up_spec)
 from sfcrp_jax.nn.unet1d_packed import _taps, down_conv, up_conv
 from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
 from test_fcrp import random_params
@@ -28,6 +28,17 @@ def test_row_layout_reads_every_shift_in_bounds():
         flat = np.asarray(lay.to_flat(jnp.asarray(x)))
         assert flat.shape == (lay.rows, 3) and not flat[b * lay.seq:].any()
         np.testing.assert_array_equal(np.asarray(lay.to_padded(flat))[:, pad:pad + length], x)
+
+
+def test_default_tiles_fill_the_gpu_within_the_stage_budget():
+    for cin, cout, taps in [(512, 512, 5), (1024, 2048, 6), (2048, 2048, 5), (4096, 1024, 6)]:
+        bn = tile_cols(cout)
+        for itemsize in (2, 4):
+            tl = default_tiles(cin, cout, taps, itemsize)
+            assert 128 <= tl.split * cout // bn <= 512  # ~2 programs per H100 SM
+            assert cin % (tl.split * tl.bk) == 0 and tl.bk >= 16
+            assert tl.bk * taps * bn * itemsize <= STAGE_BYTES and tl.split <= 8
+    assert default_tiles(16, 512, 6).split == 1  # the first block's few input channels
 
 
 @pytest.mark.parametrize("b,length,res_tap,tiles", [
