@@ -1,25 +1,27 @@
-"""Weight-streaming convolution for the UNet at small batch (``nn/unet1d_stream.py``): one
-Pallas kernel computes a conv block's K shifted taps (and its residual 1x1 conv) straight from
-the padded activations, and one epilogue kernel sums them, normalises and writes the next
-padded input.
+"""Weight-streaming convolutions for the UNet at small batch (``nn/unet1d_stream.py``): one
+Pallas kernel per conv computes its shifted taps (and a residual 1x1 conv) straight from the
+padded activations and ends with the conv block's epilogue.
 
 Why: at batch 1 a conv is a read of its weights (a 2048 -> 2048, K = 5 conv: 42 MB in bf16
 against 16 rows of activations). XLA runs the packed path's GEMM (``nn/unet1d_packed.py``) as
-a split-K Triton GEMM plus a reduction kernel and stores a tap tensor T times the output; here
-each program streams one contiguous slab of pre-tiled weights, sums its taps' products in
-registers and writes one float32 partial of the conv output per K split, which the epilogue
-adds up (no reduction kernel, no tap tensor, deterministic).
+a split-K Triton GEMM, a reduction kernel and a separate epilogue, with a tap tensor T times
+the output in between; here each program streams one contiguous slab of pre-tiled weights
+(``tile_weights``), sums its taps' products in registers and stores one float32 partial of the
+conv output per K split. ``stream_conv``: each program then bumps an atomic counter of its
+epilogue unit (a GroupNorm group, or the groups of one output tile) and the program that
+completes the unit adds the unit's partials in a fixed order (deterministic), applies bias,
+GroupNorm, Mish, FiLM and the residual and writes the next conv's input; ``stream_resample``
+does the same for the down- / up-sampling convs (bias, then the resampled rows).
+``stream_taps`` + ``stream_epilogue`` (jnp) are the two-step form.
 
-Layout ("flat"): the activations of B sequences of length L, zero-padded by p = K // 2 each
-side, are rows b * (L + 2p) + r of one (R, C) array, with zero slack rows after the last
-sequence so that every program reads ``rows`` (a power of two >= 16: Triton's dot) rows at
-each shift in bounds (``flat_rows``). Output row r of a stride-1 conv is
-sum_k a[r + k] @ W[k]; rows r = b * (L + 2p) + l, l < L, are sequence b's outputs, the others
-are never read.
+Layout ("flat", ``RowLayout``): the activations of B sequences of length L, zero-padded by
+p = K // 2 each side, are rows b * (L + 2p) + r of one (R, C) array, with zero slack rows after
+the last sequence so that every program reads its rows (a power of two >= 16: Triton's dot) at
+each shift, and at stride 2, in bounds. Output row r of a stride-1 conv is sum_k a[r + k] @
+W[k]; rows r = b * (L + 2p) + l, l < L, are sequence b's outputs, the others are never read.
 
-``stream_taps`` lowers for CUDA to a Triton kernel (``fused_norm.run_pallas``) and runs in
-Pallas' interpreter elsewhere (tests); ``stream_epilogue`` has a jnp twin for group sizes that
-are not a power of two.
+The kernels lower for CUDA to Triton (``fused_norm.run_pallas``) and run in Pallas'
+interpreter elsewhere (tests).
 """
 from __future__ import annotations
 
