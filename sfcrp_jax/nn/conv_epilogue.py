@@ -25,7 +25,7 @@ from sfcrp_jax.nn.fused_norm import (EPS, check_norm_impl, group_norm_mish_jnp, 
                                      run_pallas)
 
 
-def _film(film, offset: int, c: int):
+def film_mul_add(film, offset: int, c: int):
     """The FiLM (mul, add) of a block from the concatenated projections, (B, 1, C) float32."""
     if film is None:
         return jnp.ones((1, 1, c), jnp.float32), jnp.zeros((1, 1, c), jnp.float32)
@@ -37,7 +37,7 @@ def _epilogue_jnp(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offs
                   res_tap, res_bias, out_dtype):
     length, c = taps.shape[1] - 2 * pad, taps.shape[-1]
     y = sum(taps[:, k:k + length, k].astype(jnp.float32) for k in range(n_taps)) + bias
-    mul, add = _film(film, film_offset, c)
+    mul, add = film_mul_add(film, film_offset, c)
     h = group_norm_mish_jnp(y, scale.reshape(1, c), gbias.reshape(1, c), groups, mul, add)
     if res is not None:
         h = h + res[:, pad:pad + length, res_tap].astype(jnp.float32)

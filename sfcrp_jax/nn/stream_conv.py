@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from sfcrp_jax.nn.conv1d import conv_transpose_padding
-from sfcrp_jax.nn.conv_epilogue import pow2_chunks
+from sfcrp_jax.nn.conv_epilogue import film_mul_add, pow2_chunks
 from sfcrp_jax.nn.fused_norm import EPS, group_norm_mish_jnp, is_pow2, mish, run_pallas
 
 MIN_DOT = 16  # Triton's smallest dot operand side
@@ -259,13 +259,6 @@ def stream_taps(a, w, layout: RowLayout, res_tap: bool = False, tiles: Tiles | N
     return run_pallas(call, a, w, warps=plan.tiles.warps, stages=plan.tiles.stages)
 
 
-def _film(film, offset, c, b):
-    if film is None:
-        return jnp.ones((b, 1, c), jnp.float32), jnp.zeros((b, 1, c), jnp.float32)
-    f = film[:, None, offset:offset + 2 * c].astype(jnp.float32)
-    return f[..., :c], f[..., c:]
-
-
 def _epilogue_jnp(parts, bias, scale, gbias, groups, layout, film, film_offset, res,
                   res_bias, out_dtype):
     b, length, pad, c = layout.batch, layout.length, layout.pad, parts.shape[-1]
@@ -276,7 +269,7 @@ def _epilogue_jnp(parts, bias, scale, gbias, groups, layout, film, film_offset, 
 
     total = parts.sum(0)
     y = seqs(total[:, 0], 0) + bias
-    mul, add = _film(film, film_offset, c, b)
+    mul, add = film_mul_add(film, film_offset, c)
     h = group_norm_mish_jnp(y, scale.reshape(1, c), gbias.reshape(1, c), groups, mul, add)
     if res is not None:
         h = h + (seqs(res.sum(0)[:, 1], 0) if res.ndim == 4
