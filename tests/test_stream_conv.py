@@ -9,9 +9,9 @@ import pytest
 from lowering import TRITON
 
 from sfcrp_jax.nn.stream_conv import (STAGE_BYTES, RowLayout, Tiles, counters_for,
-                                      default_tiles, down_spec, resample_epilogue, resampled,
-                                      stream_conv, stream_epilogue, stream_resample,
-                                      stream_taps, tile_cols, tile_weights, up_spec)
+                                      default_tiles, down_spec, resample_epilogue, resample_spec,
+                                      resampled, stream_conv, stream_epilogue, stream_resample,
+                                      stream_taps, tile_cols, tile_weights)
 from sfcrp_jax.nn.unet1d_packed import _taps, down_conv, up_conv
 from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
 from test_fcrp import random_params
@@ -160,7 +160,7 @@ def test_resampling_convs_are_the_packed_paths(kind, taps):
     want = conv(dict(w=_taps(kernel, dtype=jnp.float32), b=bias), xp, pad, jnp.float32)
     dst = resampled(lay, kind)
     w = tile_weights([kernel], jnp.float32, bn=16)
-    spec = down_spec(pad) if kind == "down" else up_spec(taps, pad)
+    spec = resample_spec(kind, taps, pad)
     tiles = Tiles(split=2, bk=16)
     two = resample_epilogue(stream_taps(lay.to_flat(x), w, lay, tiles=tiles, spec=spec), bias,
                             lay, kind)

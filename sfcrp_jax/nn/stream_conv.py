@@ -362,6 +362,13 @@ def _conv_kernel(*refs, spec, rows, per_split, bk, groups_per_unit, cg, target, 
         c_ref[pl.ds(unit, 1)] = jnp.zeros((1,), jnp.int32)  # ready for the next conv
 
 
+def _whole(x):
+    """The BlockSpec giving every program the whole array (the kernels index it themselves)."""
+    from jax.experimental import pallas as pl
+
+    return pl.BlockSpec(x.shape, lambda j, s: (0,) * x.ndim)
+
+
 def _check_epilogue(who, c, groups, film, film_offset):
     if c % groups:
         raise ValueError(f"{who}: {c} channels not divisible by {groups} groups")
@@ -426,13 +433,12 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
     unit = max(bn, cg)
     if counters.shape[0] < c // unit:
         raise ValueError(f"stream_conv: {counters.shape[0]} counters < {c // unit} units")
-    whole = lambda x: pl.BlockSpec(x.shape, lambda j, s: (0,) * x.ndim)  # noqa: E731
     vecs = [v.reshape(1, c) for v in (bias, scale, gbias)]
     args = [a] + ([skip] if skip is not None else []) + [w, *vecs]
     args += [x for x in (film, res) if x is not None]
     args += [res_bias.reshape(1, c)] if res_bias is not None else []
     w_spec = pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0))
-    specs = [w_spec if x is w else whole(x) for x in args] + [whole(counters)]
+    specs = [w_spec if x is w else _whole(x) for x in args] + [_whole(counters)]
     parts = _parts_shape(plan, w, spec)
     out = jax.ShapeDtypeStruct((layout.rows, c), out_dtype)
     kernel = functools.partial(
@@ -445,7 +451,7 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
     call = functools.partial(
         pl.pallas_call, kernel, grid=(n_tiles, plan.tiles.split), in_specs=specs,
         out_shape=(out, parts, jax.ShapeDtypeStruct(counters.shape, jnp.int32)),
-        out_specs=[whole(out), whole(parts), whole(counters)],
+        out_specs=[_whole(out), _whole(parts), _whole(counters)],
         input_output_aliases={len(args): 2})
     return run_pallas(call, *args, counters, warps=plan.tiles.warps, stages=plan.tiles.stages)
 
@@ -501,7 +507,8 @@ def _resample_kernel(a_ref, w_ref, b_ref, _, o_ref, p_ref, c_ref, *, spec, rows,
         c_ref[pl.ds(j, 1)] = jnp.zeros((1,), jnp.int32)
 
 
-def _resample_spec(kind: str, taps: int, pad: int) -> ConvSpec:
+def resample_spec(kind: str, taps: int, pad: int) -> ConvSpec:
+    """The ConvSpec of the down- (``down_spec``) or up-sampling (``up_spec``) conv."""
     return down_spec(pad) if kind == "down" else up_spec(taps, pad)
 
 
@@ -531,12 +538,11 @@ def stream_resample(a, w, bias, layout: RowLayout, kind: str, counters,
 
     dst = resampled(layout, kind)
     n_tiles, cin, t, bn = w.shape
-    spec = _resample_spec(kind, t, layout.pad)
+    spec = resample_spec(kind, t, layout.pad)
     plan = _plan(a, w, layout, spec, tiles, "stream_resample")
     c = n_tiles * bn
     if counters.shape[0] < n_tiles:
         raise ValueError(f"stream_resample: {counters.shape[0]} counters < {n_tiles} tiles")
-    whole = lambda x: pl.BlockSpec(x.shape, lambda j, s: (0,) * x.ndim)  # noqa: E731
     bias = bias.reshape(1, c)
     out = jax.ShapeDtypeStruct((dst.rows, c), out_dtype)
     parts = _parts_shape(plan, w, spec)
@@ -545,10 +551,10 @@ def stream_resample(a, w, bias, layout: RowLayout, kind: str, counters,
         bk=plan.tiles.bk, target=plan.tiles.split, moves=_moves(kind, layout, dst), dst=dst)
     call = functools.partial(
         pl.pallas_call, kernel, grid=(n_tiles, plan.tiles.split),
-        in_specs=[whole(a), pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0)),
-                  whole(bias), whole(counters)],
+        in_specs=[_whole(a), pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0)),
+                  _whole(bias), _whole(counters)],
         out_shape=(out, parts, jax.ShapeDtypeStruct(counters.shape, jnp.int32)),
-        out_specs=[whole(out), whole(parts), whole(counters)], input_output_aliases={3: 2})
+        out_specs=[_whole(out), _whole(parts), _whole(counters)], input_output_aliases={3: 2})
     out, _, counters = run_pallas(call, a, w, bias, counters, warps=plan.tiles.warps,
                                   stages=plan.tiles.stages)
     return out, counters

@@ -123,6 +123,15 @@ def film_offsets(films) -> list[int]:
     return offsets
 
 
+def repacked_inputs(unet: ConditionalUnet1D, x, films, who: str):
+    """The checks of a UNet on repacked weights (odd kernel, horizon, one FiLM per block);
+    returns (every block's FiLM side by side, (B, sum 2 C_i), and ``film_offsets``)."""
+    if unet.kernel_size % 2 == 0:
+        raise ValueError(f"{who}: kernel_size must be odd, got {unet.kernel_size}")
+    unet.check_inputs(x.shape[1], len(films))
+    return jnp.concatenate(films, axis=-1), film_offsets(films)
+
+
 def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> jax.Array:
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``.
 
@@ -130,12 +139,9 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
     ``unet.norm_impl`` picks the epilogue ("pallas": one kernel per conv block).
     """
     k, dt, impl, groups = unet.kernel_size, unet.dtype, unet.norm_impl, unet.n_groups
-    if k % 2 == 0:
-        raise ValueError(f"apply_packed: kernel_size must be odd, got {k}")
-    unet.check_inputs(x.shape[1], len(films))
+    film_all, offsets = repacked_inputs(unet, x, films, "apply_packed")
     pad, n = k // 2, len(unet.down_dims)
-    step = iter(zip(packed["blocks"], film_offsets(films)))
-    film_all = jnp.concatenate(films, axis=-1)
+    step = iter(zip(packed["blocks"], offsets))
 
     def epilogue(p, taps, **kw):
         return conv_block_epilogue(impl, taps, k, p["b"], p["scale"], p["gbias"], groups, pad,

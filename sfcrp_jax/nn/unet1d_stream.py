@@ -20,11 +20,11 @@ import jax
 import jax.numpy as jnp
 
 from sfcrp_jax.nn.fused_norm import check_norm_impl, is_pow2
-from sfcrp_jax.nn.stream_conv import (RowLayout, counters_for, down_spec, resample_epilogue,
-                                      resampled, stream_conv, stream_epilogue, stream_resample,
-                                      stream_taps, tile_weights, up_spec)
+from sfcrp_jax.nn.stream_conv import (RowLayout, counters_for, resample_epilogue,
+                                      resample_spec, resampled, stream_conv, stream_epilogue,
+                                      stream_resample, stream_taps, tile_weights)
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
-from sfcrp_jax.nn.unet1d_packed import film_offsets, pack_unet
+from sfcrp_jax.nn.unet1d_packed import pack_unet, repacked_inputs
 
 
 def pack_stream(params, unet: ConditionalUnet1D) -> dict:
@@ -41,12 +41,9 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
     power-of-two group sizes, else as "xla"), "xla": the taps kernel then a jnp epilogue.
     """
     k, dt, impl, groups = unet.kernel_size, unet.dtype, unet.norm_impl, unet.n_groups
-    if k % 2 == 0:
-        raise ValueError(f"apply_stream: kernel_size must be odd, got {k}")
-    unet.check_inputs(x.shape[1], len(films))
+    film_all, offsets = repacked_inputs(unet, x, films, "apply_stream")
     pad, n, (b, h, cin) = k // 2, len(unet.down_dims), x.shape
-    step = iter(zip(packed["blocks"], film_offsets(films)))
-    film_all = jnp.concatenate(films, axis=-1)
+    step = iter(zip(packed["blocks"], offsets))
 
     widths = unet.block_features()
     fused = check_norm_impl(impl) == "pallas" and all(is_pow2(c // groups) for c in widths)
@@ -78,7 +75,7 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
             out, counters[0] = stream_resample(a, p["w"], p["b"], lay, kind, counters[0],
                                                out_dtype=dt)
         else:
-            spec = (down_spec(pad) if kind == "down" else up_spec(p["w"].shape[2], pad))
+            spec = resample_spec(kind, p["w"].shape[2], pad)
             parts = stream_taps(a, p["w"], lay, spec=spec)
             out = resample_epilogue(parts, p["b"], lay, kind, out_dtype=dt)
         return out, resampled(lay, kind)
