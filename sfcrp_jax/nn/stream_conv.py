@@ -21,7 +21,8 @@ each shift, and at stride 2, in bounds. Output row r of a stride-1 conv is sum_k
 W[k]; rows r = b * (L + 2p) + l, l < L, are sequence b's outputs, the others are never read.
 
 The kernels lower for CUDA to Triton (``fused_norm.run_pallas``) and run in Pallas'
-interpreter elsewhere (tests).
+interpreter elsewhere (tests). Their float32 dots take jax's matmul precision like XLA's GEMMs:
+TF32 by default (``jax_default_matmul_precision=highest`` makes both IEEE).
 """
 from __future__ import annotations
 
