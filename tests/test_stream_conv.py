@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from lowering import TRITON
+from lowering import TRITON, lowered_text, triton_kernels
 
 from sfcrp_jax.nn.stream_conv import (STAGE_BYTES, RowLayout, Tiles, counters_for,
                                       default_tiles, down_spec, resample_epilogue, resample_spec,
@@ -200,6 +200,32 @@ def test_lowered_for_cuda_one_triton_kernel_per_conv_block():
     assert cuda.count(f"custom_call @{TRITON}") == conv_blocks + 2 * (len(u.down_dims) - 1)
     assert cuda.count("stablehlo.dot_general") == 1  # the output projection
     assert TRITON not in cpu
+
+
+def test_counter_bump_is_a_barrier_then_one_scalar_atomic_on_triton():
+    """The release of a program's counter bump must cover all its threads' partial stores:
+    a CTA barrier right before one scalar acq_rel atomic (Triton shares its result)."""
+    lay = RowLayout(1, 16, 2)
+    a = jax.ShapeDtypeStruct((lay.rows, 32), jnp.bfloat16)
+    w = jax.ShapeDtypeStruct((2, 32, 5, 32), jnp.bfloat16)
+    v = jax.ShapeDtypeStruct((64,), jnp.float32)
+    conv = lambda a_, w_, b, s, g: stream_conv(a_, w_, b, s, g, 8, lay,  # noqa: E731
+                                               counters_for(64))
+    down = lambda a_, w_, b: stream_resample(a_, w_, b, lay, "down",  # noqa: E731
+                                             counters_for(64))[0]
+    wd = jax.ShapeDtypeStruct((2, 32, 3, 32), jnp.bfloat16)
+    kernels = (triton_kernels(lowered_text(conv, a, w, v, v, v, platform="cuda"))
+               + triton_kernels(lowered_text(down, a, wd, v, platform="cuda")))
+    assert len(kernels) == 2
+    for text in kernels:
+        ops = [line.strip() for line in text.splitlines()]
+        atomics = [i for i, op in enumerate(ops) if "tt.atomic_rmw" in op]
+        assert len(atomics) == 1
+        assert "add, acq_rel, gpu," in ops[atomics[0]]
+        assert ops[atomics[0]].endswith("(!tt.ptr<i32>, i32) -> i32")  # scalar, not tensor
+        barrier = max(i for i, op in enumerate(ops[:atomics[0]]) if op == "gpu.barrier")
+        between = ops[barrier + 1:atomics[0]]  # only the counter's address
+        assert all("arith." in op or "tt.addptr" in op for op in between), between
 
 
 def test_bad_inputs_are_clear_errors():

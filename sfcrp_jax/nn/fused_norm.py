@@ -57,15 +57,17 @@ def _kernel(y_ref, s_ref, b_ref, m_ref, a_ref, o_ref):
     o_ref[...] = (mish(h) * m_ref[...] + a_ref[...]).astype(o_ref.dtype)
 
 
-def run_pallas(call, *args, warps: int = 4, stages: int = 1):
+def run_pallas(call, *args, warps: int = 4, stages: int = 1, interpret_call=None):
     """``call(**kw)(*args)`` for a ``functools.partial`` of ``pl.pallas_call``: lowered for
     CUDA with Triton compiler params (``warps`` per program, ``stages`` of software
-    pipelining), for any other platform in Pallas' interpreter."""
+    pipelining), for any other platform in Pallas' interpreter (``interpret_call`` instead
+    where given: a kernel using Triton-only primitives)."""
     from jax.experimental.pallas import triton as pltriton
 
     triton = call(compiler_params=pltriton.CompilerParams(num_warps=warps,
                                                           num_stages=stages))
-    return jax.lax.platform_dependent(*args, cuda=triton, default=call(interpret=True))
+    default = (interpret_call or call)(interpret=True)
+    return jax.lax.platform_dependent(*args, cuda=triton, default=default)
 
 
 def _pallas_one(y, scale, bias, mul, add, groups: int):

@@ -8,10 +8,11 @@ a split-K Triton GEMM, a reduction kernel and a separate epilogue, with a tap te
 the output in between; here each program streams one contiguous slab of pre-tiled weights
 (``tile_weights``), sums its taps' products in registers and stores one float32 partial of the
 conv output per K split. ``stream_conv``: each program then bumps an atomic counter of its
-epilogue unit (a GroupNorm group, or the groups of one output tile) and the program that
-completes the unit adds the unit's partials in a fixed order (deterministic), applies bias,
-GroupNorm, Mish, FiLM and the residual and writes the next conv's input; ``stream_resample``
-does the same for the down- / up-sampling convs (bias, then the resampled rows).
+epilogue unit (a GroupNorm group, or the groups of one output tile; a CTA barrier first, see
+``_bump``) and the program that completes the unit adds the unit's partials in a fixed order
+(deterministic), applies bias, GroupNorm, Mish, FiLM and the residual and writes the next
+conv's input; ``stream_resample`` does the same for the down- / up-sampling convs (bias,
+then the resampled rows).
 ``stream_taps`` + ``stream_epilogue`` (jnp) are the two-step form.
 
 Layout ("flat", ``RowLayout``): the activations of B sequences of length L, zero-padded by
@@ -331,12 +332,34 @@ def _zero_borders(o_ref, layout: RowLayout, cols, width: int):
             o_ref[pl.ds(start + st, sz), cols] = jnp.zeros((sz, width), o_ref.dtype)
 
 
+def _bump(c_ref, i, sync: bool):
+    """Add 1 to the int32 counter c_ref[i] and return its old value: one scalar atomic
+    (acq_rel, GPU scope; Triton runs it on one thread and shares the result). Its release
+    orders only that thread's writes, so with ``sync`` (Triton) a CTA barrier first brings
+    every thread's partial stores under it; the interpreter has no barrier and needs none."""
+    from jax.experimental.pallas import triton as pltriton
+
+    if sync:
+        pltriton.debug_barrier()
+    return pltriton.atomic_add(c_ref, (i,), jnp.int32(1))
+
+
+def _run_counting(kernel, *args, tiles: Tiles, **call_kw):
+    """``pl.pallas_call(kernel, **call_kw)(*args)`` for a kernel that bumps counters
+    (``_bump``): with the CTA barrier for Triton, without it in the interpreter."""
+    from jax.experimental import pallas as pl
+
+    call = lambda sync: functools.partial(  # noqa: E731
+        pl.pallas_call, functools.partial(kernel, sync=sync), **call_kw)
+    return run_pallas(call(True), *args, warps=tiles.warps, stages=tiles.stages,
+                      interpret_call=call(False))
+
+
 def _conv_kernel(*refs, spec, rows, per_split, bk, groups_per_unit, cg, target, layout,
-                 channels, film_offset, res_kind, res_bias, skip):
+                 channels, film_offset, res_kind, res_bias, skip, sync):
     """Taps of one (output tile, K split), stored as a partial; the program that completes
     an epilogue unit (a group, or the groups of one tile) then runs its epilogue."""
     from jax.experimental import pallas as pl
-    from jax.experimental.pallas import triton as pltriton
 
     refs = list(refs)
     skip_ref = refs.pop(1) if skip else None
@@ -351,8 +374,7 @@ def _conv_kernel(*refs, spec, rows, per_split, bk, groups_per_unit, cg, target, 
     for slot, acc in enumerate(accs):
         p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
     unit = j * bn // (groups_per_unit * cg)
-    # acq_rel: this program's partials are visible to whichever program counts last
-    done = pltriton.atomic_add(c_ref, (pl.ds(unit, 1),), jnp.ones((1,), jnp.int32))[0]
+    done = _bump(c_ref, unit, sync)  # this program's partials reach whoever counts last
 
     @pl.when(done == target - 1)
     def _():
@@ -449,12 +471,11 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
         film_offset=None if film is None else film_offset,
         res_kind=None if res is None else ("parts" if res.ndim == 4 else "act"),
         res_bias=res_bias is not None, skip=skip is not None)
-    call = functools.partial(
-        pl.pallas_call, kernel, grid=(n_tiles, plan.tiles.split), in_specs=specs,
-        out_shape=(out, parts, jax.ShapeDtypeStruct(counters.shape, jnp.int32)),
+    return _run_counting(
+        kernel, *args, counters, tiles=plan.tiles, grid=(n_tiles, plan.tiles.split),
+        in_specs=specs, out_shape=(out, parts, jax.ShapeDtypeStruct(counters.shape, jnp.int32)),
         out_specs=[_whole(out), _whole(parts), _whole(counters)],
         input_output_aliases={len(args): 2})
-    return run_pallas(call, *args, counters, warps=plan.tiles.warps, stages=plan.tiles.stages)
 
 
 RESAMPLE = ("down", "up")
@@ -485,7 +506,7 @@ def _moves(kind: str, src: RowLayout, dst: RowLayout):
 
 
 def _resample_kernel(a_ref, w_ref, b_ref, _, o_ref, p_ref, c_ref, *, spec, rows, per_split,
-                     bk, target, moves, dst):
+                     bk, target, moves, dst, sync):
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
@@ -494,7 +515,7 @@ def _resample_kernel(a_ref, w_ref, b_ref, _, o_ref, p_ref, c_ref, *, spec, rows,
     accs = _tap_sums(a_ref, w_ref, s * per_split, spec, rows, per_split, bk, bn)
     for slot, acc in enumerate(accs):
         p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
-    done = pltriton.atomic_add(c_ref, (pl.ds(j, 1),), jnp.ones((1,), jnp.int32))[0]
+    done = _bump(c_ref, j, sync)
 
     @pl.when(done == target - 1)  # this tile's last K split: bias, then the new layout
     def _():
@@ -550,12 +571,10 @@ def stream_resample(a, w, bias, layout: RowLayout, kind: str, counters,
     kernel = functools.partial(
         _resample_kernel, spec=spec, rows=plan.rows, per_split=plan.per_split,
         bk=plan.tiles.bk, target=plan.tiles.split, moves=_moves(kind, layout, dst), dst=dst)
-    call = functools.partial(
-        pl.pallas_call, kernel, grid=(n_tiles, plan.tiles.split),
+    out, _, counters = _run_counting(
+        kernel, a, w, bias, counters, tiles=plan.tiles, grid=(n_tiles, plan.tiles.split),
         in_specs=[_whole(a), pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0)),
                   _whole(bias), _whole(counters)],
         out_shape=(out, parts, jax.ShapeDtypeStruct(counters.shape, jnp.int32)),
         out_specs=[_whole(out), _whole(parts), _whole(counters)], input_output_aliases={3: 2})
-    out, _, counters = run_pallas(call, a, w, bias, counters, warps=plan.tiles.warps,
-                                  stages=plan.tiles.stages)
     return out, counters
