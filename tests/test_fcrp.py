@@ -126,18 +126,20 @@ def test_precomputed_films_give_the_same_output_and_sampled_actions(net):
 
     model, params, apply, x, t = net
     obs = _obs()
-    cond = model.apply({"params": params}, obs, method=FCrPNet.encode)
-    films = model.apply({"params": params}, t, cond, method=FCrPNet.films)
+    # jitted: eagerly each of the UNet's many small ops compiles on its own (slow on 2 cores)
+    cond = jax.jit(lambda p, o: model.apply({"params": p}, o, method=FCrPNet.encode))(
+        params, obs)
+    films_at = jax.jit(lambda p, t_: model.apply({"params": p}, t_, cond, method=FCrPNet.films))
+    denoise = jax.jit(lambda p, f: model.apply({"params": p}, x, None, None, obs.exec_mask, f,
+                                               method=FCrPNet.denoise))
+    films = films_at(params, t)
     features = ConditionalUnet1D(4, TINY.down_dims).block_features()
     assert [f.shape for f in films] == [(B, 2 * c) for c in features]
     inline = apply(params, obs)
-    pre = model.apply({"params": params}, x, None, None, obs.exec_mask, films,
-                      method=FCrPNet.denoise)
+    pre = denoise(params, films)
     np.testing.assert_allclose(np.asarray(pre), np.asarray(inline), rtol=1e-5, atol=1e-5)
     # the films really are used: other timesteps' films change the output
-    other = model.apply({"params": params}, t[::-1], cond, method=FCrPNet.films)
-    moved = model.apply({"params": params}, x, None, None, obs.exec_mask, other,
-                        method=FCrPNet.denoise)
+    moved = denoise(params, films_at(params, t[::-1]))
     assert np.abs(np.asarray(moved) - np.asarray(inline)).max() > 1e-3
     dcfg = DiffusionConfig(num_inference_steps=4)
     sched = diffusion.schedule_from_config(dcfg)

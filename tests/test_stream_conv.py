@@ -15,7 +15,7 @@ from sfcrp_jax.nn.stream_conv import (STAGE_BYTES, RowLayout, Tiles, counters_fo
 from sfcrp_jax.nn.unet1d_packed import _taps, down_conv, up_conv
 from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
 from test_fcrp import random_params
-from test_unet_packed import _unet, lowered_unet, numpy_epilogue
+from test_unet_packed import _unet, flax_reference, lowered_unet, numpy_epilogue
 
 
 def test_row_layout_reads_every_shift_in_bounds():
@@ -183,8 +183,7 @@ def test_stream_unet_is_the_flax_unet(norm_impl, dims, horizon, b):
     x = jnp.asarray(r.normal(size=(b, horizon, 5)), jnp.float32)
     t, g = jnp.array([3, 50][:b]), jnp.asarray(r.normal(size=(b, 12)), jnp.float32)
     params = random_params(u, x, t, g, seed=len(dims))
-    films = u.apply({"params": params}, None, t, g)
-    want = u.apply({"params": params}, x, t, g, films)
+    films, want = flax_reference(u, params, x, t, g)
     packed = pack_stream(params, u)
     # the first block's 5 input channels padded to 16 zero rows; 5 taps + the residual conv
     assert packed["blocks"][0]["c1"]["w"].shape == (1, 16, 6, 16)

@@ -84,6 +84,14 @@ def _unet(dims, norm_impl, dtype=jnp.float32):
                              conv_impl="matmul", norm_impl=norm_impl)
 
 
+def flax_reference(u, params, x, t, g):
+    """(FiLMs, output) of the flax UNet, jitted: eagerly, the interpreted Pallas norms and
+    ~100 small ops each compile on their own, ~5x slower on 2 CPU cores."""
+    films = jax.jit(lambda p, t_, g_: u.apply({"params": p}, None, t_, g_))(params, t, g)
+    return films, jax.jit(lambda p, x_, t_, g_, f: u.apply({"params": p}, x_, t_, g_, f))(
+        params, x, t, g, films)
+
+
 @pytest.mark.parametrize("norm_impl", ["xla", "pallas"])
 @pytest.mark.parametrize("dims,horizon", [((16, 32, 64), 16), ((16, 32), 12)])
 def test_packed_unet_is_the_flax_unet(norm_impl, dims, horizon):
@@ -94,8 +102,7 @@ def test_packed_unet_is_the_flax_unet(norm_impl, dims, horizon):
     x = jnp.asarray(r.normal(size=(2, horizon, 5)), jnp.float32)
     t, g = jnp.array([3, 50]), jnp.asarray(r.normal(size=(2, 12)), jnp.float32)
     params = random_params(u, x, t, g, seed=len(dims))
-    films = u.apply({"params": params}, None, t, g)
-    want = u.apply({"params": params}, x, t, g, films)
+    films, want = flax_reference(u, params, x, t, g)
     packed = pack_unet(params, u)
     got = jax.jit(lambda pk, x, f: apply_packed(pk, u, x, f))(packed, x, films)
     assert got.shape == (2, horizon, 4)
@@ -121,8 +128,7 @@ def test_bf16_packed_is_as_accurate_as_the_bf16_module(norm_impl):
     params = random_params(u32, x, t, g, seed=3)
     want = np.asarray(jax.jit(u32.apply)({"params": params}, x, t, g))
     pb = jax.tree.map(lambda a: a.astype(jnp.bfloat16), params)
-    films = ub.apply({"params": pb}, None, t, g)
-    module = jax.jit(ub.apply)({"params": pb}, x, t, g, films)
+    films, module = flax_reference(ub, pb, x, t, g)
     module_err = np.abs(np.asarray(module) - want).max()
     packed = pack_unet(pb, ub)
     fn = lambda pk, x_, f: apply_packed(pk, ub, x_, f)  # noqa: E731
