@@ -106,7 +106,8 @@ def test_lowered_for_cuda_the_epilogue_is_a_triton_kernel():
     t, g = jnp.array([3]), jnp.zeros((1, 12))
     unet = ConditionalUnet1D(4, (16, 32), n_groups=4, step_embed_dim=8, conv_impl="matmul",
                              norm_impl="pallas")
-    params = unet.init(jax.random.key(1), x, t, g)["params"]
+    # shapes only: lowering needs no values (an eager init runs the interpreted norms)
+    params = jax.eval_shape(unet.init, jax.random.key(1), x, t, g)["params"]
     fn = lambda p: unet.apply({"params": p}, x, t, g)  # noqa: E731
     cuda = lowered_text(fn, params, platform="cuda")
     keys = [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_leaves_with_path(params)]
