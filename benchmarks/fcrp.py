@@ -22,9 +22,10 @@ or inside each step, FCrPConfig.film_precompute),
 --unet module packed stream (the sampler's UNet: the flax module, the packed inference path
 with one GEMM + one fused epilogue per conv block, or the weight-streaming path with one
 kernel per conv, nn/unet1d_stream.py; .unet_infer; act only: packed/stream rows run no train),
---unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off all (XLA command buffers,
-i.e. CUDA graphs, as jit compiler_options: XLA's default set, none, or everything including
-the DDIM while loop); unroll and cmdbuf are act-only (train rows carry null). bf16 act rows
+--stream-programs 256 1024 (the stream UNet's tiling, FCrPConfig.stream_programs: its
+rows repeat per value), --unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off
+all (XLA command buffers, i.e. CUDA graphs, as jit compiler_options: XLA's default set,
+none, or everything including the DDIM while loop); unroll and cmdbuf are act-only (train rows carry null). bf16 act rows
 use params cast to bf16 once before timing (params_dtype "bf16"; --no-precast: cast inside
 every call).
 --trace DIR profiles the smallest-batch act of the first --trace-configs configs into
@@ -157,14 +158,18 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
     act_batches = {b: raw_batch(b, cfg0, sizes, seed=b) for b in args.act_batches
                    if "act" in args.cases}
     first_out: dict = {}  # (dtype, unroll, batch) -> (variant, actions) of the first variant
-    for dt, conv, film, nimpl, ui in itertools.product(args.dtypes, args.conv, args.film,
-                                                       args.norm, args.unet):
+    # the stream UNet once per --stream-programs (its tiling), every other UNet once
+    unets = [(ui, sp) for ui in args.unet
+             for sp in (args.stream_programs if ui == "stream" else [None])]
+    for dt, conv, film, nimpl, (ui, sp) in itertools.product(args.dtypes, args.conv, args.film,
+                                                             args.norm, unets):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
                                   film_precompute=film == "pre", norm_impl=nimpl,
-                                  unet_infer=ui)
+                                  unet_infer=ui, stream_programs=sp or cfg0.stream_programs)
         model = FCrPNet(cfg)
         base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
-                    norm=nimpl, unet=ui, horizon=cfg.horizon, obs_states=cfg.n_obs_states,
+                    norm=nimpl, unet=ui, stream_programs=sp, horizon=cfg.horizon,
+                    obs_states=cfg.n_obs_states,
                     n_points=sizes["n_points"],
                     params_M=round(n_params / 1e6, 2), ddim_steps=args.ddim_steps,
                     device=jax.devices()[0].device_kind,
@@ -187,13 +192,14 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                            compile_s=round(compile_s, 1), **res,
                            chunks_per_s=b / res["ms"] * 1e3)
                 # same params, batch and key: every variant must give the same actions
-                variant = f"{conv}_{film}_{nimpl}_{ui}_{cb}"
+                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}_{cb}"
                 ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
                 if ref[0] != variant:
                     row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
                         np.abs(np.asarray(out) - ref[1]).max())
                 if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
-                    tag = f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}_{cb}_u{unroll}_b{b}"
+                    tag = (f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}{sp or ''}_{cb}"
+                           f"_u{unroll}_b{b}")
                     traced.append(tag)
                     try:  # a profiler failure (no CUPTI, ...) must not lose the row
                         os.makedirs(args.trace, exist_ok=True)
@@ -280,6 +286,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="UNet GroupNorm-Mish epilogues (FCrPConfig.norm_impl)")
     p.add_argument("--unet", nargs="+", default=[FCrPConfig().unet_infer], choices=UNET_INFERS,
                    help="the sampler's UNet: flax module, packed or streaming path (act only)")
+    p.add_argument("--stream-programs", type=int, nargs="+",
+                   default=[FCrPConfig().stream_programs],
+                   help="--unet stream: ~programs per conv kernel (FCrPConfig.stream_programs)")
     p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(COMMAND_BUFFERS),
                    help="XLA command buffers (CUDA graphs) of the act function")
     p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,

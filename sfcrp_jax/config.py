@@ -171,6 +171,9 @@ class FCrPConfig:
     # and actions either way. H100, DP3 dims, bf16: packed 4.6 vs 6.2 ms at batch 1, 20.7 vs
     # 17.3 ms at 256 (benchmarks/README.md, "FCrP")
     unet_infer: str = "module"
+    # unet_infer=stream: ~programs per conv kernel (nn/stream_conv.default_tiles: the Cin
+    # split; more programs keep more weight bytes in flight, more partials to add); tiling only
+    stream_programs: int = 256
 
 
 @dataclass(frozen=True)

@@ -138,6 +138,8 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
                 films = model.apply(variables, t[None], c_[None], method=FCrPNet.films)
             x = denoiser_input(cfg, x[None], exec_mask[None])
             apply = REPACKED[cfg.unet_infer][1]
+            if cfg.unet_infer == "stream":
+                apply = functools.partial(apply, programs=cfg.stream_programs)
             return apply(params[f"unet_{cfg.unet_infer}"], packed, x, films)[0]
 
         step_films = None

@@ -39,6 +39,13 @@ def test_default_tiles_fill_the_gpu_within_the_stage_budget():
             assert cin % (tl.split * tl.bk) == 0 and tl.bk >= 16
             assert tl.bk * taps * bn * itemsize <= STAGE_BYTES and tl.split <= 8
     assert default_tiles(16, 512, 6).split == 1  # the first block's few input channels
+    for programs in (512, 1024):  # FCrPConfig.stream_programs: more K splits, more partials
+        tl = default_tiles(2048, 2048, 5, 2, programs)
+        assert tl.split * 2048 // 32 == programs and tl.split <= programs // 32
+        assert 2048 % (tl.split * tl.bk) == 0
+    assert default_tiles(2048, 2048, 5, 2, 1).split == 1
+    with pytest.raises(ValueError, match="programs=0, expected >= 1"):
+        default_tiles(512, 512, 5, 2, 0)
 
 
 @pytest.mark.parametrize("b,length,res_tap,tiles", [
@@ -190,6 +197,10 @@ def test_stream_unet_is_the_flax_unet(norm_impl, dims, horizon, b):
     got = jax.jit(lambda pk, x_, f: apply_stream(pk, u, x_, f))(packed, x, films)
     assert got.shape == (b, horizon, 4)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
+    if norm_impl == "pallas":  # another tiling (no K split: one program per output tile)
+        one = jax.jit(lambda pk, x_, f: apply_stream(pk, u, x_, f, programs=1))(packed, x,
+                                                                                 films)
+        np.testing.assert_allclose(np.asarray(one), np.asarray(want), rtol=2e-5, atol=2e-5)
 
 
 def test_lowered_for_cuda_one_triton_kernel_per_conv_block():

@@ -197,6 +197,8 @@ def test_lowered_for_cuda_one_gemm_and_one_triton_epilogue_per_conv_block():
 def test_bad_settings_are_clear_errors():
     with pytest.raises(ValueError, match=r"unet_infer='fast'.*'module', 'packed'"):
         inference_params({}, dataclasses.replace(FCrPConfig(), unet_infer="fast"))
+    with pytest.raises(ValueError, match=r"stream_programs=0: expected >= 1"):
+        inference_params({}, dataclasses.replace(FCrPConfig(), stream_programs=0))
     u = ConditionalUnet1D(4, (16, 32), n_groups=4, step_embed_dim=8, kernel_size=4)
     with pytest.raises(ValueError, match="kernel_size must be odd"):
         apply_packed({"blocks": []}, u, jnp.zeros((1, 8, 5)), ())

@@ -23,6 +23,8 @@ def unet_from_config(c: FCrPConfig) -> ConditionalUnet1D:
     """The UNet of ``FCrPNet(c)`` (unbound: for ``nn.unet1d_packed``, which reads its fields)."""
     if c.unet_infer not in UNET_INFERS:
         raise ValueError(f"FCrPConfig.unet_infer={c.unet_infer!r}: expected one of {UNET_INFERS}")
+    if c.stream_programs < 1:
+        raise ValueError(f"FCrPConfig.stream_programs={c.stream_programs}: expected >= 1")
     dtype = jnp.bfloat16 if c.bf16 else jnp.float32
     return ConditionalUnet1D(c.action_dim, c.down_dims, c.kernel_size, c.n_groups,
                              c.step_embed_dim, dtype, c.conv_impl, c.norm_impl)

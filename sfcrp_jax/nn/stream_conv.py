@@ -91,7 +91,7 @@ class Tiles:
     stages: int = 2
 
 
-TARGET_PROGRAMS = 256  # ~2 per SM of an H100 (132 SMs): enough weight bytes in flight
+TARGET_PROGRAMS = 256  # ~2 per SM of an H100 (132 SMs); FCrPConfig.stream_programs
 
 
 def tile_cols(cout: int) -> int:
@@ -102,11 +102,16 @@ def tile_cols(cout: int) -> int:
 STAGE_BYTES = 32 * 1024  # weights per pipeline stage: 2 stages leave room for 2+ programs/SM
 
 
-def default_tiles(cin: int, cout: int, taps: int = 5, itemsize: int = 2) -> Tiles:
-    """A split of Cin giving ~TARGET_PROGRAMS programs, at most 8 partials for the
-    epilogue to add, >= 16 channels per read and <= STAGE_BYTES of weights per stage."""
+def default_tiles(cin: int, cout: int, taps: int = 5, itemsize: int = 2,
+                  programs: int = TARGET_PROGRAMS) -> Tiles:
+    """A split of Cin giving ~``programs`` programs (more: more weight bytes in flight, more
+    partials for the epilogue to add: at most max(8, programs / 32)), >= 16 channels per read
+    and <= STAGE_BYTES of weights per stage."""
+    if programs < 1:
+        raise ValueError(f"default_tiles: programs={programs}, expected >= 1")
     bn = tile_cols(cout)
-    split = min(8, max(1, cin // MIN_DOT), next_pow2(-(-TARGET_PROGRAMS // (cout // bn))))
+    split = min(max(8, programs // 32), max(1, cin // MIN_DOT),
+                next_pow2(-(-programs // (cout // bn))))
     fit = 1 << (STAGE_BYTES // (taps * bn * itemsize)).bit_length() - 1
     return Tiles(split=split, bk=max(MIN_DOT, min(64, cin // split, fit)), stages=2)
 
