@@ -169,7 +169,8 @@ class FCrPConfig:
     # .py: weights tiled once, one weight-streaming Pallas kernel per conv, epilogue included
     # with norm_impl=pallas; for small batches). Training always uses the module; same params
     # and actions either way. H100, DP3 dims, bf16: packed 4.6 vs 6.2 ms at batch 1, 20.7 vs
-    # 17.3 ms at 256 (benchmarks/README.md, "FCrP")
+    # 17.3 ms at 256; stream no faster than packed at batch 1 (H200: 4.8 vs 3.9 ms)
+    # (benchmarks/README.md, "FCrP")
     unet_infer: str = "module"
     # unet_infer=stream: ~programs per conv kernel (nn/stream_conv.default_tiles: the Cin
     # split; more programs keep more weight bytes in flight, more partials to add); tiling only

@@ -10,8 +10,10 @@ of a GEMM, its split-K reduction, an epilogue and (resampling) a slicing fusion,
 tensor, and the skip connections are read next to the activations, not concatenated.
 Activations stay in the flat row layout (``stream_conv.RowLayout``) between blocks; only the
 output projection (a few output channels) is an XLA GEMM.
-Meant for a policy deployed at batch 1 (``FCrPConfig.unet_infer = "stream"``); at large batch
-the weight reads amortise and the module path is faster. With ``norm_impl = "xla"`` (or group
+Built for a policy deployed at batch 1 (``FCrPConfig.unet_infer = "stream"``), but measured no
+faster than the packed path there (H200, DP3 dims, bf16: 4.8 vs 3.9 ms per chunk; each conv's
+weight stream and completion tail cost more than the GEMM, reduction and epilogue kernels it
+replaces; benchmarks/README.md, "FCrP"); at batch > 1 it loses more. With ``norm_impl = "xla"`` (or group
 sizes that are not powers of two) the taps kernels are followed by jnp epilogues.
 """
 from __future__ import annotations
