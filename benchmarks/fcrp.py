@@ -25,9 +25,9 @@ kernel per conv, nn/unet1d_stream.py; .unet_infer; act only: packed/stream rows 
 --stream-programs 256 1024 (the stream UNet's tiling, FCrPConfig.stream_programs: its
 rows repeat per value), --unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off
 all (XLA command buffers, i.e. CUDA graphs, as jit compiler_options: XLA's default set,
-none, or everything including the DDIM while loop); unroll and cmdbuf are act-only (train rows carry null). bf16 act rows
-use params cast to bf16 once before timing (params_dtype "bf16"; --no-precast: cast inside
-every call).
+none, or everything including the DDIM while loop); unroll and cmdbuf are act-only (train
+rows carry null). bf16 act rows use params cast to bf16 once before timing (params_dtype
+"bf16"; --no-precast: cast inside every call).
 --trace DIR profiles the smallest-batch act of the first --trace-configs configs into
 DIR/<config>/ and adds the kernel summary of benchmarks/trace_summary.py to that row (trace
 with --cmdbuf off: under "all" the profiler misses the kernels of the DDIM loop's CUDA graph).

@@ -13,8 +13,9 @@ output projection (a few output channels) is an XLA GEMM.
 Built for a policy deployed at batch 1 (``FCrPConfig.unet_infer = "stream"``), but measured no
 faster than the packed path there (H200, DP3 dims, bf16: 4.8 vs 3.9 ms per chunk; each conv's
 weight stream and completion tail cost more than the GEMM, reduction and epilogue kernels it
-replaces; benchmarks/README.md, "FCrP"); at batch > 1 it loses more. With ``norm_impl = "xla"`` (or group
-sizes that are not powers of two) the taps kernels are followed by jnp epilogues.
+replaces; benchmarks/README.md, "FCrP"); at batch > 1 it loses more. With
+``norm_impl = "xla"`` (or group sizes that are not powers of two) the taps kernels are
+followed by jnp epilogues.
 """
 from __future__ import annotations
 
