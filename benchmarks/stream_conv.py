@@ -12,9 +12,14 @@ different weight copies (together > 4x the L2 cache, so every call reads HBM), f
           bk, Triton stages and warps): phase 1 sweeps (bn, split, bk), phase 2 the stages and
           warps of the two best.
 The default tiling (``default_tiles``, what ``nn/unet1d_stream`` runs) is timed first. One
-JSON line per (shape, variant); --budget-s (per dtype) stops the sweep early (rows say so).
+JSON line per (shape, variant); --budget-s (per dtype) stops the sweep early (rows say so);
+--shapes CINxCOUT ... times only those convs (e.g. the big ones, which hold most of the bytes).
+``us`` is per conv after subtracting ``dispatch_us``: the wall time of a jitted call on the
+same arguments that launches one tiny kernel (the twenty-fourth session's rows, taken before
+this, read 1.5-4x the traced kernel times: that fixed cost divided by the copies).
 
   python benchmarks/stream_conv.py --dtypes bf16 fp32          # GPU
+  python benchmarks/stream_conv.py --dtypes bf16 --shapes 2048x2048 4096x1024 1024x2048
   python benchmarks/stream_conv.py --small                     # quick CPU check (interpreter)
 """
 from __future__ import annotations
@@ -73,8 +78,16 @@ def main() -> None:
     p.add_argument("--budget-s", type=float, default=400.0, help="stop sweeping after this")
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--small", action="store_true", help="tiny shapes (CPU check)")
+    p.add_argument("--shapes", nargs="+", metavar="CINxCOUT",
+                   help="only these convs of the shape list (default: all)")
     args = p.parse_args()
     shapes = SMALL_SHAPES if args.small else DP3_SHAPES
+    if args.shapes:
+        known = {f"{cin}x{cout}": sh for sh in shapes for cin, cout in [sh[:2]]}
+        unknown = sorted(set(args.shapes) - set(known))
+        if unknown:
+            p.error(f"--shapes {' '.join(unknown)}: not among {' '.join(known)}")
+        shapes = [known[name] for name in args.shapes]
     r = np.random.default_rng(0)
     for dt_name in args.dtypes:
         dt = jnp.bfloat16 if dt_name == "bf16" else jnp.float32
@@ -92,11 +105,17 @@ def main() -> None:
                         length=length, convs_per_eval=per_eval, weight_MB=w_bytes / 1e6,
                         copies=n)
 
+            dispatch: dict = {}  # per argument structure: ms of a call that does ~nothing
+
             def row(variant, fn, ws, **extra):
+                key = jax.tree.structure(ws), tuple(w.shape for w in ws)
+                if key not in dispatch:
+                    dispatch[key] = time_fn(jax.jit(lambda ws_: ws_[0].ravel()[:1] + 1), ws,
+                                            iters=args.iters)
                 ms = time_fn(jax.jit(fn), ws, iters=args.iters)
-                us = ms * 1e3 / n
-                emit(**base, variant=variant, us=round(us, 2),
-                     GB_s=round(w_bytes / us / 1e3, 1), **extra)
+                us = max(ms - dispatch[key], 1e-3) * 1e3 / n
+                emit(**base, variant=variant, us=round(us, 2), dispatch_us=round(
+                    dispatch[key] * 1e3, 1), GB_s=round(w_bytes / us / 1e3, 1), **extra)
                 return us
 
             taps = [_taps(w, dtype=dt) for w in kernels]
