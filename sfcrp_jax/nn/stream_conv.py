@@ -219,7 +219,11 @@ class _Plan:
     rows: int
 
 
-def _plan(a, w, layout: RowLayout, spec: ConvSpec, tiles: Tiles | None, who: str) -> _Plan:
+def _plan(a, w, layout: RowLayout, spec: ConvSpec, tiles: Tiles | None, who: str,
+          programs: int = TARGET_PROGRAMS, read_width: int | None = None) -> _Plan:
+    """Checks, and the tiling: ``tiles``, else ``default_tiles`` for ~``programs`` programs
+    with reads of at most ``read_width`` channels (an input next to a skip: no read may
+    straddle the two)."""
     n_tiles, cin, t, bn = w.shape
     if a.shape != (layout.rows, cin):
         raise ValueError(f"{who}: activations {a.shape}, expected {(layout.rows, cin)} "
@@ -228,7 +232,10 @@ def _plan(a, w, layout: RowLayout, spec: ConvSpec, tiles: Tiles | None, who: str
         raise ValueError(f"{who}: {t} weight taps for {spec}")
     if max(spec.shifts) > 2 * layout.pad:
         raise ValueError(f"{who}: {spec} reads beyond padding {layout.pad}")
-    tiles = tiles or default_tiles(cin, n_tiles * bn, t, jnp.dtype(w.dtype).itemsize)
+    if tiles is None:
+        tiles = default_tiles(cin, n_tiles * bn, t, jnp.dtype(w.dtype).itemsize, programs)
+        if read_width is not None:
+            tiles = dataclasses.replace(tiles, bk=max(MIN_DOT, min(tiles.bk, read_width)))
     per_split = cin // tiles.split
     if cin % tiles.split or per_split % tiles.bk or not is_pow2(tiles.bk) or tiles.bk < MIN_DOT:
         raise ValueError(f"{who}: {tiles} does not tile {cin} input channels")
@@ -241,19 +248,19 @@ def _parts_shape(plan: _Plan, w, spec: ConvSpec) -> jax.ShapeDtypeStruct:
 
 
 def stream_taps(a, w, layout: RowLayout, res_tap: bool = False, tiles: Tiles | None = None,
-                spec: ConvSpec | None = None) -> jax.Array:
+                spec: ConvSpec | None = None, programs: int = TARGET_PROGRAMS) -> jax.Array:
     """Partial conv outputs (split, rows, slots, Cout) float32: summed over the first axis,
     [:, :, 0] is sum_k a[r + k] @ W[k] (the conv, no bias) and [:, :, 1] (with ``res_tap``)
     a[r + p] @ W[K], the residual 1x1 conv of the same input; with ``spec`` (a resampling
     conv) its taps and slots instead.
 
     a (layout.rows, Cin) in the compute dtype; w (Cout / bn, Cin, T, bn) from
-    ``tile_weights``.
+    ``tile_weights``; tiles None: ``default_tiles`` for ~``programs`` programs.
     """
     from jax.experimental import pallas as pl
 
     spec = spec or conv_spec(2 * layout.pad + 1, res_tap)
-    plan = _plan(a, w, layout, spec, tiles, "stream_taps")
+    plan = _plan(a, w, layout, spec, tiles, "stream_taps", programs)
     _, cin, t, bn = w.shape
     kernel = functools.partial(_taps_kernel, spec=spec, rows=plan.rows,
                                per_split=plan.per_split, bk=plan.tiles.bk)
@@ -432,7 +439,7 @@ def counters_for(channels: int) -> jax.Array:
 def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counters,
                 film=None, film_offset: int = 0, res=None, res_bias=None,
                 res_tap: bool = False, out_dtype=jnp.float32, tiles: Tiles | None = None,
-                skip=None):
+                skip=None, programs: int = TARGET_PROGRAMS):
     """One conv block in one kernel: ``stream_taps`` then ``stream_epilogue``. Every program
     stores its partial and bumps the counter of its epilogue unit (a GroupNorm group, or the
     groups of one output tile); the program that completes a unit runs its epilogue from all
@@ -448,7 +455,8 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
     spec = conv_spec(2 * layout.pad + 1, res_tap)
     whole_in = a if skip is None else jax.ShapeDtypeStruct(
         (a.shape[0], a.shape[1] + skip.shape[1]), a.dtype)
-    plan = _plan(whole_in, w, layout, spec, tiles, "stream_conv")
+    plan = _plan(whole_in, w, layout, spec, tiles, "stream_conv", programs,
+                 None if skip is None else a.shape[1])
     if skip is not None and (skip.shape[0] != a.shape[0] or a.shape[1] % plan.tiles.bk):
         raise ValueError(f"stream_conv: skip {skip.shape} next to activations {a.shape} "
                          f"read {plan.tiles.bk} channels at a time")
@@ -555,7 +563,8 @@ def resample_epilogue(parts, bias, layout: RowLayout, kind: str,
 
 
 def stream_resample(a, w, bias, layout: RowLayout, kind: str, counters,
-                    out_dtype=jnp.float32, tiles: Tiles | None = None):
+                    out_dtype=jnp.float32, tiles: Tiles | None = None,
+                    programs: int = TARGET_PROGRAMS):
     """The UNet's down- (Conv(3, stride 2)) or up-sampling (ConvTranspose(kt, stride 2))
     conv in one kernel: taps as ``stream_taps`` with ``down_spec`` / ``up_spec``, then the
     program completing an output tile adds the bias and writes the resampled layout.
@@ -566,7 +575,7 @@ def stream_resample(a, w, bias, layout: RowLayout, kind: str, counters,
     dst = resampled(layout, kind)
     n_tiles, cin, t, bn = w.shape
     spec = resample_spec(kind, t, layout.pad)
-    plan = _plan(a, w, layout, spec, tiles, "stream_resample")
+    plan = _plan(a, w, layout, spec, tiles, "stream_resample", programs)
     c = n_tiles * bn
     if counters.shape[0] < n_tiles:
         raise ValueError(f"stream_resample: {counters.shape[0]} counters < {n_tiles} tiles")

@@ -19,16 +19,14 @@ followed by jnp epilogues.
 """
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 
 from sfcrp_jax.nn.fused_norm import check_norm_impl, is_pow2
 from sfcrp_jax.nn.stream_conv import (TARGET_PROGRAMS, RowLayout, counters_for,
-                                      default_tiles, resample_epilogue, resample_spec,
-                                      resampled, stream_conv, stream_epilogue, stream_resample,
-                                      stream_taps, tile_weights)
+                                      resample_epilogue, resample_spec, resampled, stream_conv,
+                                      stream_epilogue, stream_resample, stream_taps,
+                                      tile_weights)
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 from sfcrp_jax.nn.unet1d_packed import pack_unet, repacked_inputs
 
@@ -58,22 +56,15 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
     fused = check_norm_impl(impl) == "pallas" and all(is_pow2(c // groups) for c in widths)
     counters = [counters_for(max(widths))]  # threaded through every fused conv
 
-    def tiles(w, a=None):  # w (Cout / bn, Cin, taps, bn); a: the input next to a skip
-        n_tiles, c_in, taps, bn = w.shape
-        tl = default_tiles(c_in, n_tiles * bn, taps, jnp.dtype(w.dtype).itemsize, programs)
-        if a is not None:  # reads of [a, skip] must not straddle the two (powers of two)
-            tl = dataclasses.replace(tl, bk=min(tl.bk, a.shape[1]))
-        return tl
-
     def conv(p, a, lay, res_tap=False, **kw):
         """(next input, the conv's partials)."""
         vecs = (p["b"], p["scale"], p["gbias"])
         if fused:
-            tl = tiles(p["w"], a if "skip" in kw else None)
             out, parts, counters[0] = stream_conv(a, p["w"], *vecs, groups, lay, counters[0],
-                                                  res_tap=res_tap, out_dtype=dt, tiles=tl, **kw)
+                                                  res_tap=res_tap, out_dtype=dt,
+                                                  programs=programs, **kw)
             return out, parts
-        parts = stream_taps(a, p["w"], lay, res_tap, tiles(p["w"]))
+        parts = stream_taps(a, p["w"], lay, res_tap, programs=programs)
         return stream_epilogue(parts, *vecs, groups, lay, out_dtype=dt, **kw), parts
 
     def res_block(a, lay, skip=None):
@@ -90,10 +81,10 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
     def resample(kind, p, a, lay):
         if fused:
             out, counters[0] = stream_resample(a, p["w"], p["b"], lay, kind, counters[0],
-                                               out_dtype=dt, tiles=tiles(p["w"]))
+                                               out_dtype=dt, programs=programs)
         else:
             spec = resample_spec(kind, p["w"].shape[2], pad)
-            parts = stream_taps(a, p["w"], lay, spec=spec, tiles=tiles(p["w"]))
+            parts = stream_taps(a, p["w"], lay, spec=spec, programs=programs)
             out = resample_epilogue(parts, p["b"], lay, kind, out_dtype=dt)
         return out, resampled(lay, kind)
 
