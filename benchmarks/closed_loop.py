@@ -92,7 +92,8 @@ def main() -> None:
                  n_action=f.n_action, ddim_steps=cfg.diffusion.num_inference_steps,
                  fcrp_down_dims=list(f.down_dims), fcrp_horizon=f.horizon,
                  sfcr_layers=s.n_layers, sfcr_d_model=s.d_model, sfcr_groups=s.n_groups,
-                 max_queries=cfg.query.max_queries, bf16=[s.bf16, f.bf16])
+                 max_queries=cfg.query.max_queries, bf16=[s.bf16, f.bf16],
+                 flow_chunk=f.flow_chunk)
     for case in a.cases:
         policy, params = policies[case]
         loop = ev.ClosedLoop(gen, policy)

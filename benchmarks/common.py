@@ -26,6 +26,17 @@ def time_fn(fn: Callable[..., Any], *args, warmup: int = 2, iters: int = 10) -> 
     return statistics.median(times)
 
 
+def traced(fn: Callable[[], Any], n_calls: int, log_dir: str, top: int = 10) -> dict:
+    """``n_calls`` calls of a compiled ``fn`` under ``jax.profiler.trace(log_dir)``, then
+    ``trace_summary.summarize`` of the capture (device kernels: busy_ms_per_call, top, ...)."""
+    import trace_summary  # benchmarks/ is on sys.path wherever common is imported
+
+    with jax.profiler.trace(log_dir, create_perfetto_trace=True):
+        for _ in range(n_calls):
+            jax.block_until_ready(fn())
+    return trace_summary.summarize(log_dir, top=top, calls=n_calls)
+
+
 def emit(**row: Any) -> None:
     """Print one JSON result row, tagged with the device."""
     row.setdefault("device", device_name())

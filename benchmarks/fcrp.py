@@ -22,8 +22,9 @@ or inside each step, FCrPConfig.film_precompute),
 --unet module packed stream (the sampler's UNet: the flax module, the packed inference path
 with one GEMM + one fused epilogue per conv block, or the weight-streaming path with one
 kernel per conv, nn/unet1d_stream.py; .unet_infer; act only: packed/stream rows run no train),
---stream-programs 256 1024 (the stream UNet's tiling, FCrPConfig.stream_programs: its
-rows repeat per value), --unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off
+--stream-programs 256 1024, --stream-cols 32 64, --stream-stages 2 3 (the stream UNet's
+tiling, FCrPConfig.stream_programs / stream_cols / stream_stages: its rows repeat per
+combination), --unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off
 all (XLA command buffers, i.e. CUDA graphs, as jit compiler_options: XLA's default set,
 none, or everything including the DDIM while loop); unroll and cmdbuf are act-only (train
 rows carry null). bf16 act rows use params cast to bf16 once before timing (params_dtype
@@ -50,7 +51,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-import trace_summary
+from common import traced
 
 from sfcrp_jax import normalizer as nz
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
@@ -127,10 +128,7 @@ def timed(fn, iters: int, warmup: int) -> dict:
 def trace_act(fn, n_calls: int, log_dir: str, top: int = 10) -> dict:
     """``n_calls`` calls of a compiled ``fn`` under ``jax.profiler.trace(log_dir)``, then
     the summary of ``trace_summary``."""
-    with jax.profiler.trace(log_dir, create_perfetto_trace=True):
-        for _ in range(n_calls):
-            jax.block_until_ready(fn())
-    s = trace_summary.summarize(log_dir, top=top, calls=n_calls)
+    s = traced(fn, n_calls, log_dir, top)
     return dict(trace_dir=log_dir, trace_source=s["source"], trace_calls=n_calls,
                 kernels_per_call=s["kernels_per_call"], busy_ms_per_call=s["busy_ms_per_call"],
                 wall_ms_per_call=s["wall_ms"] / n_calls, busy_pct_of_wall=s["busy_pct_of_wall"],
@@ -159,16 +157,25 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                    if "act" in args.cases}
     first_out: dict = {}  # (dtype, unroll, batch) -> (variant, actions) of the first variant
     # the stream UNet once per --stream-programs (its tiling), every other UNet once
-    unets = [(ui, sp) for ui in args.unet
-             for sp in (args.stream_programs if ui == "stream" else [None])]
-    for dt, conv, film, nimpl, (ui, sp) in itertools.product(args.dtypes, args.conv, args.film,
+    tilings = list(itertools.product(args.stream_programs, args.stream_cols, args.stream_stages))
+    unets = [(ui, st) for ui in args.unet for st in (tilings if ui == "stream" else [None])]
+    for dt, conv, film, nimpl, (ui, st) in itertools.product(args.dtypes, args.conv, args.film,
                                                              args.norm, unets):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
                                   film_precompute=film == "pre", norm_impl=nimpl,
-                                  unet_infer=ui, stream_programs=sp or cfg0.stream_programs)
+                                  unet_infer=ui)
+        if st is not None:
+            cfg = dataclasses.replace(cfg, stream_programs=st[0], stream_cols=st[1],
+                                      stream_stages=st[2])
+        # variant tag: stream<programs>, + c<cols> s<stages> where not the defaults
+        sp = None if st is None else f"{st[0]}" + "".join(
+            f"{k}{v}" for k, v, d in zip("cs", st[1:], (cfg0.stream_cols, cfg0.stream_stages))
+            if v != d)
         model = FCrPNet(cfg)
         base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
-                    norm=nimpl, unet=ui, stream_programs=sp, horizon=cfg.horizon,
+                    norm=nimpl, unet=ui, **dict(zip(
+                        ("stream_programs", "stream_cols", "stream_stages"), st or (None,) * 3)),
+                    horizon=cfg.horizon,
                     obs_states=cfg.n_obs_states,
                     n_points=sizes["n_points"],
                     params_M=round(n_params / 1e6, 2), ddim_steps=args.ddim_steps,
@@ -289,6 +296,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--stream-programs", type=int, nargs="+",
                    default=[FCrPConfig().stream_programs],
                    help="--unet stream: ~programs per conv kernel (FCrPConfig.stream_programs)")
+    p.add_argument("--stream-cols", type=int, nargs="+", default=[FCrPConfig().stream_cols],
+                   help="--unet stream: output channels per program (FCrPConfig.stream_cols)")
+    p.add_argument("--stream-stages", type=int, nargs="+",
+                   default=[FCrPConfig().stream_stages],
+                   help="--unet stream: pipeline depth of the weight reads "
+                        "(FCrPConfig.stream_stages)")
     p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(COMMAND_BUFFERS),
                    help="XLA command buffers (CUDA graphs) of the act function")
     p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,

@@ -14,9 +14,12 @@ different weight copies (together > 4x the L2 cache, so every call reads HBM), f
 The default tiling (``default_tiles``, what ``nn/unet1d_stream`` runs) is timed first. One
 JSON line per (shape, variant); --budget-s (per dtype) stops the sweep early (rows say so);
 --shapes CINxCOUT ... times only those convs (e.g. the big ones, which hold most of the bytes).
-``us`` is per conv after subtracting ``dispatch_us``: the wall time of a jitted call on the
-same arguments that launches one tiny kernel (the twenty-fourth session's rows, taken before
-this, read 1.5-4x the traced kernel times: that fixed cost divided by the copies).
+``us`` is per conv: the device time of the variant's kernels (``jax.profiler`` trace of
+--iters calls, ``common.traced``; ``busy`` = the union of kernel intervals, so launch gaps
+are not counted) / (iters x copies). Wall time cannot say it: the twenty-fifth session's
+rows, wall time minus the dispatch cost of a near-empty call, read up to 27 TB/s, the
+~100 us dispatch of a call with 4-64 weight arguments swamping 4-64 kernels of 10-60 us.
+On a machine without a GPU the trace has only host events and ``us`` means nothing.
 
   python benchmarks/stream_conv.py --dtypes bf16 fp32          # GPU
   python benchmarks/stream_conv.py --dtypes bf16 --shapes 2048x2048 4096x1024 1024x2048
@@ -28,6 +31,7 @@ import argparse
 import itertools
 import os
 import sys
+import tempfile
 import time
 
 import jax
@@ -35,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import emit, time_fn  # noqa: E402
+from common import emit, traced  # noqa: E402
 
 from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue  # noqa: E402
 from sfcrp_jax.nn.stream_conv import (RowLayout, Tiles, counters_for, default_tiles,  # noqa: E402
@@ -105,17 +109,16 @@ def main() -> None:
                         length=length, convs_per_eval=per_eval, weight_MB=w_bytes / 1e6,
                         copies=n)
 
-            dispatch: dict = {}  # per argument structure: ms of a call that does ~nothing
-
             def row(variant, fn, ws, **extra):
-                key = jax.tree.structure(ws), tuple(w.shape for w in ws)
-                if key not in dispatch:
-                    dispatch[key] = time_fn(jax.jit(lambda ws_: ws_[0].ravel()[:1] + 1), ws,
-                                            iters=args.iters)
-                ms = time_fn(jax.jit(fn), ws, iters=args.iters)
-                us = max(ms - dispatch[key], 1e-3) * 1e3 / n
-                emit(**base, variant=variant, us=round(us, 2), dispatch_us=round(
-                    dispatch[key] * 1e3, 1), GB_s=round(w_bytes / us / 1e3, 1), **extra)
+                f = jax.jit(fn)
+                for _ in range(2):  # compile, warm up
+                    jax.block_until_ready(f(ws))
+                with tempfile.TemporaryDirectory() as d:
+                    s = traced(lambda: f(ws), args.iters, d, top=3)
+                us = s["busy_ms_per_call"] * 1e3 / n
+                emit(**base, variant=variant, us=round(us, 2), GB_s=round(w_bytes / us / 1e3, 1),
+                     kernels_per_conv=round(s["kernels_per_call"] / n, 2),
+                     timer=s["source"], **extra)
                 return us
 
             taps = [_taps(w, dtype=dt) for w in kernels]

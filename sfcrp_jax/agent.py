@@ -105,14 +105,25 @@ def _only_where_needed(pred: jax.Array, fn: Callable, states):
     return jax.lax.cond(jnp.any(pred), lambda s: _where_env(pred, fn(s), s), lambda s: s, states)
 
 
+def _batched(fn: Callable, chunk: int, *xs):
+    """``jax.vmap(fn)(*xs)``, or with ``chunk`` > 0 ``lax.map`` over chunks of that many
+    environments (the last chunk may be smaller)."""
+    if chunk <= 0:
+        return jax.vmap(fn)(*xs)
+    return jax.lax.map(lambda a: fn(*a), xs, batch_size=chunk)
+
+
 def make_batched_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -> Callable:
     """Pure ``step(states, obs, keys) -> (states, actions (E, A), info)`` for E environments
     (every leaf with a leading axis E; keys (E,)). The flow model and the policy run, batched
     over all environments, only at steps where at least one environment needs them, so a
     synchronised rollout pays for SFCr every ``flow_every`` steps and for FCrP every
     ``n_action`` steps. info: dict of (E,) arrays predicted_flow, skipped_flow, replanned,
-    offset (t - f at this step)."""
+    offset (t - f at this step). ``cfg.flow_chunk`` > 0: SFCr runs on that many
+    environments at a time (``lax.map``), same flows, bounded memory."""
     use_flow = cfg.use_flow
+    if cfg.flow_chunk < 0:
+        raise ValueError(f"FCrPConfig.flow_chunk={cfg.flow_chunk}: expected >= 0")
 
     def new_flow(s: AgentState, obs: AgentObs, key):
         start, flow, fmask = flow_fn(obs.cloud, obs.mask, obs.proprio, s.task_id, key)
@@ -139,8 +150,8 @@ def make_batched_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -
         prev = _where_env(states.t == 0, obs, states.prev)
         if use_flow:
             predict, skipped = jax.vmap(lambda s: flow_due(s, cfg))(states)
-            states = _only_where_needed(
-                predict, lambda s: jax.vmap(new_flow)(s, obs, k_flow), states)
+            states = _only_where_needed(predict, lambda s: _batched(
+                new_flow, cfg.flow_chunk, s, obs, k_flow), states)
         else:
             predict = skipped = jnp.zeros(states.t.shape, bool)
             states = jax.vmap(no_flow_state)(states, prev, obs)

@@ -144,6 +144,11 @@ class FCrPConfig:
     flow_every: int = 16  # deploy: re-predict the flow every this many steps
     skip_near_grasp: bool = True  # deploy: keep the old flow when the plan closes the gripper
     skip_window: int = 8  # ... within this many next steps
+    # deploy, batched agent: environments whose flows SFCr predicts at once (lax.map over
+    # chunks; 0 = all E in one vmap; E <= flow_chunk is one vmap either way). Bounds SFCr's
+    # (E, groups, neighbours, C) activations: at E = 4096 and DESIGN.md sizes one vmap asks
+    # for a 32 GiB buffer and fails on an 80 GB H100 (benchmarks/README.md)
+    flow_chunk: int = 1024
     gripper_closed_above: float = 0.5  # gripper command above this = closed
     normalizer_range_eps: float = 1e-4  # limits normaliser: narrower ranges are not scaled
     normalizer_samples: int = 4096  # training samples the limits are fitted on (-1 = one epoch)
@@ -168,13 +173,17 @@ class FCrPConfig:
     # fused epilogue per conv block; norm_impl picks the epilogue) | "stream" (nn/unet1d_stream
     # .py: weights tiled once, one weight-streaming Pallas kernel per conv, epilogue included
     # with norm_impl=pallas; for small batches). Training always uses the module; same params
-    # and actions either way. H100, DP3 dims, bf16: packed 4.6 vs 6.2 ms at batch 1, 20.7 vs
-    # 17.3 ms at 256; stream no faster than packed at batch 1 (H200: 4.8 vs 3.9 ms)
-    # (benchmarks/README.md, "FCrP")
+    # and actions either way. H100, DP3 dims, bf16: packed 4.3-4.6 vs 6.2 ms at batch 1, 20.7
+    # vs 17.3 ms at 256; stream no faster than packed at batch 1 (H200: 4.8 vs 3.9 ms; H100:
+    # 4.64 vs 4.56 at stream_cols=64, stream_stages=3) (benchmarks/README.md, "FCrP")
     unet_infer: str = "module"
     # unet_infer=stream: ~programs per conv kernel (nn/stream_conv.default_tiles: the Cin
     # split; more programs keep more weight bytes in flight, more partials to add); tiling only
     stream_programs: int = 256
+    # unet_infer=stream: output channels per program (a power of two >= 16; the weights are
+    # tiled so when prepared) and the software-pipeline depth of its weight reads
+    stream_cols: int = 32
+    stream_stages: int = 2
 
 
 @dataclass(frozen=True)

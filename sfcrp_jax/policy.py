@@ -95,6 +95,8 @@ def inference_params(params, cfg: FCrPConfig):
         dense.update({k: {"Dense_0": v["Dense_0"]} for k, v in p.items()
                       if k.startswith("ConditionalResidualBlock1D_")})
         pack = REPACKED[cfg.unet_infer][0]
+        if cfg.unet_infer == "stream":
+            pack = functools.partial(pack, cols=cfg.stream_cols)
         params = dict(params, unet=dense, **{f"unet_{cfg.unet_infer}": pack(p, unet)})
     return params
 
@@ -139,7 +141,8 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
             x = denoiser_input(cfg, x[None], exec_mask[None])
             apply = REPACKED[cfg.unet_infer][1]
             if cfg.unet_infer == "stream":
-                apply = functools.partial(apply, programs=cfg.stream_programs)
+                apply = functools.partial(apply, programs=cfg.stream_programs,
+                                          stages=cfg.stream_stages)
             return apply(params[f"unet_{cfg.unet_infer}"], packed, x, films)[0]
 
         step_films = None

@@ -135,3 +135,28 @@ def test_batched_agents_match_single_agents_and_models_run_only_when_due(cfg):
         assert info["predicted_flow"].tolist() == [t in (0, 32), t % 16 == 0]
     # SFCr ran (for both envs) only at steps where one of them needed a flow
     assert sorted(set(c % 100 for c in called)) == [0, 16, 32]
+
+
+def test_flow_chunk_gives_the_same_flows_in_chunks(cfg):
+    """fcrp.flow_chunk = 2 over 5 environments (chunks 2, 2, 1): the same states and actions
+    as one vmap; a negative chunk is an error."""
+    import dataclasses
+
+    def flow(cloud, mask, proprio, task_id, key):  # depends on the env and the key
+        return (jnp.full((Q, 3), proprio[0, 0]) + jax.random.normal(key, (Q, 3)),
+                jnp.zeros((Q, T, 3)), jnp.ones((Q,), bool))
+
+    stack = lambda x: jax.tree.map(lambda *a: jnp.stack(a), *x)  # noqa: E731
+    e = 5
+    states = stack([init_state(_obs(i), 0, Q, T, cfg) for i in range(e)])
+    obs = stack([_obs(10 * i) for i in range(e)])
+    keys = jax.random.split(jax.random.key(3), e)
+    outs = [jax.jit(make_batched_agent_step(flow, make_fake_plan(jnp.inf), c))(states, obs, keys)
+            for c in (dataclasses.replace(cfg, flow_chunk=0),
+                      dataclasses.replace(cfg, flow_chunk=2))]
+    for a, b in zip(*[jax.tree.leaves(o) for o in outs]):
+        np.testing.assert_array_equal(a, b)
+    assert np.asarray(outs[0][0].flow_start)[:, 0, 0].round().tolist() != [0.0] * e
+    with pytest.raises(ValueError, match="flow_chunk=-1"):
+        make_batched_agent_step(flow, make_fake_plan(jnp.inf), dataclasses.replace(
+            cfg, flow_chunk=-1))

@@ -20,10 +20,11 @@ _spec.loader.exec_module(bench)
 
 def _readme_commands() -> list[list[str]]:
     """Every ``python benchmarks/fcrp.py ...`` command of benchmarks/README.md (continuation
-    lines joined, comments dropped), as argv lists."""
+    lines joined, comments dropped, after any ``VAR=value`` environment prefix), as argv
+    lists."""
     text = (_ROOT / "benchmarks" / "README.md").read_text().replace("\\\n", " ")
     return [shlex.split(m, comments=True)
-            for m in re.findall(r"^python3? benchmarks/fcrp\.py([^\n]*)$", text, re.M)]
+            for m in re.findall(r"^(?:\w+=\S+ )*python3? benchmarks/fcrp\.py([^\n]*)$", text, re.M)]
 
 
 def test_readme_commands_parse():

@@ -46,6 +46,14 @@ def test_default_tiles_fill_the_gpu_within_the_stage_budget():
     assert default_tiles(2048, 2048, 5, 2, 1).split == 1
     with pytest.raises(ValueError, match="programs=0, expected >= 1"):
         default_tiles(512, 512, 5, 2, 0)
+    # FCrPConfig.stream_cols / stream_stages: wider tiles, fewer of them, same stage budget
+    tl = default_tiles(2048, 2048, 5, 2, 256, bn=64, stages=3)
+    assert tl.stages == 3 and tl.split * 2048 // 64 == 256 and tl.bk * 5 * 64 * 2 <= STAGE_BYTES
+    assert tile_cols(2048, 64) == 64 and tile_cols(32, 64) == 32
+    with pytest.raises(ValueError, match="stages=0, expected >= 1"):
+        default_tiles(512, 512, 5, 2, 256, stages=0)
+    with pytest.raises(ValueError, match="cols=48, expected a power of two >= 16"):
+        tile_cols(512, 48)
 
 
 @pytest.mark.parametrize("b,length,res_tap,tiles", [
@@ -58,7 +66,7 @@ def test_stream_taps_is_the_shifted_tap_sum(b, length, res_tap, tiles):
     kernels = r.normal(size=(k + res_tap, cin, cout)).astype(np.float32)
     a = lay.to_flat(jnp.asarray(x))
     w = tile_weights([jnp.asarray(kernels)], jnp.float32, bn=16)
-    assert w.shape == (cout // 16, cin, k + res_tap, 16)
+    assert w.shape == (cout // 16, k + res_tap, cin, 16)
     parts = np.asarray(jax.jit(lambda a_, w_: stream_taps(a_, w_, lay, res_tap, tiles))(a, w))
     split = (tiles or default_tiles(cin, cout, k + res_tap, 4)).split
     assert parts.shape == (split, lay.out_rows, 1 + res_tap, cout)
@@ -193,14 +201,19 @@ def test_stream_unet_is_the_flax_unet(norm_impl, dims, horizon, b):
     films, want = flax_reference(u, params, x, t, g)
     packed = pack_stream(params, u)
     # the first block's 5 input channels padded to 16 zero rows; 5 taps + the residual conv
-    assert packed["blocks"][0]["c1"]["w"].shape == (1, 16, 6, 16)
+    assert packed["blocks"][0]["c1"]["w"].shape == (1, 6, 16, 16)
     got = jax.jit(lambda pk, x_, f: apply_stream(pk, u, x_, f))(packed, x, films)
     assert got.shape == (b, horizon, 4)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
-    if norm_impl == "pallas":  # another tiling (no K split: one program per output tile)
+    if norm_impl == "pallas":  # other tilings: no K split (one program per output tile);
+        # 32-channel tiles (two groups each at dims (16, 32)), 3 pipeline stages
         one = jax.jit(lambda pk, x_, f: apply_stream(pk, u, x_, f, programs=1))(packed, x,
                                                                                  films)
         np.testing.assert_allclose(np.asarray(one), np.asarray(want), rtol=2e-5, atol=2e-5)
+        wide = pack_stream(params, u, cols=32)
+        assert wide["blocks"][2]["c2"]["w"].shape == (1, 5, 32, 32)  # 32 -> 32: one tile
+        got = jax.jit(lambda pk, x_, f: apply_stream(pk, u, x_, f, stages=3))(wide, x, films)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
 
 
 def test_lowered_for_cuda_one_triton_kernel_per_conv_block():
@@ -217,13 +230,13 @@ def test_counter_bump_is_a_barrier_then_one_scalar_atomic_on_triton():
     a CTA barrier right before one scalar acq_rel atomic (Triton shares its result)."""
     lay = RowLayout(1, 16, 2)
     a = jax.ShapeDtypeStruct((lay.rows, 32), jnp.bfloat16)
-    w = jax.ShapeDtypeStruct((2, 32, 5, 32), jnp.bfloat16)
+    w = jax.ShapeDtypeStruct((2, 5, 32, 32), jnp.bfloat16)
     v = jax.ShapeDtypeStruct((64,), jnp.float32)
     conv = lambda a_, w_, b, s, g: stream_conv(a_, w_, b, s, g, 8, lay,  # noqa: E731
                                                counters_for(64))
     down = lambda a_, w_, b: stream_resample(a_, w_, b, lay, "down",  # noqa: E731
                                              counters_for(64))[0]
-    wd = jax.ShapeDtypeStruct((2, 32, 3, 32), jnp.bfloat16)
+    wd = jax.ShapeDtypeStruct((2, 3, 32, 32), jnp.bfloat16)
     kernels = (triton_kernels(lowered_text(conv, a, w, v, v, v, platform="cuda"))
                + triton_kernels(lowered_text(down, a, wd, v, platform="cuda")))
     assert len(kernels) == 2
@@ -241,7 +254,7 @@ def test_counter_bump_is_a_barrier_then_one_scalar_atomic_on_triton():
 def test_bad_inputs_are_clear_errors():
     lay = RowLayout(1, 8, 2)
     n = lay.rows  # 36: the down conv's 16 rows read 2 r + 3
-    w = jnp.zeros((2, 32, 5, 16))
+    w = jnp.zeros((2, 5, 32, 16))
     with pytest.raises(ValueError, match=r"activations \(36, 16\), expected \(36, 32\)"):
         stream_taps(jnp.zeros((n, 16)), w, lay)
     with pytest.raises(ValueError, match="5 weight taps for ConvSpec"):
@@ -249,7 +262,7 @@ def test_bad_inputs_are_clear_errors():
     with pytest.raises(ValueError, match="does not tile 32 input channels"):
         stream_taps(jnp.zeros((n, 32)), w, lay, tiles=Tiles(split=4, bk=16))
     with pytest.raises(ValueError, match="reads beyond padding 2"):
-        stream_taps(jnp.zeros((n, 32)), jnp.zeros((2, 32, 3, 16)), lay,
+        stream_taps(jnp.zeros((n, 32)), jnp.zeros((2, 3, 32, 16)), lay,
                     spec=down_spec(4))
     with pytest.raises(ValueError, match="resample kind 'left'"):
         resampled(lay, "left")
@@ -259,7 +272,7 @@ def test_bad_inputs_are_clear_errors():
         stream_epilogue(jnp.zeros((1, 16, 1, 32)), *[jnp.zeros(32)] * 3, 5, lay)
     a, v = jnp.zeros((n, 32)), jnp.zeros(32)
     with pytest.raises(ValueError, match="group size 6 is not a power of two"):
-        stream_conv(a, jnp.zeros((3, 32, 5, 16)), *[jnp.zeros(48)] * 3, 8, lay,
+        stream_conv(a, jnp.zeros((3, 5, 32, 16)), *[jnp.zeros(48)] * 3, 8, lay,
                     counters_for(48))
     with pytest.raises(ValueError, match="1 counters < 2 units"):
         stream_conv(a, w, v, v, v, 4, lay, jnp.zeros((1,), jnp.int32))

@@ -25,6 +25,11 @@ def unet_from_config(c: FCrPConfig) -> ConditionalUnet1D:
         raise ValueError(f"FCrPConfig.unet_infer={c.unet_infer!r}: expected one of {UNET_INFERS}")
     if c.stream_programs < 1:
         raise ValueError(f"FCrPConfig.stream_programs={c.stream_programs}: expected >= 1")
+    if c.stream_stages < 1:
+        raise ValueError(f"FCrPConfig.stream_stages={c.stream_stages}: expected >= 1")
+    if c.stream_cols < 16 or c.stream_cols & (c.stream_cols - 1):
+        raise ValueError(f"FCrPConfig.stream_cols={c.stream_cols}: expected a power of two "
+                         ">= 16")
     dtype = jnp.bfloat16 if c.bf16 else jnp.float32
     return ConditionalUnet1D(c.action_dim, c.down_dims, c.kernel_size, c.n_groups,
                              c.step_embed_dim, dtype, c.conv_impl, c.norm_impl)

@@ -94,42 +94,52 @@ class Tiles:
 TARGET_PROGRAMS = 256  # ~2 per SM of an H100 (132 SMs); FCrPConfig.stream_programs
 
 
-def tile_cols(cout: int) -> int:
+TILE_COLS = 32  # output channels per program unless FCrPConfig.stream_cols says otherwise
+
+
+def tile_cols(cout: int, cols: int = TILE_COLS) -> int:
     """Output channels per program (the weights' tiling, fixed when they are packed)."""
-    return min(cout, 32)
+    if cols < MIN_DOT or not is_pow2(cols):
+        raise ValueError(f"tile_cols: cols={cols}, expected a power of two >= {MIN_DOT}")
+    return min(cout, cols)
 
 
 STAGE_BYTES = 32 * 1024  # weights per pipeline stage: 2 stages leave room for 2+ programs/SM
 
 
 def default_tiles(cin: int, cout: int, taps: int = 5, itemsize: int = 2,
-                  programs: int = TARGET_PROGRAMS) -> Tiles:
-    """A split of Cin giving ~``programs`` programs (more: more weight bytes in flight, more
-    partials for the epilogue to add: at most max(8, programs / 32)), >= 16 channels per read
-    and <= STAGE_BYTES of weights per stage."""
+                  programs: int = TARGET_PROGRAMS, bn: int | None = None,
+                  stages: int = 2) -> Tiles:
+    """A split of Cin giving ~``programs`` programs of ``bn`` output channels (default
+    ``tile_cols``; more programs: more weight bytes in flight, more partials for the epilogue
+    to add: at most max(8, programs / 32)), >= 16 channels per read, <= STAGE_BYTES of
+    weights per stage of a ``stages``-deep software pipeline."""
     if programs < 1:
         raise ValueError(f"default_tiles: programs={programs}, expected >= 1")
-    bn = tile_cols(cout)
+    if stages < 1:
+        raise ValueError(f"default_tiles: stages={stages}, expected >= 1")
+    bn = bn or tile_cols(cout)
     split = min(max(8, programs // 32), max(1, cin // MIN_DOT),
                 next_pow2(-(-programs // (cout // bn))))
     fit = 1 << (STAGE_BYTES // (taps * bn * itemsize)).bit_length() - 1
-    return Tiles(split=split, bk=max(MIN_DOT, min(64, cin // split, fit)), stages=2)
+    return Tiles(split=split, bk=max(MIN_DOT, min(64, cin // split, fit)), stages=stages)
 
 
-def tile_weights(kernels, dtype, bn: int | None = None) -> jax.Array:
-    """Kernels (K_i, Cin, Cout) (a conv's taps, then a residual 1x1 conv) -> (Cout / bn, Cin',
-    T, bn) in ``dtype`` (bn: ``tile_cols`` unless given): each program's slab of weights is
-    contiguous. Cin' = Cin when it is
-    a power of two >= 16, else the next one (zero rows: the first block's few input channels,
-    which ``unet1d_stream`` pads with zeros too)."""
+def tile_weights(kernels, dtype, bn: int | None = None, cols: int = TILE_COLS) -> jax.Array:
+    """Kernels (K_i, Cin, Cout) (a conv's taps, then a residual 1x1 conv) -> (Cout / bn, T,
+    Cin', bn) in ``dtype`` (bn: ``tile_cols(Cout, cols)`` unless given): each program's slab of weights
+    is contiguous per tap, and so is every (bk, bn) block it reads (tap-major; channel-major,
+    each read would be bk runs of bn elements T * bn apart). Cin' = Cin when it is a power of two >= 16, else the
+    next one (zero rows: the first block's few input channels, which ``unet1d_stream`` pads
+    with zeros too)."""
     w = jnp.concatenate(kernels, axis=0)  # (T, Cin, Cout)
     t, cin, cout = w.shape
     w = jnp.pad(w, ((0, 0), (0, max(MIN_DOT, next_pow2(cin)) - cin), (0, 0)))
     cin = w.shape[1]
-    bn = bn or tile_cols(cout)
+    bn = bn or tile_cols(cout, cols)
     if cout % bn:
         raise ValueError(f"tile_weights: {cout} output channels in tiles of {bn}")
-    return jnp.transpose(w.reshape(t, cin, cout // bn, bn), (2, 1, 0, 3)).astype(dtype)
+    return jnp.transpose(w.reshape(t, cin, cout // bn, bn), (2, 0, 1, 3)).astype(dtype)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,7 +205,7 @@ def _tap_sums(a_ref, w_ref, s0, spec: ConvSpec, rows, per_split, bk, bn, skip_re
         accs = list(accs)
         for t, (shift, slot) in enumerate(zip(spec.shifts, spec.slots)):
             r = pl.ds(shift, rows) if spec.stride == 1 else pl.ds(shift, rows, spec.stride)
-            accs[slot] += jnp.dot(read(r, c0), w_ref[0, pl.ds(c0, bk), t, :],
+            accs[slot] += jnp.dot(read(r, c0), w_ref[0, t, pl.ds(c0, bk), :],
                                   preferred_element_type=jnp.float32)
         return tuple(accs)
 
@@ -220,11 +230,12 @@ class _Plan:
 
 
 def _plan(a, w, layout: RowLayout, spec: ConvSpec, tiles: Tiles | None, who: str,
-          programs: int = TARGET_PROGRAMS, read_width: int | None = None) -> _Plan:
+          programs: int = TARGET_PROGRAMS, read_width: int | None = None,
+          stages: int = 2) -> _Plan:
     """Checks, and the tiling: ``tiles``, else ``default_tiles`` for ~``programs`` programs
-    with reads of at most ``read_width`` channels (an input next to a skip: no read may
-    straddle the two)."""
-    n_tiles, cin, t, bn = w.shape
+    (of the weights' tile width) and ``stages`` with reads of at most ``read_width``
+    channels (an input next to a skip: no read may straddle the two)."""
+    n_tiles, t, cin, bn = w.shape
     if a.shape != (layout.rows, cin):
         raise ValueError(f"{who}: activations {a.shape}, expected {(layout.rows, cin)} "
                          f"for {layout} and the weights' {cin} input channels")
@@ -233,7 +244,8 @@ def _plan(a, w, layout: RowLayout, spec: ConvSpec, tiles: Tiles | None, who: str
     if max(spec.shifts) > 2 * layout.pad:
         raise ValueError(f"{who}: {spec} reads beyond padding {layout.pad}")
     if tiles is None:
-        tiles = default_tiles(cin, n_tiles * bn, t, jnp.dtype(w.dtype).itemsize, programs)
+        tiles = default_tiles(cin, n_tiles * bn, t, jnp.dtype(w.dtype).itemsize, programs, bn,
+                              stages)
         if read_width is not None:
             tiles = dataclasses.replace(tiles, bk=max(MIN_DOT, min(tiles.bk, read_width)))
     per_split = cin // tiles.split
@@ -248,27 +260,28 @@ def _parts_shape(plan: _Plan, w, spec: ConvSpec) -> jax.ShapeDtypeStruct:
 
 
 def stream_taps(a, w, layout: RowLayout, res_tap: bool = False, tiles: Tiles | None = None,
-                spec: ConvSpec | None = None, programs: int = TARGET_PROGRAMS) -> jax.Array:
+                spec: ConvSpec | None = None, programs: int = TARGET_PROGRAMS,
+                stages: int = 2) -> jax.Array:
     """Partial conv outputs (split, rows, slots, Cout) float32: summed over the first axis,
     [:, :, 0] is sum_k a[r + k] @ W[k] (the conv, no bias) and [:, :, 1] (with ``res_tap``)
     a[r + p] @ W[K], the residual 1x1 conv of the same input; with ``spec`` (a resampling
     conv) its taps and slots instead.
 
-    a (layout.rows, Cin) in the compute dtype; w (Cout / bn, Cin, T, bn) from
-    ``tile_weights``; tiles None: ``default_tiles`` for ~``programs`` programs.
+    a (layout.rows, Cin) in the compute dtype; w (Cout / bn, T, Cin, bn) from
+    ``tile_weights``; tiles None: ``default_tiles`` for ~``programs`` programs and ``stages``.
     """
     from jax.experimental import pallas as pl
 
     spec = spec or conv_spec(2 * layout.pad + 1, res_tap)
-    plan = _plan(a, w, layout, spec, tiles, "stream_taps", programs)
-    _, cin, t, bn = w.shape
+    plan = _plan(a, w, layout, spec, tiles, "stream_taps", programs, stages=stages)
+    _, t, cin, bn = w.shape
     kernel = functools.partial(_taps_kernel, spec=spec, rows=plan.rows,
                                per_split=plan.per_split, bk=plan.tiles.bk)
     call = functools.partial(
         pl.pallas_call, kernel, grid=(w.shape[0], plan.tiles.split),
         out_shape=_parts_shape(plan, w, spec),
         in_specs=[pl.BlockSpec(a.shape, lambda j, s: (0, 0)),
-                  pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0))],
+                  pl.BlockSpec((1, t, cin, bn), lambda j, s: (j, 0, 0, 0))],
         out_specs=pl.BlockSpec((1, plan.rows, spec.n_slots, bn), lambda j, s: (s, 0, 0, j)))
     return run_pallas(call, a, w, warps=plan.tiles.warps, stages=plan.tiles.stages)
 
@@ -439,7 +452,7 @@ def counters_for(channels: int) -> jax.Array:
 def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counters,
                 film=None, film_offset: int = 0, res=None, res_bias=None,
                 res_tap: bool = False, out_dtype=jnp.float32, tiles: Tiles | None = None,
-                skip=None, programs: int = TARGET_PROGRAMS):
+                skip=None, programs: int = TARGET_PROGRAMS, stages: int = 2):
     """One conv block in one kernel: ``stream_taps`` then ``stream_epilogue``. Every program
     stores its partial and bumps the counter of its epilogue unit (a GroupNorm group, or the
     groups of one output tile); the program that completes a unit runs its epilogue from all
@@ -456,11 +469,11 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
     whole_in = a if skip is None else jax.ShapeDtypeStruct(
         (a.shape[0], a.shape[1] + skip.shape[1]), a.dtype)
     plan = _plan(whole_in, w, layout, spec, tiles, "stream_conv", programs,
-                 None if skip is None else a.shape[1])
+                 None if skip is None else a.shape[1], stages)
     if skip is not None and (skip.shape[0] != a.shape[0] or a.shape[1] % plan.tiles.bk):
         raise ValueError(f"stream_conv: skip {skip.shape} next to activations {a.shape} "
                          f"read {plan.tiles.bk} channels at a time")
-    n_tiles, cin, t, bn = w.shape
+    n_tiles, t, cin, bn = w.shape
     c = n_tiles * bn
     _check_epilogue("stream_conv", c, groups, film, film_offset)
     cg = c // groups
@@ -473,7 +486,7 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
     args = [a] + ([skip] if skip is not None else []) + [w, *vecs]
     args += [x for x in (film, res) if x is not None]
     args += [res_bias.reshape(1, c)] if res_bias is not None else []
-    w_spec = pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0))
+    w_spec = pl.BlockSpec((1, t, cin, bn), lambda j, s: (j, 0, 0, 0))
     specs = [w_spec if x is w else _whole(x) for x in args] + [_whole(counters)]
     parts = _parts_shape(plan, w, spec)
     out = jax.ShapeDtypeStruct((layout.rows, c), out_dtype)
@@ -564,7 +577,7 @@ def resample_epilogue(parts, bias, layout: RowLayout, kind: str,
 
 def stream_resample(a, w, bias, layout: RowLayout, kind: str, counters,
                     out_dtype=jnp.float32, tiles: Tiles | None = None,
-                    programs: int = TARGET_PROGRAMS):
+                    programs: int = TARGET_PROGRAMS, stages: int = 2):
     """The UNet's down- (Conv(3, stride 2)) or up-sampling (ConvTranspose(kt, stride 2))
     conv in one kernel: taps as ``stream_taps`` with ``down_spec`` / ``up_spec``, then the
     program completing an output tile adds the bias and writes the resampled layout.
@@ -573,9 +586,9 @@ def stream_resample(a, w, bias, layout: RowLayout, kind: str, counters,
     from jax.experimental import pallas as pl
 
     dst = resampled(layout, kind)
-    n_tiles, cin, t, bn = w.shape
+    n_tiles, t, cin, bn = w.shape
     spec = resample_spec(kind, t, layout.pad)
-    plan = _plan(a, w, layout, spec, tiles, "stream_resample", programs)
+    plan = _plan(a, w, layout, spec, tiles, "stream_resample", programs, stages=stages)
     c = n_tiles * bn
     if counters.shape[0] < n_tiles:
         raise ValueError(f"stream_resample: {counters.shape[0]} counters < {n_tiles} tiles")
@@ -587,7 +600,7 @@ def stream_resample(a, w, bias, layout: RowLayout, kind: str, counters,
         bk=plan.tiles.bk, target=plan.tiles.split, moves=_moves(kind, layout, dst), dst=dst)
     out, _, counters = _run_counting(
         kernel, a, w, bias, counters, tiles=plan.tiles, grid=(n_tiles, plan.tiles.split),
-        in_specs=[_whole(a), pl.BlockSpec((1, cin, t, bn), lambda j, s: (j, 0, 0, 0)),
+        in_specs=[_whole(a), pl.BlockSpec((1, t, cin, bn), lambda j, s: (j, 0, 0, 0)),
                   _whole(bias), _whole(counters)],
         out_shape=(out, parts, jax.ShapeDtypeStruct(counters.shape, jnp.int32)),
         out_specs=[_whole(out), _whole(parts), _whole(counters)], input_output_aliases={3: 2})

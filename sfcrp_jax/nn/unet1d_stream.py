@@ -11,19 +11,22 @@ tensor, and the skip connections are read next to the activations, not concatena
 Activations stay in the flat row layout (``stream_conv.RowLayout``) between blocks; only the
 output projection (a few output channels) is an XLA GEMM.
 Built for a policy deployed at batch 1 (``FCrPConfig.unet_infer = "stream"``), but measured no
-faster than the packed path there (H200, DP3 dims, bf16: 4.8 vs 3.9 ms per chunk; each conv's
-weight stream and completion tail cost more than the GEMM, reduction and epilogue kernels it
-replaces; benchmarks/README.md, "FCrP"); at batch > 1 it loses more. With
+faster than the packed path there (DP3 dims, bf16: 4.8 vs 3.9 ms per chunk on an H200, 4.64
+vs 4.56 on an H100 at 64 columns x 3 stages; per conv its weight stream runs 5-15 % below
+XLA's GEMM and its completion tail costs more than the separate epilogue kernel it replaces;
+benchmarks/README.md, "FCrP"); at batch > 1 it loses more. With
 ``norm_impl = "xla"`` (or group sizes that are not powers of two) the taps kernels are
 followed by jnp epilogues.
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
 from sfcrp_jax.nn.fused_norm import check_norm_impl, is_pow2
-from sfcrp_jax.nn.stream_conv import (TARGET_PROGRAMS, RowLayout, counters_for,
+from sfcrp_jax.nn.stream_conv import (TARGET_PROGRAMS, TILE_COLS, RowLayout, counters_for,
                                       resample_epilogue, resample_spec, resampled, stream_conv,
                                       stream_epilogue, stream_resample, stream_taps,
                                       tile_weights)
@@ -31,21 +34,22 @@ from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 from sfcrp_jax.nn.unet1d_packed import pack_unet, repacked_inputs
 
 
-def pack_stream(params, unet: ConditionalUnet1D) -> dict:
-    """``pack_unet`` with the conv blocks' weights tiled for ``stream_taps``. Run it once,
-    outside the sampler."""
-    return pack_unet(params, unet, lay=tile_weights)
+def pack_stream(params, unet: ConditionalUnet1D, cols: int = TILE_COLS) -> dict:
+    """``pack_unet`` with the conv blocks' weights tiled for ``stream_taps``, ``cols`` output
+    channels per program (``stream_conv.tile_cols``). Run it once, outside the sampler."""
+    return pack_unet(params, unet, lay=functools.partial(tile_weights, cols=cols))
 
 
 def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
-                 programs: int = TARGET_PROGRAMS) -> jax.Array:
+                 programs: int = TARGET_PROGRAMS, stages: int = 2) -> jax.Array:
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``.
 
     films: the FiLM projections of every block ((B, 2 C_i) each). ``unet.norm_impl``
     "pallas": one kernel per conv block (``stream_conv``: taps and epilogue; needs
     power-of-two group sizes, else as "xla"), "xla": the taps kernel then a jnp epilogue.
-    programs: ~programs per conv kernel (``stream_conv.default_tiles``; the tiling only,
-    the result is the same up to the order of float32 sums).
+    programs, stages: ~programs per conv kernel, software-pipeline depth
+    (``stream_conv.default_tiles``; the tiling only, the result is the same up to the order
+    of float32 sums).
     """
     k, dt, impl, groups = unet.kernel_size, unet.dtype, unet.norm_impl, unet.n_groups
     film_all, offsets = repacked_inputs(unet, x, films, "apply_stream")
@@ -62,9 +66,9 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
         if fused:
             out, parts, counters[0] = stream_conv(a, p["w"], *vecs, groups, lay, counters[0],
                                                   res_tap=res_tap, out_dtype=dt,
-                                                  programs=programs, **kw)
+                                                  programs=programs, stages=stages, **kw)
             return out, parts
-        parts = stream_taps(a, p["w"], lay, res_tap, programs=programs)
+        parts = stream_taps(a, p["w"], lay, res_tap, programs=programs, stages=stages)
         return stream_epilogue(parts, *vecs, groups, lay, out_dtype=dt, **kw), parts
 
     def res_block(a, lay, skip=None):
@@ -81,15 +85,16 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
     def resample(kind, p, a, lay):
         if fused:
             out, counters[0] = stream_resample(a, p["w"], p["b"], lay, kind, counters[0],
-                                               out_dtype=dt, programs=programs)
+                                               out_dtype=dt, programs=programs,
+                                               stages=stages)
         else:
-            spec = resample_spec(kind, p["w"].shape[2], pad)
-            parts = stream_taps(a, p["w"], lay, spec=spec, programs=programs)
+            spec = resample_spec(kind, p["w"].shape[1], pad)
+            parts = stream_taps(a, p["w"], lay, spec=spec, programs=programs, stages=stages)
             out = resample_epilogue(parts, p["b"], lay, kind, out_dtype=dt)
         return out, resampled(lay, kind)
 
     lay = RowLayout(b, h, pad)
-    cin_w = packed["blocks"][0]["c1"]["w"].shape[1]  # the input channels, zero-padded
+    cin_w = packed["blocks"][0]["c1"]["w"].shape[2]  # the input channels, zero-padded
     a = lay.to_flat(jnp.pad(x, ((0, 0), (0, 0), (0, cin_w - cin))).astype(dt))
     skips = []
     for i in range(n):
