@@ -156,7 +156,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
     act_batches = {b: raw_batch(b, cfg0, sizes, seed=b) for b in args.act_batches
                    if "act" in args.cases}
     first_out: dict = {}  # (dtype, unroll, batch) -> (variant, actions) of the first variant
-    # the stream UNet once per --stream-programs (its tiling), every other UNet once
+    # the stream UNet once per tiling (--stream-programs x -cols x -stages), others once
     tilings = list(itertools.product(args.stream_programs, args.stream_cols, args.stream_stages))
     unets = [(ui, st) for ui in args.unet for st in (tilings if ui == "stream" else [None])]
     for dt, conv, film, nimpl, (ui, st) in itertools.product(args.dtypes, args.conv, args.film,

@@ -156,7 +156,7 @@ def test_flow_chunk_gives_the_same_flows_in_chunks(cfg):
                       dataclasses.replace(cfg, flow_chunk=2))]
     for a, b in zip(*[jax.tree.leaves(o) for o in outs]):
         np.testing.assert_array_equal(a, b)
-    assert np.asarray(outs[0][0].flow_start)[:, 0, 0].round().tolist() != [0.0] * e
+    assert len(set(np.asarray(outs[0][0].flow_start)[:, 0, 0].round(4))) == e  # per env
     with pytest.raises(ValueError, match="flow_chunk=-1"):
         make_batched_agent_step(flow, make_fake_plan(jnp.inf), dataclasses.replace(
             cfg, flow_chunk=-1))

@@ -127,11 +127,11 @@ def default_tiles(cin: int, cout: int, taps: int = 5, itemsize: int = 2,
 
 def tile_weights(kernels, dtype, bn: int | None = None, cols: int = TILE_COLS) -> jax.Array:
     """Kernels (K_i, Cin, Cout) (a conv's taps, then a residual 1x1 conv) -> (Cout / bn, T,
-    Cin', bn) in ``dtype`` (bn: ``tile_cols(Cout, cols)`` unless given): each program's slab of weights
-    is contiguous per tap, and so is every (bk, bn) block it reads (tap-major; channel-major,
-    each read would be bk runs of bn elements T * bn apart). Cin' = Cin when it is a power of two >= 16, else the
-    next one (zero rows: the first block's few input channels, which ``unet1d_stream`` pads
-    with zeros too)."""
+    Cin', bn) in ``dtype`` (bn: ``tile_cols(Cout, cols)`` unless given): each program's slab
+    of weights is contiguous per tap, and so is every (bk, bn) block it reads (tap-major;
+    channel-major, each read would be bk runs of bn elements T * bn apart). Cin' = Cin when
+    it is a power of two >= 16, else the next one (zero rows: the first block's few input
+    channels, which ``unet1d_stream`` pads with zeros too)."""
     w = jnp.concatenate(kernels, axis=0)  # (T, Cin, Cout)
     t, cin, cout = w.shape
     w = jnp.pad(w, ((0, 0), (0, max(MIN_DOT, next_pow2(cin)) - cin), (0, 0)))
