@@ -380,34 +380,94 @@ def _run_counting(kernel, *args, tiles: Tiles, **call_kw):
                       interpret_call=call(False))
 
 
-def _conv_kernel(*refs, spec, rows, per_split, bk, groups_per_unit, cg, target, layout,
-                 channels, film_offset, res_kind, res_bias, skip, sync):
-    """Taps of one (output tile, K split), stored as a partial; the program that completes
-    an epilogue unit (a group, or the groups of one tile) then runs its epilogue."""
+@dataclasses.dataclass(frozen=True)
+class ConvUnit:
+    """The static side of one conv block's (output tile, K split) unit of work: its taps
+    (``spec``, ``rows``, ``per_split`` input channels read ``bk`` at a time) and its
+    epilogue (``groups_per_unit`` GroupNorm groups of ``cg`` channels per counter, completed
+    by ``target`` bumps; film_offset None: no FiLM; res_kind None | "act" | "parts")."""
+
+    spec: ConvSpec
+    rows: int
+    per_split: int
+    bk: int
+    groups_per_unit: int
+    cg: int
+    target: int
+    layout: RowLayout
+    channels: int
+    film_offset: int | None
+    res_kind: str | None
+
+
+def conv_unit(j, s, u: ConvUnit, a_ref, skip_ref, w_ref, b_ref, s_ref, g_ref, f_ref, r_ref,
+              rb_ref, o_ref, p_ref, c_ref, sync: bool):
+    """Output tile j, K split s of a conv block: its taps, stored as a partial (p_ref); the
+    program that completes an epilogue unit (a group, or the groups of one tile) then runs
+    its epilogue into o_ref and re-zeroes the unit's counter. w_ref: the tile's weights
+    (1, T, Cin, bn); refs that a block lacks are None."""
+    from jax.experimental import pallas as pl
+
+    bn = w_ref.shape[-1]
+    accs = _tap_sums(a_ref, w_ref, s * u.per_split, u.spec, u.rows, u.per_split, u.bk, bn,
+                     skip_ref)
+    for slot, acc in enumerate(accs):
+        p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
+    unit = j * bn // (u.groups_per_unit * u.cg)
+    done = _bump(c_ref, unit, sync)  # this program's partials reach whoever counts last
+
+    @pl.when(done == u.target - 1)
+    def _():
+        for gi in range(u.groups_per_unit):
+            _epilogue_group(p_ref, b_ref, s_ref, g_ref, f_ref, r_ref, rb_ref, o_ref,
+                            col0=(unit * u.groups_per_unit + gi) * u.cg, cg=u.cg,
+                            layout=u.layout, channels=u.channels, film_offset=u.film_offset,
+                            res_kind=u.res_kind)
+        c_ref[pl.ds(unit, 1)] = jnp.zeros((1,), jnp.int32)  # ready for the next conv
+
+
+def _conv_kernel(*refs, unit: ConvUnit, res_bias, skip, sync):
+    """``conv_unit`` of this program's (tile, split)."""
     from jax.experimental import pallas as pl
 
     refs = list(refs)
     skip_ref = refs.pop(1) if skip else None
     a_ref, w_ref, b_ref, s_ref, g_ref = refs[:5]
-    f_ref = refs.pop(5) if film_offset is not None else None
-    r_ref = refs.pop(5) if res_kind is not None else None
+    f_ref = refs.pop(5) if unit.film_offset is not None else None
+    r_ref = refs.pop(5) if unit.res_kind is not None else None
     rb_ref = refs.pop(5) if res_bias else None
     _, o_ref, p_ref, c_ref = refs[5:]  # counters in (aliased to c_ref), out, partials
-    bn = w_ref.shape[-1]
-    j, s = pl.program_id(0), pl.program_id(1)
-    accs = _tap_sums(a_ref, w_ref, s * per_split, spec, rows, per_split, bk, bn, skip_ref)
-    for slot, acc in enumerate(accs):
-        p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
-    unit = j * bn // (groups_per_unit * cg)
-    done = _bump(c_ref, unit, sync)  # this program's partials reach whoever counts last
+    conv_unit(pl.program_id(0), pl.program_id(1), unit, a_ref, skip_ref, w_ref, b_ref, s_ref,
+              g_ref, f_ref, r_ref, rb_ref, o_ref, p_ref, c_ref, sync)
 
-    @pl.when(done == target - 1)
-    def _():
-        for gi in range(groups_per_unit):
-            _epilogue_group(p_ref, b_ref, s_ref, g_ref, f_ref, r_ref, rb_ref, o_ref,
-                            col0=(unit * groups_per_unit + gi) * cg, cg=cg, layout=layout,
-                            channels=channels, film_offset=film_offset, res_kind=res_kind)
-        c_ref[pl.ds(unit, 1)] = jnp.zeros((1,), jnp.int32)  # ready for the next conv
+
+def conv_unit_plan(a, w, layout: RowLayout, groups: int, counters, film=None,
+                   film_offset: int = 0, res=None, res_tap: bool = False,
+                   tiles: Tiles | None = None, skip=None, programs: int = TARGET_PROGRAMS,
+                   stages: int = 2, who: str = "stream_conv") -> tuple[_Plan, ConvUnit]:
+    """Checks and the static plan of a conv block (``stream_conv``'s arguments)."""
+    spec = conv_spec(2 * layout.pad + 1, res_tap)
+    whole_in = a if skip is None else jax.ShapeDtypeStruct(
+        (a.shape[0], a.shape[1] + skip.shape[1]), a.dtype)
+    plan = _plan(whole_in, w, layout, spec, tiles, who, programs,
+                 None if skip is None else a.shape[1], stages)
+    if skip is not None and (skip.shape[0] != a.shape[0] or a.shape[1] % plan.tiles.bk):
+        raise ValueError(f"{who}: skip {skip.shape} next to activations {a.shape} "
+                         f"read {plan.tiles.bk} channels at a time")
+    n_tiles, t, cin, bn = w.shape
+    c = n_tiles * bn
+    _check_epilogue(who, c, groups, film, film_offset)
+    cg = c // groups
+    if not is_pow2(cg):
+        raise ValueError(f"{who}: group size {cg} is not a power of two")
+    unit = max(bn, cg)
+    if counters.shape[0] < c // unit:
+        raise ValueError(f"{who}: {counters.shape[0]} counters < {c // unit} units")
+    return plan, ConvUnit(
+        spec=spec, rows=plan.rows, per_split=plan.per_split, bk=plan.tiles.bk,
+        groups_per_unit=unit // cg, cg=cg, target=plan.tiles.split * (unit // bn),
+        layout=layout, channels=c, film_offset=None if film is None else film_offset,
+        res_kind=None if res is None else ("parts" if res.ndim == 4 else "act"))
 
 
 def _whole(x):
@@ -465,38 +525,20 @@ def stream_conv(a, w, bias, scale, gbias, groups: int, layout: RowLayout, counte
     """
     from jax.experimental import pallas as pl
 
-    spec = conv_spec(2 * layout.pad + 1, res_tap)
-    whole_in = a if skip is None else jax.ShapeDtypeStruct(
-        (a.shape[0], a.shape[1] + skip.shape[1]), a.dtype)
-    plan = _plan(whole_in, w, layout, spec, tiles, "stream_conv", programs,
-                 None if skip is None else a.shape[1], stages)
-    if skip is not None and (skip.shape[0] != a.shape[0] or a.shape[1] % plan.tiles.bk):
-        raise ValueError(f"stream_conv: skip {skip.shape} next to activations {a.shape} "
-                         f"read {plan.tiles.bk} channels at a time")
+    plan, unit = conv_unit_plan(a, w, layout, groups, counters, film, film_offset, res,
+                                res_tap, tiles, skip, programs, stages)
     n_tiles, t, cin, bn = w.shape
     c = n_tiles * bn
-    _check_epilogue("stream_conv", c, groups, film, film_offset)
-    cg = c // groups
-    if not is_pow2(cg):
-        raise ValueError(f"stream_conv: group size {cg} is not a power of two")
-    unit = max(bn, cg)
-    if counters.shape[0] < c // unit:
-        raise ValueError(f"stream_conv: {counters.shape[0]} counters < {c // unit} units")
     vecs = [v.reshape(1, c) for v in (bias, scale, gbias)]
     args = [a] + ([skip] if skip is not None else []) + [w, *vecs]
     args += [x for x in (film, res) if x is not None]
     args += [res_bias.reshape(1, c)] if res_bias is not None else []
     w_spec = pl.BlockSpec((1, t, cin, bn), lambda j, s: (j, 0, 0, 0))
     specs = [w_spec if x is w else _whole(x) for x in args] + [_whole(counters)]
-    parts = _parts_shape(plan, w, spec)
+    parts = _parts_shape(plan, w, unit.spec)
     out = jax.ShapeDtypeStruct((layout.rows, c), out_dtype)
-    kernel = functools.partial(
-        _conv_kernel, spec=spec, rows=plan.rows,
-        per_split=plan.per_split, bk=plan.tiles.bk, groups_per_unit=unit // cg, cg=cg,
-        target=plan.tiles.split * (unit // bn), layout=layout, channels=c,
-        film_offset=None if film is None else film_offset,
-        res_kind=None if res is None else ("parts" if res.ndim == 4 else "act"),
-        res_bias=res_bias is not None, skip=skip is not None)
+    kernel = functools.partial(_conv_kernel, unit=unit, res_bias=res_bias is not None,
+                               skip=skip is not None)
     return _run_counting(
         kernel, *args, counters, tiles=plan.tiles, grid=(n_tiles, plan.tiles.split),
         in_specs=specs, out_shape=(out, parts, jax.ShapeDtypeStruct(counters.shape, jnp.int32)),
@@ -531,28 +573,68 @@ def _moves(kind: str, src: RowLayout, dst: RowLayout):
     return out
 
 
-def _resample_kernel(a_ref, w_ref, b_ref, _, o_ref, p_ref, c_ref, *, spec, rows, per_split,
-                     bk, target, moves, dst, sync):
+@dataclasses.dataclass(frozen=True)
+class ResampleUnit:
+    """The static side of one down- / up-sampling conv's (output tile, K split) unit:
+    taps as ``ConvUnit``; ``target`` = K splits per tile; ``moves`` (``_moves``) and the
+    destination layout ``dst``."""
+
+    spec: ConvSpec
+    rows: int
+    per_split: int
+    bk: int
+    target: int
+    moves: tuple
+    dst: RowLayout
+
+
+def resample_unit(j, s, u: ResampleUnit, a_ref, w_ref, b_ref, o_ref, p_ref, c_ref,
+                  sync: bool):
+    """Output tile j, K split s of a resampling conv: its taps as a partial; the tile's last
+    split adds the tile's partials and the bias and writes the new layout."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
     bn = w_ref.shape[-1]
-    j, s = pl.program_id(0), pl.program_id(1)
-    accs = _tap_sums(a_ref, w_ref, s * per_split, spec, rows, per_split, bk, bn)
+    accs = _tap_sums(a_ref, w_ref, s * u.per_split, u.spec, u.rows, u.per_split, u.bk, bn)
     for slot, acc in enumerate(accs):
         p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
     done = _bump(c_ref, j, sync)
 
-    @pl.when(done == target - 1)  # this tile's last K split: bias, then the new layout
+    @pl.when(done == u.target - 1)  # this tile's last K split: bias, then the new layout
     def _():
         cols = pl.ds(j * bn, bn)
-        for slot, v0, sz, d0, stride in moves:
+        for slot, v0, sz, d0, stride in u.moves:
             y = jnp.sum(pltriton.load(p_ref.at[:, pl.ds(v0, sz), pl.ds(slot, 1), cols],
                                       volatile=True), axis=(0, 2)) + b_ref[:, cols]
             r = pl.ds(d0, sz) if stride == 1 else pl.ds(d0, sz, stride)
             o_ref[r, cols] = y.astype(o_ref.dtype)
-        _zero_borders(o_ref, dst, cols, bn)
+        _zero_borders(o_ref, u.dst, cols, bn)
         c_ref[pl.ds(j, 1)] = jnp.zeros((1,), jnp.int32)
+
+
+def _resample_kernel(a_ref, w_ref, b_ref, _, o_ref, p_ref, c_ref, *, unit: ResampleUnit,
+                     sync):
+    from jax.experimental import pallas as pl
+
+    resample_unit(pl.program_id(0), pl.program_id(1), unit, a_ref, w_ref, b_ref, o_ref, p_ref,
+                  c_ref, sync)
+
+
+def resample_unit_plan(a, w, layout: RowLayout, kind: str, counters,
+                       tiles: Tiles | None = None, programs: int = TARGET_PROGRAMS,
+                       stages: int = 2, who: str = "stream_resample"
+                       ) -> tuple[_Plan, ResampleUnit]:
+    """Checks and the static plan of a resampling conv (``stream_resample``'s arguments)."""
+    dst = resampled(layout, kind)
+    n_tiles = w.shape[0]
+    spec = resample_spec(kind, w.shape[1], layout.pad)
+    plan = _plan(a, w, layout, spec, tiles, who, programs, stages=stages)
+    if counters.shape[0] < n_tiles:
+        raise ValueError(f"{who}: {counters.shape[0]} counters < {n_tiles} tiles")
+    return plan, ResampleUnit(spec=spec, rows=plan.rows, per_split=plan.per_split,
+                              bk=plan.tiles.bk, target=plan.tiles.split,
+                              moves=tuple(_moves(kind, layout, dst)), dst=dst)
 
 
 def resample_spec(kind: str, taps: int, pad: int) -> ConvSpec:
@@ -585,19 +667,13 @@ def stream_resample(a, w, bias, layout: RowLayout, kind: str, counters,
     float32. Returns (out (resampled(layout, kind).rows, C) in ``out_dtype``, counters)."""
     from jax.experimental import pallas as pl
 
-    dst = resampled(layout, kind)
+    plan, unit = resample_unit_plan(a, w, layout, kind, counters, tiles, programs, stages)
     n_tiles, t, cin, bn = w.shape
-    spec = resample_spec(kind, t, layout.pad)
-    plan = _plan(a, w, layout, spec, tiles, "stream_resample", programs, stages=stages)
     c = n_tiles * bn
-    if counters.shape[0] < n_tiles:
-        raise ValueError(f"stream_resample: {counters.shape[0]} counters < {n_tiles} tiles")
     bias = bias.reshape(1, c)
-    out = jax.ShapeDtypeStruct((dst.rows, c), out_dtype)
-    parts = _parts_shape(plan, w, spec)
-    kernel = functools.partial(
-        _resample_kernel, spec=spec, rows=plan.rows, per_split=plan.per_split,
-        bk=plan.tiles.bk, target=plan.tiles.split, moves=_moves(kind, layout, dst), dst=dst)
+    out = jax.ShapeDtypeStruct((unit.dst.rows, c), out_dtype)
+    parts = _parts_shape(plan, w, unit.spec)
+    kernel = functools.partial(_resample_kernel, unit=unit)
     out, _, counters = _run_counting(
         kernel, a, w, bias, counters, tiles=plan.tiles, grid=(n_tiles, plan.tiles.split),
         in_specs=[_whole(a), pl.BlockSpec((1, t, cin, bn), lambda j, s: (j, 0, 0, 0)),
