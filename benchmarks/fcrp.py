@@ -158,7 +158,8 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
     first_out: dict = {}  # (dtype, unroll, batch) -> (variant, actions) of the first variant
     # the stream UNet once per tiling (--stream-programs x -cols x -stages), others once
     tilings = list(itertools.product(args.stream_programs, args.stream_cols, args.stream_stages))
-    unets = [(ui, st) for ui in args.unet for st in (tilings if ui == "stream" else [None])]
+    unets = [(ui, st) for ui in args.unet
+             for st in (tilings if ui in ("stream", "persist") else [None])]
     for dt, conv, film, nimpl, (ui, st) in itertools.product(args.dtypes, args.conv, args.film,
                                                              args.norm, unets):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,

@@ -172,15 +172,18 @@ class FCrPConfig:
     # (nn/unet1d_packed.py: weights repacked once by policy.inference_params, one GEMM + one
     # fused epilogue per conv block; norm_impl picks the epilogue) | "stream" (nn/unet1d_stream
     # .py: weights tiled once, one weight-streaming Pallas kernel per conv, epilogue included
-    # with norm_impl=pallas; for small batches). Training always uses the module; same params
-    # and actions either way. H100, DP3 dims, bf16: packed 4.3-4.6 vs 6.2 ms at batch 1, 20.7
-    # vs 17.3 ms at 256; stream no faster than packed at batch 1 (H200: 4.8 vs 3.9 ms; H100:
-    # 4.64 vs 4.56 at stream_cols=64, stream_stages=3) (benchmarks/README.md, "FCrP")
+    # with norm_impl=pallas; for small batches) | "persist" (nn/unet1d_persist.py: the stream
+    # convs in ONE persistent kernel per evaluation, a grid barrier between convs; batch 1;
+    # needs norm_impl=pallas; CPU-tested, not yet run on a GPU). Training always uses the
+    # module; same params and actions either way. H100, DP3 dims, bf16: packed 4.3-4.6 vs
+    # 6.2 ms at batch 1, 20.7 vs 17.3 ms at 256; stream no faster than packed at batch 1
+    # (H200: 4.8 vs 3.9 ms; H100: 4.64 vs 4.56 at stream_cols=64, stream_stages=3)
+    # (benchmarks/README.md, "FCrP")
     unet_infer: str = "module"
-    # unet_infer=stream: ~programs per conv kernel (nn/stream_conv.default_tiles: the Cin
+    # unet_infer=stream/persist: ~programs per conv (nn/stream_conv.default_tiles: the Cin
     # split; more programs keep more weight bytes in flight, more partials to add); tiling only
     stream_programs: int = 256
-    # unet_infer=stream: output channels per program (a power of two >= 16; the weights are
+    # unet_infer=stream/persist: output channels per unit (a power of two >= 16; weights are
     # tiled so when prepared) and the software-pipeline depth of its weight reads
     stream_cols: int = 32
     stream_stages: int = 2

@@ -21,6 +21,7 @@ from sfcrp_jax import diffusion, normalizer as nz
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig
 from sfcrp_jax.nn.fcrp import FCrPNet, denoiser_input, unet_from_config
 from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_unet
+from sfcrp_jax.nn.unet1d_persist import apply_persist
 from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
 from sfcrp_jax.policy_obs import PolicyObs, absolute_actions, build_batch, relative_actions
 
@@ -65,7 +66,9 @@ def denoising_loss(params, model: FCrPNet, obs: PolicyObs, actions: jax.Array,
 
 # the inference UNets on repacked weights: FCrPConfig.unet_infer -> (pack, apply); the packed
 # weights live under "unet_<unet_infer>"
-REPACKED = {"packed": (pack_unet, apply_packed), "stream": (pack_stream, apply_stream)}
+REPACKED = {"packed": (pack_unet, apply_packed), "stream": (pack_stream, apply_stream),
+            "persist": (pack_stream, apply_persist)}
+STREAMED = ("stream", "persist")  # the weight-streaming UNets (FCrPConfig.stream_* tiling)
 
 
 def inference_params(params, cfg: FCrPConfig):
@@ -74,8 +77,9 @@ def inference_params(params, cfg: FCrPConfig):
 
     - with ``cfg.bf16`` every floating leaf as bfloat16 (bfloat16 leaves pass through), so
       the act function reads 2-byte weights;
-    - with ``cfg.unet_infer = "packed"`` / ``"stream"`` the UNet's conv weights repacked for
-      ``nn.unet1d_packed`` / ``nn.unet1d_stream`` under ``"unet_packed"`` / ``"unet_stream"``;
+    - with ``cfg.unet_infer = "packed"`` / ``"stream"`` / ``"persist"`` the UNet's conv
+      weights repacked for ``nn.unet1d_packed`` / ``nn.unet1d_stream`` (both streaming UNets)
+      under ``"unet_<unet_infer>"``;
       ``"unet"`` keeps only what the FiLM projections read (the Dense layers). Params already
       repacked pass through.
     Without either, ``params`` unchanged."""
@@ -95,7 +99,7 @@ def inference_params(params, cfg: FCrPConfig):
         dense.update({k: {"Dense_0": v["Dense_0"]} for k, v in p.items()
                       if k.startswith("ConditionalResidualBlock1D_")})
         pack = REPACKED[cfg.unet_infer][0]
-        if cfg.unet_infer == "stream":
+        if cfg.unet_infer in STREAMED:
             pack = functools.partial(pack, cols=cfg.stream_cols)
         params = dict(params, unet=dense, **{f"unet_{cfg.unet_infer}": pack(p, unet)})
     return params
@@ -117,8 +121,8 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
     before the sampling loop and scanned with it. With ``cfg.bf16`` float32 params are cast to
     bfloat16 once per call, not inside every denoising step (inference only; training keeps
     float32 master weights); params already cast by ``inference_params`` pass through. With
-    ``cfg.unet_infer = "packed"`` / ``"stream"`` the UNet runs on repacked weights
-    (``nn.unet1d_packed`` / ``nn.unet1d_stream``)."""
+    ``cfg.unet_infer = "packed"`` / ``"stream"`` / ``"persist"`` the UNet runs on repacked
+    weights (``nn.unet1d_packed`` / ``nn.unet1d_stream`` / ``nn.unet1d_persist``)."""
     cfg = model.cfg
     params = inference_params(params, cfg)
     variables = {"params": params}
@@ -140,7 +144,7 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
                 films = model.apply(variables, t[None], c_[None], method=FCrPNet.films)
             x = denoiser_input(cfg, x[None], exec_mask[None])
             apply = REPACKED[cfg.unet_infer][1]
-            if cfg.unet_infer == "stream":
+            if cfg.unet_infer in STREAMED:
                 apply = functools.partial(apply, programs=cfg.stream_programs,
                                           stages=cfg.stream_stages)
             return apply(params[f"unet_{cfg.unet_infer}"], packed, x, films)[0]

@@ -143,18 +143,20 @@ def test_bf16_packed_is_as_accurate_as_the_bf16_module(norm_impl):
 
 
 def test_repacked_samplers_give_the_module_actions_and_pack_once():
-    """packed (FiLMs precomputed or not) and stream (``nn/unet1d_stream``: the sampler vmaps
-    its fused kernels over the observations) against the module."""
+    """packed (FiLMs precomputed or not), stream (``nn/unet1d_stream``: the sampler vmaps its
+    fused kernels over the observations) and persist (``nn/unet1d_persist``: one kernel per
+    observation in turn) against the module."""
     model = FCrPNet(TINY)
     x, t = jnp.zeros((2, TINY.horizon, 4)), jnp.array([3, 70])
     params = random_params(model, x, t, _obs())
     dcfg = DiffusionConfig(num_inference_steps=3)
     sched, key = diffusion.schedule_from_config(dcfg), jax.random.key(4)
     acts = {}
-    runs = [("module", True), ("packed", True), ("packed", False), ("stream", True)]
+    runs = [("module", True), ("packed", True), ("packed", False), ("stream", True),
+            ("persist", True)]
     for infer, pre in runs:
         cfg = dataclasses.replace(TINY, unet_infer=infer, film_precompute=pre,
-                                  norm_impl="pallas" if infer == "stream" else "xla")
+                                  norm_impl="pallas" if infer in ("stream", "persist") else "xla")
         p = inference_params(params, cfg)
         if infer != "module":
             assert f"unet_{infer}" in p and inference_params(p, cfg) is p  # packed once

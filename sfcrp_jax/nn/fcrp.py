@@ -16,7 +16,7 @@ from sfcrp_jax.nn.dp3 import MLP, DP3PointEncoder, FlowEncoder
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 
 
-UNET_INFERS = ("module", "packed", "stream")
+UNET_INFERS = ("module", "packed", "stream", "persist")
 
 
 def unet_from_config(c: FCrPConfig) -> ConditionalUnet1D:

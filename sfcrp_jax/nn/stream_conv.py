@@ -185,9 +185,11 @@ def up_spec(kt: int, pad: int) -> ConvSpec:
     return ConvSpec(tuple(shifts), tuple(slots))
 
 
-def _tap_sums(a_ref, w_ref, s0, spec: ConvSpec, rows, per_split, bk, bn, skip_ref=None):
+def _tap_sums(a_ref, w_ref, s0, spec: ConvSpec, rows, per_split, bk, bn, skip_ref=None,
+              w_block=0):
     """Per slot (rows, bn) float32: sum over the taps and input channels [s0, s0 +
-    per_split) of a[stride * r + shift] @ W[tap], read bk channels at a time. With
+    per_split) of a[stride * r + shift] @ W[tap], read bk channels at a time from the
+    weights' tile ``w_block`` (w_ref (tiles, T, Cin, bn); 0 for a BlockSpec'd tile). With
     ``skip_ref`` the input is [a, skip] along channels (the UNet's skip connections, never
     concatenated in memory): both are read in bounds and the right one kept."""
     from jax.experimental import pallas as pl
@@ -205,7 +207,7 @@ def _tap_sums(a_ref, w_ref, s0, spec: ConvSpec, rows, per_split, bk, bn, skip_re
         accs = list(accs)
         for t, (shift, slot) in enumerate(zip(spec.shifts, spec.slots)):
             r = pl.ds(shift, rows) if spec.stride == 1 else pl.ds(shift, rows, spec.stride)
-            accs[slot] += jnp.dot(read(r, c0), w_ref[0, t, pl.ds(c0, bk), :],
+            accs[slot] += jnp.dot(read(r, c0), w_ref[w_block, t, pl.ds(c0, bk), :],
                                   preferred_element_type=jnp.float32)
         return tuple(accs)
 
@@ -401,16 +403,17 @@ class ConvUnit:
 
 
 def conv_unit(j, s, u: ConvUnit, a_ref, skip_ref, w_ref, b_ref, s_ref, g_ref, f_ref, r_ref,
-              rb_ref, o_ref, p_ref, c_ref, sync: bool):
+              rb_ref, o_ref, p_ref, c_ref, sync: bool, w_block=0):
     """Output tile j, K split s of a conv block: its taps, stored as a partial (p_ref); the
     program that completes an epilogue unit (a group, or the groups of one tile) then runs
-    its epilogue into o_ref and re-zeroes the unit's counter. w_ref: the tile's weights
-    (1, T, Cin, bn); refs that a block lacks are None."""
+    its epilogue into o_ref and re-zeroes the unit's counter. w_ref: weights (tiles, T, Cin,
+    bn), tile j at ``w_block`` (0: a BlockSpec'd tile; j: all of them); refs that a block
+    lacks are None."""
     from jax.experimental import pallas as pl
 
     bn = w_ref.shape[-1]
     accs = _tap_sums(a_ref, w_ref, s * u.per_split, u.spec, u.rows, u.per_split, u.bk, bn,
-                     skip_ref)
+                     skip_ref, w_block)
     for slot, acc in enumerate(accs):
         p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
     unit = j * bn // (u.groups_per_unit * u.cg)
@@ -589,14 +592,16 @@ class ResampleUnit:
 
 
 def resample_unit(j, s, u: ResampleUnit, a_ref, w_ref, b_ref, o_ref, p_ref, c_ref,
-                  sync: bool):
+                  sync: bool, w_block=0):
     """Output tile j, K split s of a resampling conv: its taps as a partial; the tile's last
-    split adds the tile's partials and the bias and writes the new layout."""
+    split adds the tile's partials and the bias and writes the new layout (w_ref, w_block
+    as ``conv_unit``)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
     bn = w_ref.shape[-1]
-    accs = _tap_sums(a_ref, w_ref, s * u.per_split, u.spec, u.rows, u.per_split, u.bk, bn)
+    accs = _tap_sums(a_ref, w_ref, s * u.per_split, u.spec, u.rows, u.per_split, u.bk, bn,
+                     w_block=w_block)
     for slot, acc in enumerate(accs):
         p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
     done = _bump(c_ref, j, sync)

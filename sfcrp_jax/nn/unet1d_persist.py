@@ -1,0 +1,254 @@
+"""``ConditionalUnet1D`` at batch 1 as ONE persistent Pallas kernel per evaluation
+(``FCrPConfig.unet_infer = "persist"``): the weight-streaming convs of ``nn/unet1d_stream.py``
+run one after another inside a kernel whose programs stay resident, with a grid-wide barrier
+between convs instead of a kernel launch.
+
+Why: at batch 1 the stream path's ~29 kernels per evaluation each pay a launch and a ramp-up
+behind the previous kernel's completion tail (benchmarks/README.md, "FCrP": ~7 us per conv
+beyond its weight reads). Here each of the P programs (one per SM, all resident) walks the
+convs in order; in each conv it takes the (output tile, K split) units p, p + P, ... of the
+stream path's tiling (``stream_conv.conv_unit`` / ``resample_unit``: the same taps, partials,
+counters and completion epilogues), then waits at the barrier (``_grid_barrier``) until every
+program has finished that conv. Same weights as ``unet1d_stream`` (``pack_stream``), same
+function.
+
+The barrier needs all P programs resident at once, which holds on the GPU for P <= the SM count
+(one program per SM). Pallas' interpreter runs programs one after another, so there (tests on
+CPU) P = 1: one program does every unit and each barrier passes at once. Under ``vmap`` (the
+sampler maps over observations, the agent over environments) the kernel runs once per element,
+in turn (``lax.map``): a batched grid would need them all resident together.
+Built in the twenty-fifth session and tested on CPU only (P = 1; lowered for CUDA: one Triton
+kernel); not yet run on a GPU.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from sfcrp_jax.nn.fused_norm import is_pow2, run_pallas
+from sfcrp_jax.nn.stream_conv import (MIN_DOT, TARGET_PROGRAMS, ConvUnit, ResampleUnit,
+                                      RowLayout, _bump, _parts_shape, conv_unit,
+                                      conv_unit_plan, resample_unit, resample_unit_plan,
+                                      resampled)
+from sfcrp_jax.nn.unet1d import ConditionalUnet1D
+from sfcrp_jax.nn.unet1d_packed import repacked_inputs
+
+
+def resident_programs() -> int:
+    """Programs that are resident at once when there is one per SM: the first GPU's SM count,
+    else 1."""
+    d = jax.devices()[0]
+    return int(getattr(d, "core_count", 0) or 1) if d.platform == "gpu" else 1
+
+
+@dataclasses.dataclass(frozen=True)
+class _Op:
+    """One conv of the evaluation: its unit plan, its units (tiles x splits) and the slots of
+    its refs (name -> slot, see ``_Recorder``)."""
+
+    unit: ConvUnit | ResampleUnit
+    n_tiles: int
+    split: int
+    slots: tuple
+
+
+class _Recorder:
+    """Walks the UNet once at trace time: inputs (arrays) and buffers (shapes the kernel
+    writes and reads) get slots; every conv becomes an ``_Op``."""
+
+    def __init__(self, counters):
+        self.ins: list = []
+        self.bufs: list = []
+        self.ops: list[_Op] = []
+        self.counters = counters
+
+    def input(self, x) -> tuple:
+        self.ins.append(x)
+        return ("in", len(self.ins) - 1), x
+
+    def buf(self, shape, dtype) -> tuple:
+        sds = jax.ShapeDtypeStruct(shape, dtype)
+        self.bufs.append(sds)
+        return ("buf", len(self.bufs) - 1), sds
+
+    def conv(self, p, a, lay: RowLayout, groups, programs, stages, dt, res_tap=False,
+             film=None, film_offset=0, res=None, res_bias=None, skip=None):
+        """A conv block. a, film, res, skip: (slot, array or ShapeDtypeStruct) pairs or None;
+        res_bias (C,) or None. Returns the (slot, shape) pairs of its output and partials."""
+        plan, unit = conv_unit_plan(_value(a), p["w"], lay, groups, self.counters,
+                                    _value(film), film_offset, _value(res), res_tap, None,
+                                    _value(skip), programs, stages, who="apply_persist")
+        c = p["w"].shape[0] * p["w"].shape[-1]
+        out = self.buf((lay.rows, c), dt)
+        parts = self.buf(_parts_shape(plan, p["w"], unit.spec).shape, jnp.float32)
+        vec = lambda v: None if v is None else self.input(v.reshape(1, c))[0]  # noqa: E731
+        slots = dict(a=a[0], skip=_slot(skip), w=self.input(p["w"])[0], b=vec(p["b"]),
+                     s=vec(p["scale"]), g=vec(p["gbias"]), f=_slot(film), r=_slot(res),
+                     rb=vec(res_bias), o=out[0], p=parts[0])
+        self.ops.append(_Op(unit, p["w"].shape[0], plan.tiles.split, tuple(slots.items())))
+        return out, parts
+
+    def resample(self, p, a, lay: RowLayout, kind, programs, stages, dt):
+        """A down- or up-sampling conv of the (slot, shape) pair a: (its output's pair, the
+        new layout)."""
+        plan, unit = resample_unit_plan(_value(a), p["w"], lay, kind, self.counters, None,
+                                        programs, stages, who="apply_persist")
+        c = p["w"].shape[0] * p["w"].shape[-1]
+        out = self.buf((unit.dst.rows, c), dt)
+        parts = self.buf(_parts_shape(plan, p["w"], unit.spec).shape, jnp.float32)
+        slots = dict(a=a[0], w=self.input(p["w"])[0], b=self.input(p["b"].reshape(1, c))[0],
+                     o=out[0], p=parts[0])
+        self.ops.append(_Op(unit, p["w"].shape[0], plan.tiles.split, tuple(slots.items())))
+        return out, unit.dst
+
+
+def _value(pair):
+    return None if pair is None else pair[1]
+
+
+def _slot(pair):
+    return None if pair is None else pair[0]
+
+
+def _grid_barrier(c_ref, i: int, target: int, sync: bool):
+    """Wait until the int32 counter c_ref[i] reaches ``target``, after adding 1 to it: with
+    ``sync`` (Triton) a CTA barrier before the bump (``_bump``: the program's stores reach
+    whoever sees the count) and after the wait (no thread reads before its program has
+    seen every other program's bump; the spin is a scalar acq_rel atomic)."""
+    from jax.experimental.pallas import triton as pltriton
+
+    i = jnp.int32(i)  # an array index (the atomic's discharge rule takes no Python int)
+    _bump(c_ref, i, sync)
+    # the index rides in the carry: the interpreter's discharge of a while loop takes no
+    # closed-over constants
+    jax.lax.while_loop(lambda vi: vi[0] < target,
+                       lambda vi: (pltriton.atomic_add(c_ref, (vi[1],), vi[2]), vi[1], vi[2]),
+                       (jnp.int32(0), i, jnp.int32(0)))
+    if sync:
+        pltriton.debug_barrier()
+
+
+def _kernel(*refs, ops, n_in, n_bufs, programs, sync):
+    """Every op in order: this program's units of it, then the grid barrier."""
+    from jax.experimental import pallas as pl
+
+    ins, bufs, c_ref = refs[:n_in], refs[n_in + 1:n_in + 1 + n_bufs], refs[-1]
+    def ref(slot):
+        return None if slot is None else (ins if slot[0] == "in" else bufs)[slot[1]]
+
+    pid, bar = pl.program_id(0), c_ref.shape[0] - 1
+    for k, op in enumerate(ops):
+        r = {name: ref(slot) for name, slot in op.slots}
+        n_units = op.n_tiles * op.split
+
+        def body(i, carry, op=op, r=r, n_units=n_units):
+            v = pid + i * programs
+
+            @pl.when(v < n_units)
+            def _():
+                j, s = v // op.split, v % op.split
+                if isinstance(op.unit, ConvUnit):
+                    conv_unit(j, s, op.unit, r["a"], r["skip"], r["w"], r["b"], r["s"],
+                              r["g"], r["f"], r["r"], r["rb"], r["o"], r["p"], c_ref, sync,
+                              w_block=j)
+                else:
+                    resample_unit(j, s, op.unit, r["a"], r["w"], r["b"], r["o"], r["p"],
+                                  c_ref, sync, w_block=j)
+            return carry
+
+        jax.lax.fori_loop(0, -(-n_units // programs), body, 0)
+        _grid_barrier(c_ref, bar, (k + 1) * programs, sync)
+
+
+def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
+                  programs: int = TARGET_PROGRAMS, stages: int = 2,
+                  resident: int | None = None) -> jax.Array:
+    """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``, on
+    ``pack_stream``'s weights. programs, stages: each conv's tiling (as ``apply_stream``);
+    resident: programs of the kernel on the GPU (default ``resident_programs()``, one per
+    SM; at most that, or the barrier never opens). Needs ``unet.norm_impl = "pallas"`` and
+    power-of-two group sizes."""
+    from jax.experimental import pallas as pl
+
+    k, dt, groups = unet.kernel_size, unet.dtype, unet.n_groups
+    widths = unet.block_features()
+    if unet.norm_impl != "pallas" or not all(is_pow2(c // groups) for c in widths):
+        raise ValueError("apply_persist: needs norm_impl='pallas' and power-of-two group "
+                         f"sizes (norm_impl={unet.norm_impl!r}, widths {widths}, "
+                         f"{groups} groups)")
+    resident = resident or resident_programs()
+    film_all, offsets = repacked_inputs(unet, x, films, "apply_persist")
+    pad, n, (b, h, cin) = k // 2, len(unet.down_dims), x.shape
+    step = iter(zip(packed["blocks"], offsets))
+    counters = jnp.zeros((max(widths) // MIN_DOT + 1,), jnp.int32)  # + the barrier's
+    rec = _Recorder(counters)
+    conv = functools.partial(rec.conv, groups=groups, programs=programs, stages=stages, dt=dt)
+    film = rec.input(film_all)
+
+    def res_block(a, lay, skip=None):
+        blk, film_offset = next(step)
+        c1, c2 = blk["c1"], blk["c2"]
+        if skip is not None and "res_b" not in c1:
+            raise ValueError("apply_persist: a skip connection into an identity-residual block")
+        has_res = "res_b" in c1
+        hid, p1 = conv(c1, a, lay, res_tap=has_res, film=film, film_offset=film_offset,
+                       skip=skip)
+        return conv(c2, hid, lay, res=p1 if has_res else a,
+                    res_bias=c1["res_b"] if has_res else None)[0]
+
+    lay = RowLayout(b, h, pad)
+    cin_w = packed["blocks"][0]["c1"]["w"].shape[2]  # the input channels, zero-padded
+    a = rec.input(lay.to_flat(jnp.pad(x, ((0, 0), (0, 0), (0, cin_w - cin))).astype(dt)))
+    skips = []
+    for i in range(n):
+        a = res_block(res_block(a, lay), lay)
+        skips.append(a)
+        if i < n - 1:
+            a, lay = rec.resample(packed["down"][i], a, lay, "down", programs, stages, dt)
+    a = res_block(res_block(a, lay), lay)
+    for j, i in enumerate(reversed(range(1, n))):
+        a = res_block(res_block(a, lay, skips[i]), lay)
+        a, lay = rec.resample(packed["up"][j], a, lay, "up", programs, stages, dt)
+    a = conv(packed["final"], a, lay)[0]
+
+    n_in, n_bufs = len(rec.ins), len(rec.bufs)
+    whole = lambda s: pl.BlockSpec(s.shape, lambda p: (0,) * len(s.shape))  # noqa: E731
+    out_shape = (*rec.bufs, jax.ShapeDtypeStruct(counters.shape, jnp.int32))
+
+    def call(p, sync):
+        return functools.partial(
+            pl.pallas_call, functools.partial(_kernel, ops=tuple(rec.ops), n_in=n_in,
+                                              n_bufs=n_bufs, programs=p, sync=sync),
+            grid=(p,), in_specs=[whole(x_) for x_ in (*rec.ins, counters)],
+            out_specs=[whole(s) for s in out_shape], out_shape=out_shape,
+            input_output_aliases={n_in: n_bufs})
+
+    @jax.custom_batching.custom_vmap
+    def persistent(*arrays):
+        return run_pallas(call(resident, True), *arrays, warps=4, stages=stages,
+                          interpret_call=call(1, False))
+
+    @persistent.def_vmap
+    def _(axis_size, in_batched, *arrays):
+        # vmapped (the sampler maps over observations): one kernel per element, in turn, as
+        # a batched grid would need axis_size x resident programs resident at once
+        where = [i for i, batched in enumerate(in_batched) if batched]
+
+        def one(values):
+            args = list(arrays)
+            for i, v in zip(where, values):
+                args[i] = v
+            return persistent(*args)
+
+        outs = jax.lax.map(one, [arrays[i] for i in where])
+        return outs, tuple(True for _ in outs)
+
+    flat = persistent(*rec.ins, counters)[a[0][1]]
+    seqs = lay.to_padded(flat)[:, pad:pad + h]
+    out = packed["out"]
+    y = jax.lax.dot_general(seqs, out["w"], (((2,), (0,)), ((), ())),
+                            preferred_element_type=jnp.float32)
+    return y + out["b"]
