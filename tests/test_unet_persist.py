@@ -39,11 +39,24 @@ def test_lowered_for_cuda_one_kernel_with_a_barrier_per_conv():
     (kernel,) = triton_kernels(cuda)
     ops = [line.strip() for line in kernel.splitlines()]
     atomics = [op for op in ops if "tt.atomic_rmw" in op]
-    # per conv: a unit counter bump, the barrier's bump and its spin (a scalar atomic in a loop)
-    assert len(atomics) == 3 * convs
+    # per conv: a unit counter bump, the barrier's bump, its spin (a scalar atomic in a loop)
+    # and the bump of the timeout counter should the spin give up
+    assert len(atomics) == 4 * convs
     assert all("add, acq_rel, gpu," in op and op.endswith("(!tt.ptr<i32>, i32) -> i32")
                for op in atomics)
     assert sum(op.startswith("scf.while") or " scf.while" in op for op in ops) == convs
+
+
+def test_a_barrier_that_never_opens_gives_nans_not_a_hang():
+    """Programs that are not all resident (here: the kernel counts on 2, the interpreter
+    runs 1): every barrier gives up after SPIN_LIMIT polls and the output is NaN."""
+    u = _unet((16, 32), "pallas")
+    x = jnp.ones((1, 8, 5))
+    params = random_params(u, x, jnp.array([3]), jnp.zeros((1, 12)), seed=1)
+    films, _ = flax_reference(u, params, x, jnp.array([3]), jnp.zeros((1, 12)))
+    got = jax.jit(lambda pk, f: apply_persist(pk, u, x, f, interpret_programs=2))(
+        pack_stream(params, u), films)
+    assert np.isnan(np.asarray(got)).all()
 
 
 def test_needs_the_pallas_norm():

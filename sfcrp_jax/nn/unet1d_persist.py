@@ -113,20 +113,32 @@ def _slot(pair):
     return None if pair is None else pair[0]
 
 
+SPIN_LIMIT = 1 << 16  # polls of a barrier (~0.5-1 us each on a GPU; a wait is ~100)
+
+
 def _grid_barrier(c_ref, i: int, target: int, sync: bool):
     """Wait until the int32 counter c_ref[i] reaches ``target``, after adding 1 to it: with
     ``sync`` (Triton) a CTA barrier before the bump (``_bump``: the program's stores reach
     whoever sees the count) and after the wait (no thread reads before its program has
-    seen every other program's bump; the spin is a scalar acq_rel atomic)."""
+    seen every other program's bump; the spin is a scalar acq_rel atomic). After
+    SPIN_LIMIT polls it gives up and bumps the timeout counter c_ref[i + 1] (the programs
+    were not all resident: ``apply_persist`` then returns NaNs instead of hanging)."""
+    from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
     i = jnp.int32(i)  # an array index (the atomic's discharge rule takes no Python int)
     _bump(c_ref, i, sync)
     # the index rides in the carry: the interpreter's discharge of a while loop takes no
     # closed-over constants
-    jax.lax.while_loop(lambda vi: vi[0] < target,
-                       lambda vi: (pltriton.atomic_add(c_ref, (vi[1],), vi[2]), vi[1], vi[2]),
-                       (jnp.int32(0), i, jnp.int32(0)))
+    count, _, zero, polls = jax.lax.while_loop(
+        lambda c: (c[0] < target) & (c[3] < SPIN_LIMIT),
+        lambda c: (pltriton.atomic_add(c_ref, (c[1],), c[2]), c[1], c[2], c[3] + 1),
+        (jnp.int32(0), i, jnp.int32(0), jnp.int32(0)))
+
+    @pl.when(count < target)
+    def _():
+        pltriton.atomic_add(c_ref, (i + 1,), zero + 1)
+
     if sync:
         pltriton.debug_barrier()
 
@@ -139,7 +151,7 @@ def _kernel(*refs, ops, n_in, n_bufs, programs, sync):
     def ref(slot):
         return None if slot is None else (ins if slot[0] == "in" else bufs)[slot[1]]
 
-    pid, bar = pl.program_id(0), c_ref.shape[0] - 1
+    pid, bar = pl.program_id(0), c_ref.shape[0] - 2  # then the timeouts
     for k, op in enumerate(ops):
         r = {name: ref(slot) for name, slot in op.slots}
         n_units = op.n_tiles * op.split
@@ -165,11 +177,13 @@ def _kernel(*refs, ops, n_in, n_bufs, programs, sync):
 
 def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
                   programs: int = TARGET_PROGRAMS, stages: int = 2,
-                  resident: int | None = None) -> jax.Array:
+                  resident: int | None = None, interpret_programs: int = 1) -> jax.Array:
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``, on
     ``pack_stream``'s weights. programs, stages: each conv's tiling (as ``apply_stream``);
     resident: programs of the kernel on the GPU (default ``resident_programs()``, one per
-    SM; at most that, or the barrier never opens). Needs ``unet.norm_impl = "pallas"`` and
+    SM; more than can be resident and the barriers time out: NaN outputs);
+    interpret_programs: the programs the kernel assumes in Pallas' interpreter, which runs
+    one (tests: 2 makes every barrier time out). Needs ``unet.norm_impl = "pallas"`` and
     power-of-two group sizes."""
     from jax.experimental import pallas as pl
 
@@ -183,7 +197,8 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
     film_all, offsets = repacked_inputs(unet, x, films, "apply_persist")
     pad, n, (b, h, cin) = k // 2, len(unet.down_dims), x.shape
     step = iter(zip(packed["blocks"], offsets))
-    counters = jnp.zeros((max(widths) // MIN_DOT + 1,), jnp.int32)  # + the barrier's
+    # the units' counters, the barrier's, the barrier timeouts
+    counters = jnp.zeros((max(widths) // MIN_DOT + 2,), jnp.int32)
     rec = _Recorder(counters)
     conv = functools.partial(rec.conv, groups=groups, programs=programs, stages=stages, dt=dt)
     film = rec.input(film_all)
@@ -218,18 +233,18 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
     whole = lambda s: pl.BlockSpec(s.shape, lambda p: (0,) * len(s.shape))  # noqa: E731
     out_shape = (*rec.bufs, jax.ShapeDtypeStruct(counters.shape, jnp.int32))
 
-    def call(p, sync):
+    def call(grid, programs_, sync):
         return functools.partial(
             pl.pallas_call, functools.partial(_kernel, ops=tuple(rec.ops), n_in=n_in,
-                                              n_bufs=n_bufs, programs=p, sync=sync),
-            grid=(p,), in_specs=[whole(x_) for x_ in (*rec.ins, counters)],
+                                              n_bufs=n_bufs, programs=programs_, sync=sync),
+            grid=(grid,), in_specs=[whole(x_) for x_ in (*rec.ins, counters)],
             out_specs=[whole(s) for s in out_shape], out_shape=out_shape,
             input_output_aliases={n_in: n_bufs})
 
     @jax.custom_batching.custom_vmap
     def persistent(*arrays):
-        return run_pallas(call(resident, True), *arrays, warps=4, stages=stages,
-                          interpret_call=call(1, False))
+        return run_pallas(call(resident, resident, True), *arrays, warps=4, stages=stages,
+                          interpret_call=call(1, interpret_programs, False))
 
     @persistent.def_vmap
     def _(axis_size, in_batched, *arrays):
@@ -246,9 +261,9 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
         outs = jax.lax.map(one, [arrays[i] for i in where])
         return outs, tuple(True for _ in outs)
 
-    flat = persistent(*rec.ins, counters)[a[0][1]]
-    seqs = lay.to_padded(flat)[:, pad:pad + h]
+    outs = persistent(*rec.ins, counters)
+    seqs = lay.to_padded(outs[a[0][1]])[:, pad:pad + h]
     out = packed["out"]
     y = jax.lax.dot_general(seqs, out["w"], (((2,), (0,)), ((), ())),
                             preferred_element_type=jnp.float32)
-    return y + out["b"]
+    return jnp.where(outs[-1][-1] > 0, jnp.nan, y + out["b"])  # a barrier timed out
