@@ -13,7 +13,9 @@ epilogue unit (a GroupNorm group, or the groups of one output tile; a CTA barrie
 (deterministic), applies bias, GroupNorm, Mish, FiLM and the residual and writes the next
 conv's input; ``stream_resample`` does the same for the down- / up-sampling convs (bias,
 then the resampled rows).
-``stream_taps`` + ``stream_epilogue`` (jnp) are the two-step form.
+``stream_taps`` + ``stream_epilogue`` (jnp) are the two-step form. ``conv_unit`` /
+``resample_unit`` (one (output tile, K split) unit of work) are the kernels' bodies, shared
+with the persistent UNet (``nn/unet1d_persist.py``), which runs all of them in one kernel.
 
 Layout ("flat", ``RowLayout``): the activations of B sequences of length L, zero-padded by
 p = K // 2 each side, are rows b * (L + 2p) + r of one (R, C) array, with zero slack rows after

@@ -148,6 +148,7 @@ def _kernel(*refs, ops, n_in, n_bufs, programs, sync):
     from jax.experimental import pallas as pl
 
     ins, bufs, c_ref = refs[:n_in], refs[n_in + 1:n_in + 1 + n_bufs], refs[-1]
+
     def ref(slot):
         return None if slot is None else (ins if slot[0] == "in" else bufs)[slot[1]]
 
