@@ -15,7 +15,9 @@ from sfcrp_jax.nn.unet1d_persist import apply_persist
 from sfcrp_jax.nn.unet1d_stream import pack_stream
 
 
-def test_persistent_unet_is_the_flax_unet_and_maps_under_vmap():
+def test_persistent_unet_is_the_flax_unet():
+    """(Under vmap, one kernel per element: the sampler test in test_unet_packed.py maps it
+    over two observations.)"""
     u = _unet((16, 32), "pallas")
     r = np.random.default_rng(12)
     x = jnp.asarray(r.normal(size=(2, 12, 5)), jnp.float32)
@@ -24,10 +26,6 @@ def test_persistent_unet_is_the_flax_unet_and_maps_under_vmap():
     films, want = flax_reference(u, params, x, t, g)
     packed = pack_stream(params, u)
     got = jax.jit(lambda pk, x_, f: apply_persist(pk, u, x_, f))(packed, x, films)
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
-    # vmapped over the batch (as the sampler maps observations): one kernel per element
-    one = lambda x_, f: apply_persist(packed, u, x_[None], [v[None] for v in f])[0]  # noqa: E731
-    got = jax.jit(jax.vmap(one))(x, films)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
 
 
