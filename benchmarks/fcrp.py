@@ -58,8 +58,8 @@ from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
 from sfcrp_jax.nn.fcrp import UNET_INFERS, FCrPNet
 from sfcrp_jax.nn.fused_norm import NORM_IMPLS
-from sfcrp_jax.policy import (COMMAND_BUFFERS, act_compiler_options, init_params, make_act_fn,
-                              make_loss_fn, prepared_params)
+from sfcrp_jax.policy import (COMMAND_BUFFERS, STREAMED, act_compiler_options, init_params,
+                              make_act_fn, make_loss_fn, prepared_params)
 from sfcrp_jax.train.optim import make_optimizer
 from sfcrp_jax.train.state import create_train_state, make_train_step
 
@@ -159,7 +159,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
     # the stream UNet once per tiling (--stream-programs x -cols x -stages), others once
     tilings = list(itertools.product(args.stream_programs, args.stream_cols, args.stream_stages))
     unets = [(ui, st) for ui in args.unet
-             for st in (tilings if ui in ("stream", "persist") else [None])]
+             for st in (tilings if ui in STREAMED else [None])]
     for dt, conv, film, nimpl, (ui, st) in itertools.product(args.dtypes, args.conv, args.film,
                                                              args.norm, unets):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
