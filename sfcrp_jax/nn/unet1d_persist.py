@@ -35,6 +35,7 @@ from sfcrp_jax.nn.stream_conv import (MIN_DOT, TARGET_PROGRAMS, ConvUnit, Resamp
                                       resampled)
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 from sfcrp_jax.nn.unet1d_packed import repacked_inputs
+from sfcrp_jax.nn.unet1d_stream import flat_input, project_out, walk_blocks
 
 
 def resident_programs() -> int:
@@ -196,7 +197,7 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
                          f"{groups} groups)")
     resident = resident or resident_programs()
     film_all, offsets = repacked_inputs(unet, x, films, "apply_persist")
-    pad, n, (b, h, cin) = k // 2, len(unet.down_dims), x.shape
+    pad, n, (b, h, _) = k // 2, len(unet.down_dims), x.shape
     step = iter(zip(packed["blocks"], offsets))
     # the units' counters, the barrier's, the barrier timeouts
     counters = jnp.zeros((max(widths) // MIN_DOT + 2,), jnp.int32)
@@ -215,20 +216,13 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
         return conv(c2, hid, lay, res=p1 if has_res else a,
                     res_bias=c1["res_b"] if has_res else None)[0]
 
+    def resample(kind, p, a, lay):
+        return rec.resample(p, a, lay, kind, programs, stages, dt)
+
     lay = RowLayout(b, h, pad)
-    cin_w = packed["blocks"][0]["c1"]["w"].shape[2]  # the input channels, zero-padded
-    a = rec.input(lay.to_flat(jnp.pad(x, ((0, 0), (0, 0), (0, cin_w - cin))).astype(dt)))
-    skips = []
-    for i in range(n):
-        a = res_block(res_block(a, lay), lay)
-        skips.append(a)
-        if i < n - 1:
-            a, lay = rec.resample(packed["down"][i], a, lay, "down", programs, stages, dt)
-    a = res_block(res_block(a, lay), lay)
-    for j, i in enumerate(reversed(range(1, n))):
-        a = res_block(res_block(a, lay, skips[i]), lay)
-        a, lay = rec.resample(packed["up"][j], a, lay, "up", programs, stages, dt)
-    a = conv(packed["final"], a, lay)[0]
+    a, lay = walk_blocks(packed, n, rec.input(flat_input(packed, lay, x, dt)), lay, res_block,
+                         resample)
+    a, _ = conv(packed["final"], a, lay)
 
     n_in, n_bufs = len(rec.ins), len(rec.bufs)
     whole = lambda s: pl.BlockSpec(s.shape, lambda p: (0,) * len(s.shape))  # noqa: E731
@@ -263,8 +257,5 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
         return outs, tuple(True for _ in outs)
 
     outs = persistent(*rec.ins, counters)
-    seqs = lay.to_padded(outs[a[0][1]])[:, pad:pad + h]
-    out = packed["out"]
-    y = jax.lax.dot_general(seqs, out["w"], (((2,), (0,)), ((), ())),
-                            preferred_element_type=jnp.float32)
-    return jnp.where(outs[-1][-1] > 0, jnp.nan, y + out["b"])  # a barrier timed out
+    y = project_out(packed, lay, outs[a[0][1]], h)
+    return jnp.where(outs[-1][-1] > 0, jnp.nan, y)  # a barrier timed out

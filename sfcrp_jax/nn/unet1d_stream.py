@@ -53,7 +53,7 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
     """
     k, dt, impl, groups = unet.kernel_size, unet.dtype, unet.norm_impl, unet.n_groups
     film_all, offsets = repacked_inputs(unet, x, films, "apply_stream")
-    pad, n, (b, h, cin) = k // 2, len(unet.down_dims), x.shape
+    pad, n, (b, h, _) = k // 2, len(unet.down_dims), x.shape
     step = iter(zip(packed["blocks"], offsets))
 
     widths = unet.block_features()
@@ -94,21 +94,41 @@ def apply_stream(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
         return out, resampled(lay, kind)
 
     lay = RowLayout(b, h, pad)
-    cin_w = packed["blocks"][0]["c1"]["w"].shape[2]  # the input channels, zero-padded
-    a = lay.to_flat(jnp.pad(x, ((0, 0), (0, 0), (0, cin_w - cin))).astype(dt))
+    a, lay = walk_blocks(packed, n, flat_input(packed, lay, x, dt), lay, res_block, resample)
+    a, _ = conv(packed["final"], a, lay)
+    return project_out(packed, lay, a, h)
+
+
+def flat_input(packed: dict, lay: RowLayout, x: jax.Array, dtype) -> jax.Array:
+    """x (B, H, Cin) -> the first conv's input (lay.rows, Cin') in ``dtype``: the flat row
+    layout, input channels zero-padded to the packed weights' Cin'."""
+    cin_w = packed["blocks"][0]["c1"]["w"].shape[2]
+    return lay.to_flat(jnp.pad(x, ((0, 0), (0, 0), (0, cin_w - x.shape[-1]))).astype(dtype))
+
+
+def walk_blocks(packed: dict, n: int, a, lay: RowLayout, res_block, resample):
+    """The UNet's conv blocks in order on the flat layout, for ``n`` levels: per down level
+    two residual blocks (the second's output kept as that level's skip) and, but for the
+    last, a down-sampling; two mid blocks; per up level two residual blocks (the first also
+    reading the skip) and an up-sampling. res_block(a, lay, skip=None) -> a,
+    resample(kind, p, a, lay) -> (a, lay). Returns (a, lay) before the final conv."""
     skips = []
     for i in range(n):
         a = res_block(res_block(a, lay), lay)
-        skips.append((a, lay))
+        skips.append(a)
         if i < n - 1:
             a, lay = resample("down", packed["down"][i], a, lay)
     a = res_block(res_block(a, lay), lay)
     for j, i in enumerate(reversed(range(1, n))):
-        skip, _ = skips[i]
-        a = res_block(res_block(a, lay, skip), lay)
+        a = res_block(res_block(a, lay, skips[i]), lay)
         a, lay = resample("up", packed["up"][j], a, lay)
-    fin = packed["final"]
-    a = conv(fin, a, lay)[0]
+    return a, lay
+
+
+def project_out(packed: dict, lay: RowLayout, a: jax.Array, h: int) -> jax.Array:
+    """The final conv's flat rows (lay.rows, C) -> (B, H, out_channels) float32 through the
+    output projection (an XLA GEMM, a few output channels)."""
+    pad = lay.pad
     seqs = lay.to_padded(a)[:, pad:pad + h]
     out = packed["out"]
     y = jax.lax.dot_general(seqs, out["w"], (((2,), (0,)), ((), ())),
