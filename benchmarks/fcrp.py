@@ -157,9 +157,11 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                    if "act" in args.cases}
     first_out: dict = {}  # (dtype, unroll, batch) -> (variant, actions) of the first variant
     # the stream UNet once per tiling (--stream-programs x -cols x -stages), others once
-    tilings = list(itertools.product(args.stream_programs, args.stream_cols, args.stream_stages))
-    unets = [(ui, st) for ui in args.unet
-             for st in (tilings if ui in STREAMED else [None])]
+    tilings = list(itertools.product(args.stream_programs, args.stream_cols, args.stream_stages,
+                                     [None]))
+    per_sm = [t[:3] + (n,) for t in tilings for n in args.persist_per_sm]
+    unets = [(ui, st) for ui in args.unet for st in
+             (per_sm if ui == "persist" else tilings if ui in STREAMED else [None])]
     for dt, conv, film, nimpl, (ui, st) in itertools.product(args.dtypes, args.conv, args.film,
                                                              args.norm, unets):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
@@ -167,15 +169,17 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                                   unet_infer=ui)
         if st is not None:
             cfg = dataclasses.replace(cfg, stream_programs=st[0], stream_cols=st[1],
-                                      stream_stages=st[2])
-        # variant tag: stream<programs>, + c<cols> s<stages> where not the defaults
+                                      stream_stages=st[2], persist_per_sm=st[3] or 1)
+        # variant tag: stream<programs>, + c<cols> s<stages> p<per SM> where not the defaults
         sp = None if st is None else f"{st[0]}" + "".join(
-            f"{k}{v}" for k, v, d in zip("cs", st[1:], (cfg0.stream_cols, cfg0.stream_stages))
-            if v != d)
+            f"{k}{v}" for k, v, d in zip("csp", st[1:], (cfg0.stream_cols, cfg0.stream_stages,
+                                                        cfg0.persist_per_sm))
+            if v is not None and v != d)
         model = FCrPNet(cfg)
         base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
                     norm=nimpl, unet=ui, **dict(zip(
-                        ("stream_programs", "stream_cols", "stream_stages"), st or (None,) * 3)),
+                        ("stream_programs", "stream_cols", "stream_stages", "persist_per_sm"),
+                        st or (None,) * 4)),
                     horizon=cfg.horizon,
                     obs_states=cfg.n_obs_states,
                     n_points=sizes["n_points"],
@@ -303,6 +307,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    default=[FCrPConfig().stream_stages],
                    help="--unet stream: pipeline depth of the weight reads "
                         "(FCrPConfig.stream_stages)")
+    p.add_argument("--persist-per-sm", type=int, nargs="+",
+                   default=[FCrPConfig().persist_per_sm],
+                   help="--unet persist: resident programs per SM (FCrPConfig.persist_per_sm)")
     p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(COMMAND_BUFFERS),
                    help="XLA command buffers (CUDA graphs) of the act function")
     p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,

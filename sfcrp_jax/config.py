@@ -187,6 +187,9 @@ class FCrPConfig:
     # tiled so when prepared) and the software-pipeline depth of its weight reads
     stream_cols: int = 32
     stream_stages: int = 2
+    # unet_infer=persist: resident programs per SM (the kernel's grid is this x the SM count;
+    # more than fit at once and every barrier times out: NaN actions, not a hang)
+    persist_per_sm: int = 1
 
 
 @dataclass(frozen=True)

@@ -179,11 +179,12 @@ def _kernel(*refs, ops, n_in, n_bufs, programs, sync):
 
 def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
                   programs: int = TARGET_PROGRAMS, stages: int = 2,
-                  resident: int | None = None, interpret_programs: int = 1) -> jax.Array:
+                  resident: int | None = None, per_sm: int = 1,
+                  interpret_programs: int = 1) -> jax.Array:
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``, on
     ``pack_stream``'s weights. programs, stages: each conv's tiling (as ``apply_stream``);
-    resident: programs of the kernel on the GPU (default ``resident_programs()``, one per
-    SM; more than can be resident and the barriers time out: NaN outputs);
+    resident: programs of the kernel on the GPU (default ``per_sm`` x ``resident_programs()``,
+    the SM count; more than can be resident and the barriers time out: NaN outputs);
     interpret_programs: the programs the kernel assumes in Pallas' interpreter, which runs
     one (tests: 2 makes every barrier time out). Needs ``unet.norm_impl = "pallas"`` and
     power-of-two group sizes."""
@@ -195,7 +196,7 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
         raise ValueError("apply_persist: needs norm_impl='pallas' and power-of-two group "
                          f"sizes (norm_impl={unet.norm_impl!r}, widths {widths}, "
                          f"{groups} groups)")
-    resident = resident or resident_programs()
+    resident = resident or per_sm * resident_programs()
     film_all, offsets = repacked_inputs(unet, x, films, "apply_persist")
     pad, n, (b, h, _) = k // 2, len(unet.down_dims), x.shape
     step = iter(zip(packed["blocks"], offsets))
