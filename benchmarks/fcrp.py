@@ -158,8 +158,9 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
     first_out: dict = {}  # (dtype, unroll, batch) -> (variant, actions) of the first variant
     # the stream UNet once per tiling (--stream-programs x -cols x -stages), others once
     tilings = list(itertools.product(args.stream_programs, args.stream_cols, args.stream_stages,
-                                     [None]))
-    per_sm = [t[:3] + (n,) for t in tilings for n in args.persist_per_sm]
+                                     [None], [None]))
+    per_sm = [t[:3] + pw for t in tilings
+              for pw in itertools.product(args.persist_per_sm, args.persist_warps)]
     unets = [(ui, st) for ui in args.unet for st in
              (per_sm if ui == "persist" else tilings if ui in STREAMED else [None])]
     for dt, conv, film, nimpl, (ui, st) in itertools.product(args.dtypes, args.conv, args.film,
@@ -169,17 +170,19 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                                   unet_infer=ui)
         if st is not None:
             cfg = dataclasses.replace(cfg, stream_programs=st[0], stream_cols=st[1],
-                                      stream_stages=st[2], persist_per_sm=st[3] or 1)
-        # variant tag: stream<programs>, + c<cols> s<stages> p<per SM> where not the defaults
+                                      stream_stages=st[2], persist_per_sm=st[3] or 1,
+                                      persist_warps=st[4] or 4)
+        # variant tag: stream<programs>, + c<cols> s<stages> p<per SM> w<warps> where not the
+        # defaults
         sp = None if st is None else f"{st[0]}" + "".join(
-            f"{k}{v}" for k, v, d in zip("csp", st[1:], (cfg0.stream_cols, cfg0.stream_stages,
-                                                        cfg0.persist_per_sm))
+            f"{k}{v}" for k, v, d in zip("cspw", st[1:], (
+                cfg0.stream_cols, cfg0.stream_stages, cfg0.persist_per_sm, cfg0.persist_warps))
             if v is not None and v != d)
         model = FCrPNet(cfg)
         base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
                     norm=nimpl, unet=ui, **dict(zip(
-                        ("stream_programs", "stream_cols", "stream_stages", "persist_per_sm"),
-                        st or (None,) * 4)),
+                        ("stream_programs", "stream_cols", "stream_stages", "persist_per_sm",
+                         "persist_warps"), st or (None,) * 5)),
                     horizon=cfg.horizon,
                     obs_states=cfg.n_obs_states,
                     n_points=sizes["n_points"],
@@ -310,6 +313,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--persist-per-sm", type=int, nargs="+",
                    default=[FCrPConfig().persist_per_sm],
                    help="--unet persist: resident programs per SM (FCrPConfig.persist_per_sm)")
+    p.add_argument("--persist-warps", type=int, nargs="+", default=[FCrPConfig().persist_warps],
+                   help="--unet persist: warps per program (FCrPConfig.persist_warps)")
     p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(COMMAND_BUFFERS),
                    help="XLA command buffers (CUDA graphs) of the act function")
     p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,

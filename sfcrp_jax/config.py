@@ -190,6 +190,8 @@ class FCrPConfig:
     # unet_infer=persist: resident programs per SM (the kernel's grid is this x the SM count;
     # more than fit at once and every barrier times out: NaN actions, not a hang)
     persist_per_sm: int = 1
+    # unet_infer=persist: warps per program (Triton's num_warps: 1, 2, 4, 8 or 16)
+    persist_warps: int = 4
 
 
 @dataclass(frozen=True)

@@ -148,7 +148,8 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
                 apply = functools.partial(apply, programs=cfg.stream_programs,
                                           stages=cfg.stream_stages)
             if cfg.unet_infer == "persist":
-                apply = functools.partial(apply, per_sm=cfg.persist_per_sm)
+                apply = functools.partial(apply, per_sm=cfg.persist_per_sm,
+                                          warps=cfg.persist_warps)
             return apply(params[f"unet_{cfg.unet_infer}"], packed, x, films)[0]
 
         step_films = None

@@ -205,6 +205,8 @@ def test_bad_settings_are_clear_errors():
         inference_params({}, dataclasses.replace(FCrPConfig(), stream_stages=0))
     with pytest.raises(ValueError, match=r"persist_per_sm=0: expected >= 1"):
         inference_params({}, dataclasses.replace(FCrPConfig(), persist_per_sm=0))
+    with pytest.raises(ValueError, match=r"persist_warps=3: expected 1, 2, 4, 8 or 16"):
+        inference_params({}, dataclasses.replace(FCrPConfig(), persist_warps=3))
     with pytest.raises(ValueError, match=r"stream_cols=24: expected a power of two >= 16"):
         inference_params({}, dataclasses.replace(FCrPConfig(), stream_cols=24))
     u = ConditionalUnet1D(4, (16, 32), n_groups=4, step_embed_dim=8, kernel_size=4)

@@ -29,6 +29,9 @@ def unet_from_config(c: FCrPConfig) -> ConditionalUnet1D:
         raise ValueError(f"FCrPConfig.stream_stages={c.stream_stages}: expected >= 1")
     if c.persist_per_sm < 1:
         raise ValueError(f"FCrPConfig.persist_per_sm={c.persist_per_sm}: expected >= 1")
+    if c.persist_warps not in (1, 2, 4, 8, 16):
+        raise ValueError(f"FCrPConfig.persist_warps={c.persist_warps}: expected 1, 2, 4, 8 "
+                         "or 16")
     if c.stream_cols < 16 or c.stream_cols & (c.stream_cols - 1):
         raise ValueError(f"FCrPConfig.stream_cols={c.stream_cols}: expected a power of two "
                          ">= 16")

@@ -114,7 +114,7 @@ def _slot(pair):
     return None if pair is None else pair[0]
 
 
-SPIN_LIMIT = 1 << 16  # polls of a barrier (~0.5-1 us each on a GPU; a wait is ~100)
+SPIN_LIMIT = 1 << 14  # polls of a barrier (~0.5-1 us each on a GPU; a wait is ~10-100)
 
 
 def _grid_barrier(c_ref, i: int, target: int, sync: bool):
@@ -179,12 +179,13 @@ def _kernel(*refs, ops, n_in, n_bufs, programs, sync):
 
 def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
                   programs: int = TARGET_PROGRAMS, stages: int = 2,
-                  resident: int | None = None, per_sm: int = 1,
+                  resident: int | None = None, per_sm: int = 1, warps: int = 4,
                   interpret_programs: int = 1) -> jax.Array:
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``, on
     ``pack_stream``'s weights. programs, stages: each conv's tiling (as ``apply_stream``);
     resident: programs of the kernel on the GPU (default ``per_sm`` x ``resident_programs()``,
-    the SM count; more than can be resident and the barriers time out: NaN outputs);
+    the SM count; more than can be resident and the barriers time out: NaN outputs) of
+    ``warps`` warps each;
     interpret_programs: the programs the kernel assumes in Pallas' interpreter, which runs
     one (tests: 2 makes every barrier time out). Needs ``unet.norm_impl = "pallas"`` and
     power-of-two group sizes."""
@@ -239,7 +240,7 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
 
     @jax.custom_batching.custom_vmap
     def persistent(*arrays):
-        return run_pallas(call(resident, resident, True), *arrays, warps=4, stages=stages,
+        return run_pallas(call(resident, resident, True), *arrays, warps=warps, stages=stages,
                           interpret_call=call(1, interpret_programs, False))
 
     @persistent.def_vmap
