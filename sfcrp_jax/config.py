@@ -174,8 +174,9 @@ class FCrPConfig:
     # .py: weights tiled once, one weight-streaming Pallas kernel per conv, epilogue included
     # with norm_impl=pallas; for small batches) | "persist" (nn/unet1d_persist.py: the stream
     # convs in ONE persistent kernel per evaluation, a grid barrier between convs; batch 1;
-    # needs norm_impl=pallas; CPU-tested, not yet run on a GPU). Training always uses the
-    # module; same params and actions either way. H100, DP3 dims, bf16: packed 4.3-4.6 vs
+    # needs norm_impl=pallas; ~2 min to compile; slower than packed: H200, DP3 dims, bf16
+    # 4.80 vs 4.22 ms, fp32 7.15 vs 5.37). Training always uses the module; same params and
+    # actions either way. H100, DP3 dims, bf16: packed 4.3-4.6 vs
     # 6.2 ms at batch 1, 20.7 vs 17.3 ms at 256; stream no faster than packed at batch 1
     # (H200: 4.8 vs 3.9 ms; H100: 4.64 vs 4.56 at stream_cols=64, stream_stages=3)
     # (benchmarks/README.md, "FCrP")
@@ -188,9 +189,11 @@ class FCrPConfig:
     stream_cols: int = 32
     stream_stages: int = 2
     # unet_infer=persist: resident programs per SM (the kernel's grid is this x the SM count;
-    # more than fit at once and every barrier times out: NaN actions, not a hang)
-    persist_per_sm: int = 1
-    # unet_infer=persist: warps per program (Triton's num_warps: 1, 2, 4, 8 or 16)
+    # more than fit at once and every barrier times out: NaN actions, not a hang). H200 bf16:
+    # 2 per SM 4.80 ms, 1 per SM 6.83 (twice the weight reads in flight)
+    persist_per_sm: int = 2
+    # unet_infer=persist: warps per program (Triton's num_warps: 1, 2, 4, 8 or 16; 8 at one
+    # program per SM is no faster than 4: 6.90 vs 6.83 ms)
     persist_warps: int = 4
 
 

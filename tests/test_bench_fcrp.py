@@ -21,15 +21,26 @@ _spec.loader.exec_module(bench)
 def _readme_commands() -> list[list[str]]:
     """Every ``python benchmarks/fcrp.py ...`` command of benchmarks/README.md (continuation
     lines joined, comments dropped, after any ``VAR=value`` environment prefix), as argv
-    lists."""
+    lists; and those of its ``device_run.sh`` lines: ``X="python3 benchmarks/fcrp.py ..."``
+    shell variables and their uses in ``"run|pre NAME SECONDS $X more flags"`` specs, and
+    specs spelling the command out."""
     text = (_ROOT / "benchmarks" / "README.md").read_text().replace("\\\n", " ")
-    return [shlex.split(m, comments=True)
-            for m in re.findall(r"^(?:\w+=\S+ )*python3? benchmarks/fcrp\.py([^\n]*)$", text, re.M)]
+    cmds = [shlex.split(m, comments=True) for m in re.findall(
+        r"^(?:\w+=\S+ )*python3? benchmarks/fcrp\.py([^\n]*)$", text, re.M)]
+    shell = dict(re.findall(r'\b(\w+)="((?:python3? benchmarks/fcrp\.py)?[^"$]*)"', text))
+    for name, rest in re.findall(r'"(?:run|pre) \S+ \d+ \$(\w+)([^"]*)"', text):
+        if shell.get(name, "").startswith(("python benchmarks/fcrp", "python3 benchmarks/fcrp")):
+            more = re.sub(r"\$(\w+)", lambda m: shell[m.group(1)], rest)
+            cmds.append(shlex.split(shell[name].split("fcrp.py", 1)[1] + more))
+    cmds += [shlex.split(m) for m in re.findall(
+        r'"(?:run|pre) \S+ \d+ (?:env \S+ )?python3? benchmarks/fcrp\.py([^"]*)"', text)]
+    return cmds
 
 
 def test_readme_commands_parse():
     cmds = _readme_commands()
     assert len(cmds) >= 5, cmds
+    assert any("--persist-per-sm" in argv for argv in cmds)  # the device_run.sh specs too
     for argv in cmds:
         bench.parse_args(argv)  # argparse exits (SystemExit) on a flag or value it rejects
 

@@ -12,13 +12,19 @@ counters and completion epilogues), then waits at the barrier (``_grid_barrier``
 program has finished that conv. Same weights as ``unet1d_stream`` (``pack_stream``), same
 function.
 
-The barrier needs all P programs resident at once, which holds on the GPU for P <= the SM count
-(one program per SM). Pallas' interpreter runs programs one after another, so there (tests on
-CPU) P = 1: one program does every unit and each barrier passes at once. Under ``vmap`` (the
-sampler maps over observations, the agent over environments) the kernel runs once per element,
-in turn (``lax.map``): a batched grid would need them all resident together.
-Built in the twenty-fifth session and tested on CPU only (P = 1; lowered for CUDA: one Triton
-kernel); not yet run on a GPU.
+The barrier needs all P programs resident at once: on the GPU P is ``per_sm`` x the SM count
+(default 2 per SM, 264 on an H100 / H200: on an H200 two of these 4-warp programs fit per SM,
+its barriers held).
+Pallas' interpreter runs programs one after another, so there (tests on CPU) P = 1: one
+program does every unit and each barrier passes at once. Under ``vmap`` (the sampler maps over
+observations, the agent over environments) the kernel runs once per element, in turn
+(``lax.map``): a batched grid would need them all resident together.
+
+Measured (twenty-sixth session, H200, DP3 dims, act at batch 1; benchmarks/README.md, "FCrP"):
+it runs, its barriers hold and its actions agree with packed's (6.2 mm bf16, 0.8 mm fp32, as
+packed with the module), but it is slower: bf16 4.80 ms at 2 programs per SM (6.83 at 1)
+against packed's 4.22, fp32 7.15 against 5.37. Its Triton kernel takes ~2 min to compile
+(a JAX compilation cache, ``JAX_COMPILATION_CACHE_DIR``, makes that once per machine).
 """
 from __future__ import annotations
 
@@ -179,7 +185,7 @@ def _kernel(*refs, ops, n_in, n_bufs, programs, sync):
 
 def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
                   programs: int = TARGET_PROGRAMS, stages: int = 2,
-                  resident: int | None = None, per_sm: int = 1, warps: int = 4,
+                  resident: int | None = None, per_sm: int = 2, warps: int = 4,
                   interpret_programs: int = 1) -> jax.Array:
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``, on
     ``pack_stream``'s weights. programs, stages: each conv's tiling (as ``apply_stream``);
