@@ -11,13 +11,14 @@ from lowering import TRITON, triton_kernels
 from test_fcrp import random_params
 from test_unet_packed import _unet, flax_reference, lowered_unet
 
-from sfcrp_jax.nn.unet1d_persist import apply_persist
+from sfcrp_jax.nn.unet1d_persist import apply_persist, persist_ops
 from sfcrp_jax.nn.unet1d_stream import pack_stream
 
 
 def test_persistent_unet_is_the_flax_unet():
-    """(Under vmap, one kernel per element: the sampler test in test_unet_packed.py maps it
-    over two observations.)"""
+    """With the timeline (its times are the GPU timer's: zeros in the interpreter), one row
+    per conv of ``persist_ops``. (Without it, and under vmap, one kernel per element: the
+    sampler test in test_unet_packed.py maps it over two observations.)"""
     u = _unet((16, 32), "pallas")
     r = np.random.default_rng(12)
     x = jnp.asarray(r.normal(size=(2, 12, 5)), jnp.float32)
@@ -25,8 +26,15 @@ def test_persistent_unet_is_the_flax_unet():
     params = random_params(u, x, t, g, seed=2)
     films, want = flax_reference(u, params, x, t, g)
     packed = pack_stream(params, u)
-    got = jax.jit(lambda pk, x_, f: apply_persist(pk, u, x_, f))(packed, x, films)
+    got, times = jax.jit(lambda pk, x_, f: apply_persist(pk, u, x_, f, timeline=True))(
+        packed, x, films)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
+    ops = persist_ops(packed, u, x, films)
+    convs = 2 * len(u.block_features()) + 1 + 2 * (len(u.down_dims) - 1)
+    assert times.shape == (len(ops), 2) == (convs, 2) and not np.asarray(times).any()
+    assert [o["kind"] for o in ops].count("resample") == 2 * (len(u.down_dims) - 1)
+    first = ops[0]  # 5 taps + the residual 1x1 conv of the 5 (padded to 16) input channels
+    assert first["w_shape"][1:3] == (6, 16) and first["w_bytes"] == 4 * 6 * 16 * 16
 
 
 def test_lowered_for_cuda_one_kernel_with_a_barrier_per_conv():
@@ -43,6 +51,17 @@ def test_lowered_for_cuda_one_kernel_with_a_barrier_per_conv():
     assert all("add, acq_rel, gpu," in op and op.endswith("(!tt.ptr<i32>, i32) -> i32")
                for op in atomics)
     assert sum(op.startswith("scf.while") or " scf.while" in op for op in ops) == convs
+    assert "globaltimer" not in kernel
+
+
+def test_timeline_lowers_to_timer_reads_and_an_atomic_max_per_conv():
+    u, cuda, _ = lowered_unet(pack_stream, functools.partial(apply_persist, resident=132,
+                                                             timeline=True))
+    convs = 2 * len(u.block_features()) + 1 + 2 * (len(u.down_dims) - 1)
+    (kernel,) = triton_kernels(cuda)
+    # the start, then per conv the arrival (every program) and program 0's exit
+    assert kernel.count("mov.u32 $0, %globaltimer_lo;") == 1 + 2 * convs
+    assert sum("tt.atomic_rmw max" in line for line in kernel.splitlines()) == convs
 
 
 def test_a_barrier_that_never_opens_gives_nans_not_a_hang():

@@ -123,18 +123,43 @@ def _slot(pair):
 SPIN_LIMIT = 1 << 14  # polls of a barrier (~0.5-1 us each on a GPU; a wait is ~10-100)
 
 
-def _grid_barrier(c_ref, i: int, target: int, sync: bool):
+def _now(dep):
+    """The GPU's global nanosecond timer (low 32 bits: wraps every 4.3 s; differences are
+    taken mod 2^32) as an int32 scalar, read after the int32 scalar ``dep`` is computed (the
+    read depends on it, so it is neither merged with other reads nor moved above it)."""
+    from jax.experimental.pallas import triton as pltriton
+
+    (t,) = pltriton.elementwise_inline_asm(
+        "mov.u32 $0, %globaltimer_lo;", args=[jnp.full((1,), dep, jnp.int32)],
+        constraints="=r,r", pack=1, result_shape_dtypes=[jax.ShapeDtypeStruct((1,), jnp.int32)])
+    return jnp.sum(t)  # a scalar: Triton's scalar atomics take no (1,) block
+
+
+def _stamp(t_ref, i: int, dep, op: str = "set"):
+    """t_ref[i] = the time after ``dep`` ("set"), or the max of both ("max"); atomics, as
+    scalar stores to a ref do not lower."""
+    from jax.experimental.pallas import triton as pltriton
+
+    rmw = pltriton.atomic_max if op == "max" else pltriton.atomic_xchg
+    rmw(t_ref, (jnp.int32(i),), _now(dep))
+
+
+def _grid_barrier(c_ref, i: int, target: int, sync: bool, t_ref=None, t_slot: int = 0):
     """Wait until the int32 counter c_ref[i] reaches ``target``, after adding 1 to it: with
     ``sync`` (Triton) a CTA barrier before the bump (``_bump``: the program's stores reach
     whoever sees the count) and after the wait (no thread reads before its program has
     seen every other program's bump; the spin is a scalar acq_rel atomic). After
     SPIN_LIMIT polls it gives up and bumps the timeout counter c_ref[i + 1] (the programs
-    were not all resident: ``apply_persist`` then returns NaNs instead of hanging)."""
+    were not all resident: ``apply_persist`` then returns NaNs instead of hanging). With
+    ``t_ref``: t_ref[t_slot] = max(itself, the time of this program's arrival). Returns the
+    count it saw last."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
     i = jnp.int32(i)  # an array index (the atomic's discharge rule takes no Python int)
-    _bump(c_ref, i, sync)
+    arrived = _bump(c_ref, i, sync)
+    if t_ref is not None:  # the read depends on the bump, which follows this program's work
+        _stamp(t_ref, t_slot, arrived, "max")
     # the index rides in the carry: the interpreter's discharge of a while loop takes no
     # closed-over constants
     count, _, zero, polls = jax.lax.while_loop(
@@ -148,18 +173,29 @@ def _grid_barrier(c_ref, i: int, target: int, sync: bool):
 
     if sync:
         pltriton.debug_barrier()
+    return count
 
 
-def _kernel(*refs, ops, n_in, n_bufs, programs, sync):
-    """Every op in order: this program's units of it, then the grid barrier."""
+def _kernel(*refs, ops, n_in, n_bufs, programs, sync, timeline):
+    """Every op in order: this program's units of it, then the grid barrier. With
+    ``timeline`` (Triton only) t_ref (1 + 2 n_ops,) gets program 0's start time, then per op
+    the last program's arrival at its barrier (an atomic max) and program 0's exit from it."""
     from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as pltriton
 
-    ins, bufs, c_ref = refs[:n_in], refs[n_in + 1:n_in + 1 + n_bufs], refs[-1]
+    ins, outs = refs[:n_in], refs[n_in + 1 + timeline:]  # inputs: + counters (+ times)
+    bufs, c_ref = outs[:n_bufs], outs[n_bufs]
+    t_ref = outs[n_bufs + 1] if timeline and sync else None  # the interpreter has no timer
 
     def ref(slot):
         return None if slot is None else (ins if slot[0] == "in" else bufs)[slot[1]]
 
     pid, bar = pl.program_id(0), c_ref.shape[0] - 2  # then the timeouts
+    if t_ref is not None:
+        @pl.when(pid == 0)
+        def _():
+            _stamp(t_ref, 0, pid)
+
     for k, op in enumerate(ops):
         r = {name: ref(slot) for name, slot in op.slots}
         n_units = op.n_tiles * op.split
@@ -180,30 +216,17 @@ def _kernel(*refs, ops, n_in, n_bufs, programs, sync):
             return carry
 
         jax.lax.fori_loop(0, -(-n_units // programs), body, 0)
-        _grid_barrier(c_ref, bar, (k + 1) * programs, sync)
+        count = _grid_barrier(c_ref, bar, (k + 1) * programs, sync, t_ref, 1 + 2 * k)
+        if t_ref is not None:
+            @pl.when(pid == 0)
+            def _(count=count, k=k):
+                _stamp(t_ref, 2 + 2 * k, count)
 
 
-def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
-                  programs: int = TARGET_PROGRAMS, stages: int = 2,
-                  resident: int | None = None, per_sm: int = 2, warps: int = 4,
-                  interpret_programs: int = 1) -> jax.Array:
-    """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``, on
-    ``pack_stream``'s weights. programs, stages: each conv's tiling (as ``apply_stream``);
-    resident: programs of the kernel on the GPU (default ``per_sm`` x ``resident_programs()``,
-    the SM count; more than can be resident and the barriers time out: NaN outputs) of
-    ``warps`` warps each;
-    interpret_programs: the programs the kernel assumes in Pallas' interpreter, which runs
-    one (tests: 2 makes every barrier time out). Needs ``unet.norm_impl = "pallas"`` and
-    power-of-two group sizes."""
-    from jax.experimental import pallas as pl
-
-    k, dt, groups = unet.kernel_size, unet.dtype, unet.n_groups
-    widths = unet.block_features()
-    if unet.norm_impl != "pallas" or not all(is_pow2(c // groups) for c in widths):
-        raise ValueError("apply_persist: needs norm_impl='pallas' and power-of-two group "
-                         f"sizes (norm_impl={unet.norm_impl!r}, widths {widths}, "
-                         f"{groups} groups)")
-    resident = resident or per_sm * resident_programs()
+def _record(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films, programs: int,
+            stages: int):
+    """Walk the UNet once: (the recorder, the output's (slot, shape) pair, its row layout)."""
+    k, dt, groups, widths = unet.kernel_size, unet.dtype, unet.n_groups, unet.block_features()
     film_all, offsets = repacked_inputs(unet, x, films, "apply_persist")
     pad, n, (b, h, _) = k // 2, len(unet.down_dims), x.shape
     step = iter(zip(packed["blocks"], offsets))
@@ -231,18 +254,67 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
     a, lay = walk_blocks(packed, n, rec.input(flat_input(packed, lay, x, dt)), lay, res_block,
                          resample)
     a, _ = conv(packed["final"], a, lay)
+    return rec, a, lay
+
+
+def persist_ops(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
+                programs: int = TARGET_PROGRAMS, stages: int = 2) -> list[dict]:
+    """The kernel's convs in order (the rows of ``apply_persist(..., timeline=True)``'s
+    times): kind ("conv" / "resample"), weight shape (tiles, taps, Cin, cols) and bytes,
+    tiles and K splits (units = tiles x splits)."""
+    rec = _record(packed, unet, x, films, programs, stages)[0]
+    rows = []
+    for op in rec.ops:
+        w = rec.ins[dict(op.slots)["w"][1]]
+        rows.append(dict(kind="conv" if isinstance(op.unit, ConvUnit) else "resample",
+                         w_shape=tuple(w.shape), w_bytes=int(w.size * w.dtype.itemsize),
+                         tiles=op.n_tiles, splits=op.split))
+    return rows
+
+
+def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
+                  programs: int = TARGET_PROGRAMS, stages: int = 2,
+                  resident: int | None = None, per_sm: int = 2, warps: int = 4,
+                  interpret_programs: int = 1, timeline: bool = False):
+    """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``, on
+    ``pack_stream``'s weights. programs, stages: each conv's tiling (as ``apply_stream``);
+    resident: programs of the kernel on the GPU (default ``per_sm`` x ``resident_programs()``,
+    the SM count; more than can be resident and the barriers time out: NaN outputs) of
+    ``warps`` warps each;
+    interpret_programs: the programs the kernel assumes in Pallas' interpreter, which runs
+    one (tests: 2 makes every barrier time out). Needs ``unet.norm_impl = "pallas"`` and
+    power-of-two group sizes.
+
+    timeline: also return int32 (n_convs, 2) nanoseconds since the kernel's start, per conv
+    (``persist_ops`` names them): when the last program arrived at its barrier and when
+    program 0 left it (GPU only: zeros in the interpreter). A diagnostic: the timer reads and
+    an atomic max per program per conv add to the kernel's time."""
+    from jax.experimental import pallas as pl
+
+    groups, widths = unet.n_groups, unet.block_features()
+    if unet.norm_impl != "pallas" or not all(is_pow2(c // groups) for c in widths):
+        raise ValueError("apply_persist: needs norm_impl='pallas' and power-of-two group "
+                         f"sizes (norm_impl={unet.norm_impl!r}, widths {widths}, "
+                         f"{groups} groups)")
+    resident = resident or per_sm * resident_programs()
+    rec, a, lay = _record(packed, unet, x, films, programs, stages)
+    counters = rec.counters
+    # max() of the arrivals needs a start below every timer value
+    times = jnp.full((1 + 2 * len(rec.ops),), jnp.iinfo(jnp.int32).min, jnp.int32)
+    extra = (counters, times) if timeline else (counters,)
 
     n_in, n_bufs = len(rec.ins), len(rec.bufs)
     whole = lambda s: pl.BlockSpec(s.shape, lambda p: (0,) * len(s.shape))  # noqa: E731
-    out_shape = (*rec.bufs, jax.ShapeDtypeStruct(counters.shape, jnp.int32))
+    out_shape = (*rec.bufs, *(jax.ShapeDtypeStruct(e.shape, jnp.int32) for e in extra))
 
     def call(grid, programs_, sync):
         return functools.partial(
             pl.pallas_call, functools.partial(_kernel, ops=tuple(rec.ops), n_in=n_in,
-                                              n_bufs=n_bufs, programs=programs_, sync=sync),
-            grid=(grid,), in_specs=[whole(x_) for x_ in (*rec.ins, counters)],
+                                              n_bufs=n_bufs, programs=programs_, sync=sync,
+                                              timeline=timeline),
+            grid=(grid,), in_specs=[whole(x_) for x_ in (*rec.ins, *extra)],
             out_specs=[whole(s) for s in out_shape], out_shape=out_shape,
-            input_output_aliases={n_in: n_bufs})
+            input_output_aliases={n_in + i: n_bufs + i for i in range(len(extra))})
 
     @jax.custom_batching.custom_vmap
     def persistent(*arrays):
@@ -264,6 +336,11 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
         outs = jax.lax.map(one, [arrays[i] for i in where])
         return outs, tuple(True for _ in outs)
 
-    outs = persistent(*rec.ins, counters)
-    y = project_out(packed, lay, outs[a[0][1]], h)
-    return jnp.where(outs[-1][-1] > 0, jnp.nan, y)  # a barrier timed out
+    outs = persistent(*rec.ins, *extra)
+    y = project_out(packed, lay, outs[a[0][1]], x.shape[1])
+    y = jnp.where(outs[n_bufs][-1] > 0, jnp.nan, y)  # a barrier timed out
+    if not timeline:
+        return y
+    t = outs[-1]  # differences mod 2^32: the timer's low word may wrap during the kernel
+    rel = (t[1:].astype(jnp.uint32) - t[0].astype(jnp.uint32)).astype(jnp.int32)
+    return y, rel.reshape(-1, 2)
