@@ -170,8 +170,9 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                                   unet_infer=ui)
         if st is not None:
             cfg = dataclasses.replace(cfg, stream_programs=st[0], stream_cols=st[1],
-                                      stream_stages=st[2], persist_per_sm=st[3] or 1,
-                                      persist_warps=st[4] or 4)
+                                      stream_stages=st[2],
+                                      persist_per_sm=st[3] or cfg0.persist_per_sm,
+                                      persist_warps=st[4] or cfg0.persist_warps)
         # variant tag: stream<programs>, + c<cols> s<stages> p<per SM> w<warps> where not the
         # defaults
         sp = None if st is None else f"{st[0]}" + "".join(

@@ -15,6 +15,11 @@ from sfcrp_jax.nn.unet1d_persist import apply_persist, persist_ops
 from sfcrp_jax.nn.unet1d_stream import pack_stream
 
 
+def n_convs(u) -> int:
+    """The UNet's convs: two per residual block, the final conv block, the resamplings."""
+    return 2 * len(u.block_features()) + 1 + 2 * (len(u.down_dims) - 1)
+
+
 def test_persistent_unet_is_the_flax_unet():
     """With the timeline (its times are the GPU timer's: zeros in the interpreter), one row
     per conv of ``persist_ops``. (Without it, and under vmap, one kernel per element: the
@@ -30,7 +35,7 @@ def test_persistent_unet_is_the_flax_unet():
         packed, x, films)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
     ops = persist_ops(packed, u, x, films)
-    convs = 2 * len(u.block_features()) + 1 + 2 * (len(u.down_dims) - 1)
+    convs = n_convs(u)
     assert times.shape == (len(ops), 2) == (convs, 2) and not np.asarray(times).any()
     assert [o["kind"] for o in ops].count("resample") == 2 * (len(u.down_dims) - 1)
     first = ops[0]  # 5 taps + the residual 1x1 conv of the 5 (padded to 16) input channels
@@ -39,7 +44,7 @@ def test_persistent_unet_is_the_flax_unet():
 
 def test_lowered_for_cuda_one_kernel_with_a_barrier_per_conv():
     u, cuda, cpu = lowered_unet(pack_stream, functools.partial(apply_persist, resident=132))
-    convs = 2 * len(u.block_features()) + 1 + 2 * (len(u.down_dims) - 1)
+    convs = n_convs(u)
     assert cuda.count(f"custom_call @{TRITON}") == 1 and TRITON not in cpu
     assert "grid_x = 132 : i32, grid_y = 1" in cuda  # one program per SM, all resident
     (kernel,) = triton_kernels(cuda)
@@ -57,7 +62,7 @@ def test_lowered_for_cuda_one_kernel_with_a_barrier_per_conv():
 def test_timeline_lowers_to_timer_reads_and_an_atomic_max_per_conv():
     u, cuda, _ = lowered_unet(pack_stream, functools.partial(apply_persist, resident=132,
                                                              timeline=True))
-    convs = 2 * len(u.block_features()) + 1 + 2 * (len(u.down_dims) - 1)
+    convs = n_convs(u)
     (kernel,) = triton_kernels(cuda)
     # the start, then per conv the arrival (every program) and program 0's exit
     assert kernel.count("mov.u32 $0, %globaltimer_lo;") == 1 + 2 * convs
