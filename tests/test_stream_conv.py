@@ -205,14 +205,13 @@ def test_stream_unet_is_the_flax_unet(norm_impl, dims, horizon, b):
     got = jax.jit(lambda pk, x_, f: apply_stream(pk, u, x_, f))(packed, x, films)
     assert got.shape == (b, horizon, 4)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
-    if norm_impl == "pallas":  # other tilings: no K split (one program per output tile);
-        # 32-channel tiles (two groups each at dims (16, 32)), 3 pipeline stages
-        one = jax.jit(lambda pk, x_, f: apply_stream(pk, u, x_, f, programs=1))(packed, x,
-                                                                                 films)
-        np.testing.assert_allclose(np.asarray(one), np.asarray(want), rtol=2e-5, atol=2e-5)
+    if norm_impl == "pallas":  # another tiling, all in one run (each run interprets every
+        # kernel: ~20 s): no K split (one program per output tile), 32-channel tiles (two
+        # groups each at dims (16, 32)), 3 pipeline stages
         wide = pack_stream(params, u, cols=32)
         assert wide["blocks"][2]["c2"]["w"].shape == (1, 5, 32, 32)  # 32 -> 32: one tile
-        got = jax.jit(lambda pk, x_, f: apply_stream(pk, u, x_, f, stages=3))(wide, x, films)
+        got = jax.jit(lambda pk, x_, f: apply_stream(pk, u, x_, f, programs=1, stages=3))(
+            wide, x, films)
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
 
 
