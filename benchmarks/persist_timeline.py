@@ -32,14 +32,13 @@ from common import emit, time_fn  # noqa: E402
 
 from sfcrp_jax.config import FCrPConfig  # noqa: E402
 from sfcrp_jax.nn.fcrp import unet_from_config  # noqa: E402
-from sfcrp_jax.nn.unet1d_persist import apply_persist, persist_ops  # noqa: E402
-from sfcrp_jax.nn.unet1d_stream import pack_stream  # noqa: E402
+from sfcrp_jax.nn.unet1d_persist import persist_ops  # noqa: E402
+from sfcrp_jax.policy import repacked  # noqa: E402
 
 DP3_DIMS = (512, 1024, 2048)
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    d = FCrPConfig()
+def parse_args(argv=None, d: FCrPConfig = FCrPConfig()) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--dtype", default="bf16", choices=["bf16", "fp32"])
     p.add_argument("--per-sm", type=int, default=d.persist_per_sm)
@@ -54,7 +53,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> None:
-    args, d = parse_args(argv), FCrPConfig()
+    d = FCrPConfig()
+    args = parse_args(argv, d)
     cfg = FCrPConfig(down_dims=(32, 64) if args.small else DP3_DIMS, norm_impl="pallas",
                      bf16=args.dtype == "bf16", n_groups=4 if args.small else d.n_groups,
                      unet_infer="persist", persist_per_sm=args.per_sm,
@@ -68,12 +68,11 @@ def main(argv=None) -> None:
     if cfg.bf16:
         params = jax.tree.map(lambda a: a.astype(jnp.bfloat16), params)
     films = jax.jit(lambda p: u.apply({"params": p}, None, t, g))(params)
-    packed = jax.jit(functools.partial(pack_stream, unet=u, cols=args.cols))(params)
-    tiling = dict(programs=args.programs, stages=args.stages)
-    ops = persist_ops(packed, u, x, films, **tiling)
-    kw = dict(tiling, per_sm=args.per_sm, warps=args.warps)
-    timed = jax.jit(lambda pk, x_, f: apply_persist(pk, u, x_, f, timeline=True, **kw))
-    plain = jax.jit(lambda pk, x_, f: apply_persist(pk, u, x_, f, **kw))
+    pack, apply = repacked(cfg)  # what the sampler runs with this config
+    packed = jax.jit(functools.partial(pack, unet=u))(params)
+    ops = persist_ops(packed, u, x, films, programs=args.programs, stages=args.stages)
+    timed = jax.jit(lambda pk, x_, f: apply(pk, u, x_, f, timeline=True))
+    plain = jax.jit(lambda pk, x_, f: apply(pk, u, x_, f))
     t0 = time.perf_counter()
     y, _ = jax.block_until_ready(timed(packed, x, films))
     compile_s = time.perf_counter() - t0

@@ -71,6 +71,19 @@ REPACKED = {"packed": (pack_unet, apply_packed), "stream": (pack_stream, apply_s
 STREAMED = ("stream", "persist")  # the weight-streaming UNets (FCrPConfig.stream_* tiling)
 
 
+def repacked(cfg: FCrPConfig) -> tuple:
+    """(pack, apply) of ``cfg.unet_infer`` (a key of REPACKED) with the config's tiling
+    knobs bound: ``pack(unet_params, unet)``, ``apply(packed, unet, x, films, **kw)``."""
+    pack, apply = REPACKED[cfg.unet_infer]
+    if cfg.unet_infer in STREAMED:
+        pack = functools.partial(pack, cols=cfg.stream_cols)
+        apply = functools.partial(apply, programs=cfg.stream_programs,
+                                  stages=cfg.stream_stages)
+    if cfg.unet_infer == "persist":
+        apply = functools.partial(apply, per_sm=cfg.persist_per_sm, warps=cfg.persist_warps)
+    return pack, apply
+
+
 def inference_params(params, cfg: FCrPConfig):
     """The params the sampler computes with, prepared once (call it outside the jitted act
     function, as a deployed agent does, so no call re-does it):
@@ -98,9 +111,7 @@ def inference_params(params, cfg: FCrPConfig):
         dense = {k: v for k, v in p.items() if k.startswith("Dense_")}
         dense.update({k: {"Dense_0": v["Dense_0"]} for k, v in p.items()
                       if k.startswith("ConditionalResidualBlock1D_")})
-        pack = REPACKED[cfg.unet_infer][0]
-        if cfg.unet_infer in STREAMED:
-            pack = functools.partial(pack, cols=cfg.stream_cols)
+        pack = repacked(cfg)[0]
         params = dict(params, unet=dense, **{f"unet_{cfg.unet_infer}": pack(p, unet)})
     return params
 
@@ -127,6 +138,7 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
     params = inference_params(params, cfg)
     variables = {"params": params}
     packed = unet_from_config(cfg) if cfg.unet_infer in REPACKED else None
+    apply = repacked(cfg)[1] if packed is not None else None
     cond = model.apply(variables, obs, method=FCrPNet.encode)
     shape = (cfg.horizon, cfg.action_dim)
     ts = jnp.asarray(diffusion.timesteps_from_config(dcfg))
@@ -143,13 +155,6 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
             if films is None:
                 films = model.apply(variables, t[None], c_[None], method=FCrPNet.films)
             x = denoiser_input(cfg, x[None], exec_mask[None])
-            apply = REPACKED[cfg.unet_infer][1]
-            if cfg.unet_infer in STREAMED:
-                apply = functools.partial(apply, programs=cfg.stream_programs,
-                                          stages=cfg.stream_stages)
-            if cfg.unet_infer == "persist":
-                apply = functools.partial(apply, per_sm=cfg.persist_per_sm,
-                                          warps=cfg.persist_warps)
             return apply(params[f"unet_{cfg.unet_infer}"], packed, x, films)[0]
 
         step_films = None
