@@ -59,6 +59,22 @@ def test_lowered_for_cuda_one_kernel_with_a_barrier_per_conv():
     assert "globaltimer" not in kernel
 
 
+def test_load_poll_spins_on_volatile_loads_then_acquires_once():
+    u, cuda, _ = lowered_unet(pack_stream, functools.partial(apply_persist, resident=132,
+                                                             poll="load"))
+    convs = n_convs(u)
+    (kernel,) = triton_kernels(cuda)
+    lines = kernel.splitlines()
+    # per conv: the unit counter bump, the barrier's bump, ONE acquire after the spin and the
+    # timeout bump; the spin itself (kept: its count is used) reads with a volatile load
+    assert sum("tt.atomic_rmw" in line for line in lines) == 4 * convs
+    assert sum(" scf.while" in line for line in lines) == convs
+    assert sum("tt.load" in line and "isVolatile = true" in line and "ptr<i32>" in line
+               for line in lines) == convs
+    with pytest.raises(ValueError, match=r"poll='spin': expected one of \('atomic', 'load'\)"):
+        lowered_unet(pack_stream, functools.partial(apply_persist, poll="spin"))
+
+
 def test_timeline_lowers_to_timer_reads_and_an_atomic_max_per_conv():
     u, cuda, _ = lowered_unet(pack_stream, functools.partial(apply_persist, resident=132,
                                                              timeline=True))

@@ -120,6 +120,7 @@ def _slot(pair):
     return None if pair is None else pair[0]
 
 
+POLLS = ("atomic", "load")  # how a grid barrier's spin reads its counter (_grid_barrier)
 SPIN_LIMIT = 1 << 14  # polls of a barrier (~0.5-1 us each on a GPU; a wait is ~10-100)
 
 
@@ -144,11 +145,16 @@ def _stamp(t_ref, i: int, dep, op: str = "set"):
     rmw(t_ref, (jnp.int32(i),), _now(dep))
 
 
-def _grid_barrier(c_ref, i: int, target: int, sync: bool, t_ref=None, t_slot: int = 0):
+def _grid_barrier(c_ref, i: int, target: int, sync: bool, t_ref=None, t_slot: int = 0,
+                  poll: str = "atomic"):
     """Wait until the int32 counter c_ref[i] reaches ``target``, after adding 1 to it: with
     ``sync`` (Triton) a CTA barrier before the bump (``_bump``: the program's stores reach
     whoever sees the count) and after the wait (no thread reads before its program has
-    seen every other program's bump; the spin is a scalar acq_rel atomic). After
+    seen every other program's bump). ``poll``: how the spin reads the counter: "atomic"
+    (a scalar acq_rel atomic add of 0 per poll: each one an L2 round trip that the programs'
+    polls of the one address take in turn) or "load" (volatile loads, which L2 serves side
+    by side, then one acq_rel atomic: the acquire that makes the other programs' stores
+    visible). After
     SPIN_LIMIT polls it gives up and bumps the timeout counter c_ref[i + 1] (the programs
     were not all resident: ``apply_persist`` then returns NaNs instead of hanging). With
     ``t_ref``: t_ref[t_slot] = max(itself, the time of this program's arrival). Returns the
@@ -162,10 +168,17 @@ def _grid_barrier(c_ref, i: int, target: int, sync: bool, t_ref=None, t_slot: in
         _stamp(t_ref, t_slot, arrived, "max")
     # the index rides in the carry: the interpreter's discharge of a while loop takes no
     # closed-over constants
+    if poll == "atomic":
+        read = lambda j, zero: pltriton.atomic_add(c_ref, (j,), zero)  # noqa: E731
+    else:
+        read = lambda j, zero: jnp.sum(  # noqa: E731
+            pltriton.load(c_ref.at[pl.ds(j, 1)], volatile=True)) + zero
     count, _, zero, polls = jax.lax.while_loop(
         lambda c: (c[0] < target) & (c[3] < SPIN_LIMIT),
-        lambda c: (pltriton.atomic_add(c_ref, (c[1],), c[2]), c[1], c[2], c[3] + 1),
+        lambda c: (read(c[1], c[2]), c[1], c[2], c[3] + 1),
         (jnp.int32(0), i, jnp.int32(0), jnp.int32(0)))
+    if poll == "load":  # the acquire (using the spin's count keeps the spin from DCE)
+        count = jnp.maximum(count, pltriton.atomic_add(c_ref, (i,), zero))
 
     @pl.when(count < target)
     def _():
@@ -176,7 +189,7 @@ def _grid_barrier(c_ref, i: int, target: int, sync: bool, t_ref=None, t_slot: in
     return count
 
 
-def _kernel(*refs, ops, n_in, n_bufs, programs, sync, timeline):
+def _kernel(*refs, ops, n_in, n_bufs, programs, sync, timeline, poll):
     """Every op in order: this program's units of it, then the grid barrier. With
     ``timeline`` (Triton only) t_ref (1 + 2 n_ops,) gets program 0's start time, then per op
     the last program's arrival at its barrier (an atomic max) and program 0's exit from it."""
@@ -216,7 +229,7 @@ def _kernel(*refs, ops, n_in, n_bufs, programs, sync, timeline):
             return carry
 
         jax.lax.fori_loop(0, -(-n_units // programs), body, 0)
-        count = _grid_barrier(c_ref, bar, (k + 1) * programs, sync, t_ref, 1 + 2 * k)
+        count = _grid_barrier(c_ref, bar, (k + 1) * programs, sync, t_ref, 1 + 2 * k, poll)
         if t_ref is not None:
             @pl.when(pid == 0)
             def _(count=count, k=k):
@@ -275,7 +288,8 @@ def persist_ops(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
 def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
                   programs: int = TARGET_PROGRAMS, stages: int = 2,
                   resident: int | None = None, per_sm: int = 2, warps: int = 4,
-                  interpret_programs: int = 1, timeline: bool = False):
+                  interpret_programs: int = 1, timeline: bool = False,
+                  poll: str = "atomic"):
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``, on
     ``pack_stream``'s weights. programs, stages: each conv's tiling (as ``apply_stream``);
     resident: programs of the kernel on the GPU (default ``per_sm`` x ``resident_programs()``,
@@ -283,7 +297,8 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
     ``warps`` warps each;
     interpret_programs: the programs the kernel assumes in Pallas' interpreter, which runs
     one (tests: 2 makes every barrier time out). Needs ``unet.norm_impl = "pallas"`` and
-    power-of-two group sizes.
+    power-of-two group sizes. poll: how a barrier's spin reads its counter, "atomic" or
+    "load" (``_grid_barrier``).
 
     timeline: also return int32 (n_convs, 2) nanoseconds since the kernel's start, per conv
     (``persist_ops`` names them): when the last program arrived at its barrier and when
@@ -292,6 +307,8 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
     from jax.experimental import pallas as pl
 
     groups, widths = unet.n_groups, unet.block_features()
+    if poll not in POLLS:
+        raise ValueError(f"apply_persist: poll={poll!r}: expected one of {POLLS}")
     if unet.norm_impl != "pallas" or not all(is_pow2(c // groups) for c in widths):
         raise ValueError("apply_persist: needs norm_impl='pallas' and power-of-two group "
                          f"sizes (norm_impl={unet.norm_impl!r}, widths {widths}, "
@@ -311,7 +328,7 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
         return functools.partial(
             pl.pallas_call, functools.partial(_kernel, ops=tuple(rec.ops), n_in=n_in,
                                               n_bufs=n_bufs, programs=programs_, sync=sync,
-                                              timeline=timeline),
+                                              timeline=timeline, poll=poll),
             grid=(grid,), in_specs=[whole(x_) for x_ in (*rec.ins, *extra)],
             out_specs=[whole(s) for s in out_shape], out_shape=out_shape,
             input_output_aliases={n_in + i: n_bufs + i for i in range(len(extra))})
