@@ -48,6 +48,8 @@ def parse_args(argv=None, d: FCrPConfig = FCrPConfig()) -> argparse.Namespace:
     p.add_argument("--cols", type=int, default=d.stream_cols)
     p.add_argument("--poll", default="atomic", choices=POLLS,
                    help="how a barrier's spin reads its counter (apply_persist's poll)")
+    p.add_argument("--prefetch", action="store_true",
+                   help="load the next conv's first weights before each barrier")
     p.add_argument("--horizon", type=int, default=16)
     p.add_argument("--evals", type=int, default=20)
     p.add_argument("--small", action="store_true", help="dims (32, 64): a CPU check")
@@ -73,8 +75,9 @@ def main(argv=None) -> None:
     pack, apply = repacked(cfg)  # what the sampler runs with this config
     packed = jax.jit(functools.partial(pack, unet=u))(params)
     ops = persist_ops(packed, u, x, films, programs=args.programs, stages=args.stages)
-    timed = jax.jit(lambda pk, x_, f: apply(pk, u, x_, f, timeline=True, poll=args.poll))
-    plain = jax.jit(lambda pk, x_, f: apply(pk, u, x_, f, poll=args.poll))
+    apply = functools.partial(apply, poll=args.poll, prefetch=args.prefetch)
+    timed = jax.jit(lambda pk, x_, f: apply(pk, u, x_, f, timeline=True))
+    plain = jax.jit(lambda pk, x_, f: apply(pk, u, x_, f))
     t0 = time.perf_counter()
     y, _ = jax.block_until_ready(timed(packed, x, films))
     compile_s = time.perf_counter() - t0
@@ -84,7 +87,8 @@ def main(argv=None) -> None:
     prev = np.concatenate([[0.0], leave[:-1]])
     setting = dict(dims=list(cfg.down_dims), dtype=args.dtype, per_sm=args.per_sm,
                    warps=args.warps, stages=args.stages, programs=args.programs,
-                   cols=args.cols, poll=args.poll, horizon=args.horizon)
+                   cols=args.cols, poll=args.poll,
+                   prefetch=args.prefetch, horizon=args.horizon)
     for i, op in enumerate(ops):
         work = arrive[i] - prev[i]
         emit(conv=i, **op, w_mb=round(op["w_bytes"] / 1e6, 3), work_us=round(work, 2),

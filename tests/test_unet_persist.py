@@ -34,6 +34,10 @@ def test_persistent_unet_is_the_flax_unet():
     got, times = jax.jit(lambda pk, x_, f: apply_persist(pk, u, x_, f, timeline=True))(
         packed, x, films)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
+    # the barrier's other spin, and each conv's first weights loaded before its barrier
+    other = jax.jit(lambda pk, x_, f: apply_persist(pk, u, x_, f, poll="load",
+                                                    prefetch=True))(packed, x, films)
+    np.testing.assert_allclose(np.asarray(other), np.asarray(want), rtol=2e-5, atol=2e-5)
     ops = persist_ops(packed, u, x, films)
     convs = n_convs(u)
     assert times.shape == (len(ops), 2) == (convs, 2) and not np.asarray(times).any()
@@ -61,7 +65,7 @@ def test_lowered_for_cuda_one_kernel_with_a_barrier_per_conv():
 
 def test_load_poll_spins_on_volatile_loads_then_acquires_once():
     u, cuda, _ = lowered_unet(pack_stream, functools.partial(apply_persist, resident=132,
-                                                             poll="load"))
+                                                             poll="load", prefetch=True))
     convs = n_convs(u)
     (kernel,) = triton_kernels(cuda)
     lines = kernel.splitlines()

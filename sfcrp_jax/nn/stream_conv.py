@@ -187,11 +187,21 @@ def up_spec(kt: int, pad: int) -> ConvSpec:
     return ConvSpec(tuple(shifts), tuple(slots))
 
 
+def first_weights(w_ref, w_block, s0, taps: int, bk: int) -> tuple:
+    """The weight blocks of ``_tap_sums``'s first step (channels [s0, s0 + bk) of each of the
+    ``taps`` taps of tile ``w_block``): loaded ahead (``w_first``), their read overlaps
+    whatever runs before the step."""
+    from jax.experimental import pallas as pl
+
+    return tuple(w_ref[w_block, t, pl.ds(s0, bk), :] for t in range(taps))
+
+
 def _tap_sums(a_ref, w_ref, s0, spec: ConvSpec, rows, per_split, bk, bn, skip_ref=None,
-              w_block=0):
+              w_block=0, w_first=None):
     """Per slot (rows, bn) float32: sum over the taps and input channels [s0, s0 +
     per_split) of a[stride * r + shift] @ W[tap], read bk channels at a time from the
-    weights' tile ``w_block`` (w_ref (tiles, T, Cin, bn); 0 for a BlockSpec'd tile). With
+    weights' tile ``w_block`` (w_ref (tiles, T, Cin, bn); 0 for a BlockSpec'd tile;
+    ``w_first``: the first step's blocks, ``first_weights``, already loaded). With
     ``skip_ref`` the input is [a, skip] along channels (the UNet's skip connections, never
     concatenated in memory): both are read in bounds and the right one kept."""
     from jax.experimental import pallas as pl
@@ -204,17 +214,19 @@ def _tap_sums(a_ref, w_ref, s0, spec: ConvSpec, rows, per_split, bk, bn, skip_re
         x = a_ref[r, pl.ds(jnp.minimum(c0, c1 - bk), bk)]
         return jnp.where(c0 < c1, x, skip_ref[r, pl.ds(jnp.maximum(c0 - c1, 0), bk)])
 
-    def body(i, accs):
+    def body(i, accs, w=None):
         c0 = s0 + i * bk
         accs = list(accs)
         for t, (shift, slot) in enumerate(zip(spec.shifts, spec.slots)):
             r = pl.ds(shift, rows) if spec.stride == 1 else pl.ds(shift, rows, spec.stride)
-            accs[slot] += jnp.dot(read(r, c0), w_ref[w_block, t, pl.ds(c0, bk), :],
-                                  preferred_element_type=jnp.float32)
+            wt = w_ref[w_block, t, pl.ds(c0, bk), :] if w is None else w[t]
+            accs[slot] += jnp.dot(read(r, c0), wt, preferred_element_type=jnp.float32)
         return tuple(accs)
 
-    init = tuple(jnp.zeros((rows, bn), jnp.float32) for _ in range(spec.n_slots))
-    return jax.lax.fori_loop(0, per_split // bk, body, init)
+    accs = tuple(jnp.zeros((rows, bn), jnp.float32) for _ in range(spec.n_slots))
+    if w_first is not None:
+        accs = body(0, accs, w_first)
+    return jax.lax.fori_loop(0 if w_first is None else 1, per_split // bk, body, accs)
 
 
 def _taps_kernel(a_ref, w_ref, o_ref, *, spec, rows, per_split, bk):
@@ -405,17 +417,18 @@ class ConvUnit:
 
 
 def conv_unit(j, s, u: ConvUnit, a_ref, skip_ref, w_ref, b_ref, s_ref, g_ref, f_ref, r_ref,
-              rb_ref, o_ref, p_ref, c_ref, sync: bool, w_block=0):
+              rb_ref, o_ref, p_ref, c_ref, sync: bool, w_block=0, w_first=None):
     """Output tile j, K split s of a conv block: its taps, stored as a partial (p_ref); the
     program that completes an epilogue unit (a group, or the groups of one tile) then runs
     its epilogue into o_ref and re-zeroes the unit's counter. w_ref: weights (tiles, T, Cin,
-    bn), tile j at ``w_block`` (0: a BlockSpec'd tile; j: all of them); refs that a block
-    lacks are None."""
+    bn), tile j at ``w_block`` (0: a BlockSpec'd tile; j: all of them); w_first: the first
+    step's weights, loaded ahead (``first_weights``), or None; refs that a block lacks are
+    None."""
     from jax.experimental import pallas as pl
 
     bn = w_ref.shape[-1]
     accs = _tap_sums(a_ref, w_ref, s * u.per_split, u.spec, u.rows, u.per_split, u.bk, bn,
-                     skip_ref, w_block)
+                     skip_ref, w_block, w_first)
     for slot, acc in enumerate(accs):
         p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
     unit = j * bn // (u.groups_per_unit * u.cg)
@@ -594,16 +607,16 @@ class ResampleUnit:
 
 
 def resample_unit(j, s, u: ResampleUnit, a_ref, w_ref, b_ref, o_ref, p_ref, c_ref,
-                  sync: bool, w_block=0):
+                  sync: bool, w_block=0, w_first=None):
     """Output tile j, K split s of a resampling conv: its taps as a partial; the tile's last
-    split adds the tile's partials and the bias and writes the new layout (w_ref, w_block
-    as ``conv_unit``)."""
+    split adds the tile's partials and the bias and writes the new layout (w_ref, w_block,
+    w_first as ``conv_unit``)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pltriton
 
     bn = w_ref.shape[-1]
     accs = _tap_sums(a_ref, w_ref, s * u.per_split, u.spec, u.rows, u.per_split, u.bk, bn,
-                     w_block=w_block)
+                     w_block=w_block, w_first=w_first)
     for slot, acc in enumerate(accs):
         p_ref[s, :, slot, pl.ds(j * bn, bn)] = acc
     done = _bump(c_ref, j, sync)

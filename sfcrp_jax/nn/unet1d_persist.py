@@ -37,8 +37,8 @@ import jax.numpy as jnp
 from sfcrp_jax.nn.fused_norm import is_pow2, run_pallas
 from sfcrp_jax.nn.stream_conv import (MIN_DOT, TARGET_PROGRAMS, ConvUnit, ResampleUnit,
                                       RowLayout, _bump, _parts_shape, conv_unit,
-                                      conv_unit_plan, resample_unit, resample_unit_plan,
-                                      resampled)
+                                      conv_unit_plan, first_weights, resample_unit,
+                                      resample_unit_plan, resampled)
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 from sfcrp_jax.nn.unet1d_packed import repacked_inputs
 from sfcrp_jax.nn.unet1d_stream import flat_input, project_out, walk_blocks
@@ -189,8 +189,10 @@ def _grid_barrier(c_ref, i: int, target: int, sync: bool, t_ref=None, t_slot: in
     return count
 
 
-def _kernel(*refs, ops, n_in, n_bufs, programs, sync, timeline, poll):
-    """Every op in order: this program's units of it, then the grid barrier. With
+def _kernel(*refs, ops, n_in, n_bufs, programs, sync, timeline, poll, prefetch):
+    """Every op in order: this program's units of it, then the grid barrier (with
+    ``prefetch``: the first weight blocks of its first unit of the next op are loaded before
+    the barrier, ``first_weights``). With
     ``timeline`` (Triton only) t_ref (1 + 2 n_ops,) gets program 0's start time, then per op
     the last program's arrival at its barrier (an atomic max) and program 0's exit from it."""
     from jax.experimental import pallas as pl
@@ -209,11 +211,22 @@ def _kernel(*refs, ops, n_in, n_bufs, programs, sync, timeline, poll):
         def _():
             _stamp(t_ref, 0, pid)
 
+    refs_of = [{name: ref(slot) for name, slot in op.slots} for op in ops]
+
+    def first_unit(op, r):
+        """This program's first unit of ``op``: (tile, split) and its first weight blocks
+        (clamped to a real unit: a program without one loads and drops them)."""
+        v = jnp.minimum(pid, op.n_tiles * op.split - 1)
+        j, s = v // op.split, v % op.split
+        return first_weights(r["w"], j, s * op.unit.per_split, len(op.unit.spec.shifts),
+                             op.unit.bk)
+
+    ahead = None  # the first weights of this program's first unit of the next conv
     for k, op in enumerate(ops):
-        r = {name: ref(slot) for name, slot in op.slots}
+        r = refs_of[k]
         n_units = op.n_tiles * op.split
 
-        def body(i, carry, op=op, r=r, n_units=n_units):
+        def unit(i, w_first=None, op=op, r=r, n_units=n_units):
             v = pid + i * programs
 
             @pl.when(v < n_units)
@@ -222,13 +235,23 @@ def _kernel(*refs, ops, n_in, n_bufs, programs, sync, timeline, poll):
                 if isinstance(op.unit, ConvUnit):
                     conv_unit(j, s, op.unit, r["a"], r["skip"], r["w"], r["b"], r["s"],
                               r["g"], r["f"], r["r"], r["rb"], r["o"], r["p"], c_ref, sync,
-                              w_block=j)
+                              w_block=j, w_first=w_first)
                 else:
                     resample_unit(j, s, op.unit, r["a"], r["w"], r["b"], r["o"], r["p"],
-                                  c_ref, sync, w_block=j)
+                                  c_ref, sync, w_block=j, w_first=w_first)
+
+        def body(i, carry, unit=unit):
+            unit(i)
             return carry
 
-        jax.lax.fori_loop(0, -(-n_units // programs), body, 0)
+        if ahead is not None:  # peeled (on the GPU most convs have one unit per program:
+            unit(0, ahead)     # the loop below is then empty and their code not doubled)
+        start, n_iter = int(ahead is not None), -(-n_units // programs)
+        if n_iter > start:
+            jax.lax.fori_loop(start, n_iter, body, 0)
+        # weights do not depend on the previous conv: their first read overlaps the barrier
+        last = k + 1 == len(ops)
+        ahead = first_unit(ops[k + 1], refs_of[k + 1]) if prefetch and not last else None
         count = _grid_barrier(c_ref, bar, (k + 1) * programs, sync, t_ref, 1 + 2 * k, poll)
         if t_ref is not None:
             @pl.when(pid == 0)
@@ -289,7 +312,7 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
                   programs: int = TARGET_PROGRAMS, stages: int = 2,
                   resident: int | None = None, per_sm: int = 2, warps: int = 4,
                   interpret_programs: int = 1, timeline: bool = False,
-                  poll: str = "atomic"):
+                  poll: str = "atomic", prefetch: bool = False):
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``, on
     ``pack_stream``'s weights. programs, stages: each conv's tiling (as ``apply_stream``);
     resident: programs of the kernel on the GPU (default ``per_sm`` x ``resident_programs()``,
@@ -298,7 +321,9 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
     interpret_programs: the programs the kernel assumes in Pallas' interpreter, which runs
     one (tests: 2 makes every barrier time out). Needs ``unet.norm_impl = "pallas"`` and
     power-of-two group sizes. poll: how a barrier's spin reads its counter, "atomic" or
-    "load" (``_grid_barrier``).
+    "load" (``_grid_barrier``). prefetch: each program loads its first unit's first weight
+    blocks of the next conv before the barrier (a small conv's unit is often one block: its
+    weight read then leaves the critical path).
 
     timeline: also return int32 (n_convs, 2) nanoseconds since the kernel's start, per conv
     (``persist_ops`` names them): when the last program arrived at its barrier and when
@@ -328,7 +353,8 @@ def apply_persist(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
         return functools.partial(
             pl.pallas_call, functools.partial(_kernel, ops=tuple(rec.ops), n_in=n_in,
                                               n_bufs=n_bufs, programs=programs_, sync=sync,
-                                              timeline=timeline, poll=poll),
+                                              timeline=timeline, poll=poll,
+                                              prefetch=prefetch),
             grid=(grid,), in_specs=[whole(x_) for x_ in (*rec.ins, *extra)],
             out_specs=[whole(s) for s in out_shape], out_shape=out_shape,
             input_output_aliases={n_in + i: n_bufs + i for i in range(len(extra))})
