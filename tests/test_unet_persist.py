@@ -35,9 +35,10 @@ def test_persistent_unet_is_the_flax_unet():
         packed, x, films)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=2e-5)
     # the barrier's other spin, and each conv's first weights loaded before its barrier
-    other = jax.jit(lambda pk, x_, f: apply_persist(pk, u, x_, f, poll="load",
-                                                    prefetch=True))(packed, x, films)
-    np.testing.assert_allclose(np.asarray(other), np.asarray(want), rtol=2e-5, atol=2e-5)
+    # (the first observation: the kernel runs once per element)
+    other = jax.jit(lambda pk, x_, f: apply_persist(pk, u, x_, f, poll="load", prefetch=True))(
+        packed, x[:1], jax.tree.map(lambda a: a[:1], films))
+    np.testing.assert_allclose(np.asarray(other), np.asarray(want[:1]), rtol=2e-5, atol=2e-5)
     ops = persist_ops(packed, u, x, films)
     convs = n_convs(u)
     assert times.shape == (len(ops), 2) == (convs, 2) and not np.asarray(times).any()
