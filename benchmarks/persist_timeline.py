@@ -21,6 +21,7 @@ import argparse
 import functools
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -79,8 +80,10 @@ def main(argv=None) -> None:
     timed = jax.jit(lambda pk, x_, f: apply(pk, u, x_, f, timeline=True))
     plain = jax.jit(lambda pk, x_, f: apply(pk, u, x_, f))
     t0 = time.perf_counter()
-    y, _ = jax.block_until_ready(timed(packed, x, films))
+    with ThreadPoolExecutor(2) as pool:  # the two ~2 min Triton compiles side by side
+        timed, plain = pool.map(lambda f: f.lower(packed, x, films).compile(), (timed, plain))
     compile_s = time.perf_counter() - t0
+    y, _ = jax.block_until_ready(timed(packed, x, films))
     runs = np.stack([np.asarray(jax.block_until_ready(timed(packed, x, films))[1])
                      for _ in range(args.evals)])  # (evals, convs, 2) ns since the start
     arrive, leave = np.median(runs[..., 0], 0) / 1e3, np.median(runs[..., 1], 0) / 1e3

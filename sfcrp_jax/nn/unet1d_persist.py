@@ -25,6 +25,12 @@ it runs, its barriers hold and its actions agree with packed's (6.2 mm bf16, 0.8
 packed with the module), but it is slower: bf16 4.80 ms at 2 programs per SM (6.83 at 1)
 against packed's 4.22, fp32 7.15 against 5.37. Its Triton kernel takes ~2 min to compile
 (a JAX compilation cache, ``JAX_COMPILATION_CACHE_DIR``, makes that once per machine).
+
+Two options aimed at the per-conv cost (``apply_persist(poll=, prefetch=)``; benchmarks/
+persist_timeline.py ``--poll load --prefetch``): the barrier's spin on volatile loads instead
+of an atomic per poll, and each program's first weight blocks of the next conv loaded before
+the barrier (a small conv's unit is one block of 64 input channels: its weight read then
+overlaps the wait).
 """
 from __future__ import annotations
 
