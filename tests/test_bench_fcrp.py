@@ -1,5 +1,5 @@
-"""benchmarks/fcrp.py: the GPU commands written in benchmarks/README.md parse (a wrong flag
-there wastes a scarce GPU call), and a --small run gives error-free rows in which the packed
+"""benchmarks/fcrp.py: the GPU commands written in benchmarks/README.md parse, as do those of
+benchmarks/persist_timeline.py (a wrong flag there wastes a scarce GPU call), and a --small run gives error-free rows in which the packed
 sampler agrees with the flax module on the same params, batch and key."""
 import importlib.util
 import json
@@ -13,27 +13,36 @@ import pytest
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 # the script imports its sibling modules (trace_summary, common) as run from benchmarks/
 sys.path.insert(0, str(_ROOT / "benchmarks"))
-_spec = importlib.util.spec_from_file_location("bench_fcrp", _ROOT / "benchmarks" / "fcrp.py")
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
 
 
-def _readme_commands() -> list[list[str]]:
-    """Every ``python benchmarks/fcrp.py ...`` command of benchmarks/README.md (continuation
+def _load(script: str):
+    spec = importlib.util.spec_from_file_location(f"bench_{script}",
+                                                  _ROOT / "benchmarks" / f"{script}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+bench = _load("fcrp")
+
+
+def _readme_commands(script: str = "fcrp") -> list[list[str]]:
+    """Every ``python benchmarks/SCRIPT.py ...`` command of benchmarks/README.md (continuation
     lines joined, comments dropped, after any ``VAR=value`` environment prefix), as argv
-    lists; and those of its ``device_run.sh`` lines: ``X="python3 benchmarks/fcrp.py ..."``
+    lists; and those of its ``device_run.sh`` lines: ``X="python3 benchmarks/SCRIPT.py ..."``
     shell variables and their uses in ``"run|pre NAME SECONDS $X more flags"`` specs, and
     specs spelling the command out."""
     text = (_ROOT / "benchmarks" / "README.md").read_text().replace("\\\n", " ")
+    py = rf"python3? benchmarks/{script}\.py"
     cmds = [shlex.split(m, comments=True) for m in re.findall(
-        r"^(?:\w+=\S+ )*python3? benchmarks/fcrp\.py([^\n]*)$", text, re.M)]
-    shell = dict(re.findall(r'\b(\w+)="((?:python3? benchmarks/fcrp\.py)?[^"$]*)"', text))
+        rf"^(?:\w+=\S+ )*{py}([^\n]*)$", text, re.M)]
+    shell = dict(re.findall(r'\b(\w+)="((?:python3? benchmarks/\w+\.py)?[^"$]*)"', text))
     for name, rest in re.findall(r'"(?:run|pre) \S+ \d+ \$(\w+)([^"]*)"', text):
-        if shell.get(name, "").startswith(("python benchmarks/fcrp", "python3 benchmarks/fcrp")):
+        if re.match(py, shell.get(name, "")):
             more = re.sub(r"\$(\w+)", lambda m: shell[m.group(1)], rest)
-            cmds.append(shlex.split(shell[name].split("fcrp.py", 1)[1] + more))
+            cmds.append(shlex.split(shell[name].split(f"{script}.py", 1)[1] + more))
     cmds += [shlex.split(m) for m in re.findall(
-        r'"(?:run|pre) \S+ \d+ (?:env \S+ )?python3? benchmarks/fcrp\.py([^"]*)"', text)]
+        rf'"(?:run|pre) \S+ \d+ (?:env \S+ )?{py}([^"]*)"', text)]
     return cmds
 
 
@@ -43,6 +52,11 @@ def test_readme_commands_parse():
     assert any("--persist-per-sm" in argv for argv in cmds)  # the device_run.sh specs too
     for argv in cmds:
         bench.parse_args(argv)  # argparse exits (SystemExit) on a flag or value it rejects
+    timeline = _load("persist_timeline")
+    cmds = _readme_commands("persist_timeline")
+    assert any("--prefetch" in argv for argv in cmds), cmds
+    for argv in cmds:
+        timeline.parse_args(argv)
 
 
 def test_bad_flag_rejected():
