@@ -172,13 +172,13 @@ def _grid_barrier(c_ref, i: int, target: int, sync: bool, t_ref=None, t_slot: in
     arrived = _bump(c_ref, i, sync)
     if t_ref is not None:  # the read depends on the bump, which follows this program's work
         _stamp(t_ref, t_slot, arrived, "max")
-    # the index rides in the carry: the interpreter's discharge of a while loop takes no
-    # closed-over constants
     if poll == "atomic":
         read = lambda j, zero: pltriton.atomic_add(c_ref, (j,), zero)  # noqa: E731
     else:
         read = lambda j, zero: jnp.sum(  # noqa: E731
-            pltriton.load(c_ref.at[pl.ds(j, 1)], volatile=True)) + zero
+            pltriton.load(c_ref.at[pl.ds(j, 1)], volatile=True))
+    # the index rides in the carry: the interpreter's discharge of a while loop takes no
+    # closed-over constants
     count, _, zero, polls = jax.lax.while_loop(
         lambda c: (c[0] < target) & (c[3] < SPIN_LIMIT),
         lambda c: (read(c[1], c[2]), c[1], c[2], c[3] + 1),
@@ -220,8 +220,8 @@ def _kernel(*refs, ops, n_in, n_bufs, programs, sync, timeline, poll, prefetch):
     refs_of = [{name: ref(slot) for name, slot in op.slots} for op in ops]
 
     def first_unit(op, r):
-        """This program's first unit of ``op``: (tile, split) and its first weight blocks
-        (clamped to a real unit: a program without one loads and drops them)."""
+        """The first weight blocks of this program's first unit of ``op`` (clamped to a
+        real unit: a program without one loads and drops them)."""
         v = jnp.minimum(pid, op.n_tiles * op.split - 1)
         j, s = v // op.split, v % op.split
         return first_weights(r["w"], j, s * op.unit.per_split, len(op.unit.spec.shifts),
