@@ -66,7 +66,8 @@ def test_lowered_for_cuda_one_kernel_with_a_barrier_per_conv():
 
 def test_load_poll_spins_on_volatile_loads_then_acquires_once():
     u, cuda, _ = lowered_unet(pack_stream, functools.partial(apply_persist, resident=132,
-                                                             poll="load", prefetch=True))
+                                                             poll="load", prefetch=True),
+                              dims=(16, 32))  # two levels: every kind of conv, half the lowering
     convs = n_convs(u)
     (kernel,) = triton_kernels(cuda)
     lines = kernel.splitlines()
