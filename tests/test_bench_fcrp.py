@@ -1,6 +1,7 @@
 """benchmarks/fcrp.py: the GPU commands written in benchmarks/README.md parse, as do those of
-benchmarks/persist_timeline.py (a wrong flag there wastes a scarce GPU call), and a --small run gives error-free rows in which the packed
-sampler agrees with the flax module on the same params, batch and key."""
+benchmarks/persist_timeline.py (a wrong flag there wastes a scarce GPU call), and a --small
+run gives error-free rows in which the packed sampler agrees with the flax module on the same
+params, batch and key."""
 import importlib.util
 import json
 import pathlib
