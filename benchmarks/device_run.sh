@@ -33,4 +33,7 @@ PY
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 pre() { name=$1; lim=$2; shift 2; echo "== pre $name"; XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $lim "$@" > $OUT/$name.pre.jsonl 2> $OUT/$name.pre.err & }
 run() { name=$1; lim=$2; shift 2; echo "== $name"; timeout $lim "$@" > $OUT/$name.jsonl 2> $OUT/$name.err; echo "rc=$?"; cat $OUT/$name.jsonl; tail -3 $OUT/$name.err; }
+# "bundle" (last): every file under $OUT into $OUT/all.tgz, the rest removed: at most 8 files
+# come back from a call, and each run leaves two.
+bundle() { wait; (cd $OUT && tar czf /tmp/all.tgz --exclude=all.tgz . && rm -rf ./* && mv /tmp/all.tgz .); ls -la $OUT; }
 for spec in "$@"; do eval "$spec"; done

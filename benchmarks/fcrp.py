@@ -58,8 +58,8 @@ from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
 from sfcrp_jax.nn.fcrp import UNET_INFERS, FCrPNet
 from sfcrp_jax.nn.fused_norm import NORM_IMPLS
-from sfcrp_jax.policy import (COMMAND_BUFFERS, STREAMED, act_compiler_options, init_params,
-                              make_act_fn, make_loss_fn, prepared_params)
+from sfcrp_jax.policy import (COMMAND_BUFFERS, GEMM_SEARCHES, STREAMED, act_compiler_options,
+                              init_params, make_act_fn, make_loss_fn, prepared_params)
 from sfcrp_jax.train.optim import make_optimizer
 from sfcrp_jax.train.state import create_train_state, make_train_step
 
@@ -196,7 +196,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
             act_params = prepared_params(params, cfg) if args.precast else params
             p_dtype = "bf16" if cfg.bf16 and args.precast else "fp32"
 
-            def act_row(b, batch, act, act_params, unroll, cb) -> dict:
+            def act_row(b, batch, act, act_params, unroll, cb, gs) -> dict:
                 key = jax.random.PRNGKey(1)
                 t0 = time.perf_counter()
                 out = jax.block_until_ready(act(act_params, norm, batch, key))
@@ -204,18 +204,18 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                 call = functools.partial(act, act_params, norm, batch, key)
                 res = timed(call, args.iters, args.warmup)
                 row = dict(base, case="act", batch=b, unroll=unroll, cmdbuf=cb,
-                           params_dtype=p_dtype,
+                           gemm_search=gs, params_dtype=p_dtype,
                            compile_s=round(compile_s, 1), **res,
                            chunks_per_s=b / res["ms"] * 1e3)
                 # same params, batch and key: every variant must give the same actions
-                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}_{cb}"
+                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}_{cb}_{gs}"
                 ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
                 if ref[0] != variant:
                     row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
                         np.abs(np.asarray(out) - ref[1]).max())
                 if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
                     tag = (f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}{sp or ''}_{cb}"
-                           f"_u{unroll}_b{b}")
+                           f"_{gs}_u{unroll}_b{b}")
                     traced.append(tag)
                     try:  # a profiler failure (no CUPTI, ...) must not lose the row
                         os.makedirs(args.trace, exist_ok=True)
@@ -234,16 +234,17 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                         row["trace_error"] = f"{type(e).__name__}: {e}"[:300]
                 return row
 
-            for unroll, cb in itertools.product(args.unroll, args.cmdbuf):
+            for unroll, cb, gs in itertools.product(args.unroll, args.cmdbuf, args.gemm_search):
                 dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps, scan_unroll=unroll)
-                opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb))
+                opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb,
+                                                                gemm_search=gs))
                 act = jax.jit(make_act_fn(model, dcfg), compiler_options=opts)
                 for b, batch in act_batches.items():
                     try:  # a config that fails (Triton lowering, OOM) must not end the run
-                        row = act_row(b, batch, act, act_params, unroll, cb)
+                        row = act_row(b, batch, act, act_params, unroll, cb, gs)
                     except Exception as e:  # noqa: BLE001
                         row = dict(base, case="act", batch=b, unroll=unroll, cmdbuf=cb,
-                                   error=f"{type(e).__name__}: {e}"[:500])
+                                   gemm_search=gs, error=f"{type(e).__name__}: {e}"[:500])
                     emit(row, args)
             del act_params
         if "train" in args.cases and ui == "module":  # training never runs packed
@@ -271,7 +272,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
 
             for b in args.train_batches:
                 # the sampler's unroll and command buffers play no part in a train step
-                row = dict(base, case="train", batch=b, unroll=None, cmdbuf=None,
+                row = dict(base, case="train", batch=b, unroll=None, cmdbuf=None, gemm_search=None,
                            params_dtype="fp32")
                 try:
                     row.update(train_row(b))
@@ -316,6 +317,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="--unet persist: resident programs per SM (FCrPConfig.persist_per_sm)")
     p.add_argument("--persist-warps", type=int, nargs="+", default=[FCrPConfig().persist_warps],
                    help="--unet persist: warps per program (FCrPConfig.persist_warps)")
+    p.add_argument("--gemm-search", nargs="+", default=[FCrPConfig().gemm_search],
+                   choices=list(GEMM_SEARCHES),
+                   help="XLA's Triton GEMM tiling search for the act function (FCrPConfig"
+                        ".gemm_search; exhaustive: ~3 min more compile at DP3 dims)")
     p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(COMMAND_BUFFERS),
                    help="XLA command buffers (CUDA graphs) of the act function")
     p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,

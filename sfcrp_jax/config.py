@@ -168,6 +168,11 @@ class FCrPConfig:
     # XLA command buffers (CUDA graphs) of the jitted act function and the deployed agent step:
     # "xla" (XLA's default set) | "off" | "all" (+ the DDIM while loop and conds); policy.py
     command_buffers: str = "xla"
+    # XLA's search over Triton GEMM tilings for the jitted act function and the deployed agent
+    # step: "default" | "exhaustive" (every tiling timed: ~3 min more compile at DP3 dims, which
+    # the persistent compilation cache keeps; H100, bf16, batch 1, packed: 4.44 / 4.74 vs
+    # 5.22 / 5.31 ms, fp32 even; benchmarks/README.md, "FCrP")
+    gemm_search: str = "default"
     # the UNet inside the sampler: "module" (the flax module, conv_impl / norm_impl) | "packed"
     # (nn/unet1d_packed.py: weights repacked once by policy.inference_params, one GEMM + one
     # fused epilogue per conv block; norm_impl picks the epilogue) | "stream" (nn/unet1d_stream
@@ -176,7 +181,7 @@ class FCrPConfig:
     # convs in ONE persistent kernel per evaluation, a grid barrier between convs; batch 1;
     # needs norm_impl=pallas; ~2 min to compile; slower than packed: H200, DP3 dims, bf16
     # 4.80 vs 4.22 ms, fp32 7.15 vs 5.37). Training always uses the module; same params and
-    # actions either way. H100, DP3 dims, bf16: packed 4.3-4.6 vs
+    # actions either way. H100, DP3 dims, bf16: packed 3.9-4.6 vs
     # 6.2 ms at batch 1, 20.7 vs 17.3 ms at 256; stream no faster than packed at batch 1
     # (H200: 4.8 vs 3.9 ms; H100: 4.64 vs 4.56 at stream_cols=64, stream_stages=3)
     # (benchmarks/README.md, "FCrP")

@@ -197,12 +197,22 @@ COMMAND_BUFFERS = {
 }
 
 
+# XLA's Triton GEMM tiling search (FCrPConfig.gemm_search; ignored off the GPU): "exhaustive"
+# times every tiling, not a pruned set; at batch 1 the UNet's GEMMs are skinny (M = horizon)
+GEMM_SEARCHES = {
+    "default": {},
+    "exhaustive": {"xla_gpu_exhaustive_tiling_search": True},
+}
+
+
 def act_compiler_options(cfg: FCrPConfig) -> dict | None:
-    """The jit ``compiler_options`` of ``cfg.command_buffers`` (None for XLA's defaults)."""
-    if cfg.command_buffers not in COMMAND_BUFFERS:
-        raise ValueError(f"FCrPConfig.command_buffers={cfg.command_buffers!r}: expected one of "
-                         f"{tuple(COMMAND_BUFFERS)}")
-    return COMMAND_BUFFERS[cfg.command_buffers] or None
+    """The jit ``compiler_options`` of ``cfg.command_buffers`` and ``cfg.gemm_search`` (None
+    for XLA's defaults)."""
+    for key, table in (("command_buffers", COMMAND_BUFFERS), ("gemm_search", GEMM_SEARCHES)):
+        if getattr(cfg, key) not in table:
+            raise ValueError(f"FCrPConfig.{key}={getattr(cfg, key)!r}: expected one of "
+                             f"{tuple(table)}")
+    return {**COMMAND_BUFFERS[cfg.command_buffers], **GEMM_SEARCHES[cfg.gemm_search]} or None
 
 
 @functools.lru_cache(maxsize=16)

@@ -1,7 +1,8 @@
 """benchmarks/fcrp.py: the GPU commands written in benchmarks/README.md parse, as do those of
-benchmarks/persist_timeline.py (a wrong flag there wastes a scarce GPU call), and a --small
-run gives error-free rows in which the packed sampler agrees with the flax module on the same
-params, batch and key."""
+benchmarks/persist_timeline.py and pdl_chain.py (a wrong flag there wastes a scarce GPU call),
+and a --small run gives error-free rows in which the packed sampler agrees with the flax module
+on the same params, batch and key; pdl_chain's chains match numpy and its Mosaic GPU kernels
+lower for CUDA, the PDL one with the grid-dependency instructions."""
 import importlib.util
 import json
 import pathlib
@@ -25,6 +26,7 @@ def _load(script: str):
 
 
 bench = _load("fcrp")
+chain = _load("pdl_chain")
 
 
 def _readme_commands(script: str = "fcrp") -> list[list[str]]:
@@ -62,6 +64,10 @@ def test_readme_commands_parse():
     assert any("--prefetch" in argv for argv in cmds), cmds
     for argv in cmds:
         timeline.parse_args(argv)
+    cmds = _readme_commands("pdl_chain")
+    assert any("--channels" in argv for argv in cmds), cmds
+    for argv in cmds:
+        chain.parse_args(argv)
 
 
 def test_bad_flag_rejected():
@@ -81,3 +87,33 @@ def test_small_run_rows(capsys):
         assert r["ms"] > 0 and r["batch"] == 2
     diff = [v for k, v in rows[2].items() if k.startswith("max_abs_diff_vs_")]
     assert len(diff) == 1 and diff[0] < 1e-4, rows[2]  # metres
+
+
+def test_pdl_chain_small_rows_match_numpy(capsys):
+    chain.main(["--small", "--iters", "1", "--warmup", "0"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line]
+    assert [r["variant"] for r in rows] == ["gemm", "xla", "triton"]  # no Mosaic off the GPU
+    for r in rows:
+        assert r["finite"] and r["rel_err"] < 0.03 and r["ms"] > 0, r  # bf16 through 4 links
+    assert rows[0]["us_above_gemm"] is None and rows[1]["us_above_gemm"] is not None
+
+
+def test_pdl_chain_mosaic_kernels_lower_for_cuda_and_only_the_pdl_one_waits():
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+
+    x = jax.ShapeDtypeStruct((16, 512), jnp.bfloat16)
+    ws = jax.ShapeDtypeStruct((2, 512, 512), jnp.bfloat16)
+    text = {}
+    for v in ("mosaic", "mosaic_pdl"):
+        fn = jax.jit(functools.partial(chain.chain, v, block=256))
+        text[v] = jax.export.export(fn, platforms=("cuda",))(x, ws).mlir_module()
+        assert text[v].count("@mosaic_gpu_v2") == 2, v  # one kernel per link
+    # the kernels' inline PTX: a wait and a launch trigger in each PDL kernel, none without
+    assert text["mosaic_pdl"].count("griddepcontrol.wait") == 2
+    assert "griddepcontrol.launch_dependents" in text["mosaic_pdl"]
+    assert "griddepcontrol" not in text["mosaic"]
+    with pytest.raises(SystemExit):
+        chain.parse_args(["--channels", "1000", "--block", "256"])

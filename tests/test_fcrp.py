@@ -169,6 +169,18 @@ def test_command_buffer_setting_reaches_the_jit_and_bad_values_name_the_key():
         act_compiler_options(dataclasses.replace(TINY, command_buffers="graphs"))
 
 
+def test_gemm_search_setting_merges_with_command_buffers_and_bad_values_name_the_key():
+    from sfcrp_jax.policy import GEMM_SEARCHES, act_compiler_options
+
+    cfg = dataclasses.replace(TINY, gemm_search="exhaustive", command_buffers="off")
+    opts = act_compiler_options(cfg)
+    assert opts == {"xla_gpu_enable_command_buffer": "", "xla_gpu_exhaustive_tiling_search": True}
+    for o in GEMM_SEARCHES.values():  # XLA knows the option (a misspelt one fails to compile)
+        assert float(jax.jit(lambda x: x * 2, compiler_options={**o, **opts})(1.0)) == 2.0
+    with pytest.raises(ValueError, match=r"gemm_search='full'"):
+        act_compiler_options(dataclasses.replace(TINY, gemm_search="full"))
+
+
 def _loop_dots(cfg):
     """dot_generals inside the sampler's scan body of ``sample_actions`` (traced, not compiled)."""
     from sfcrp_jax import diffusion
