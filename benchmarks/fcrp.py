@@ -272,8 +272,8 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
 
             for b in args.train_batches:
                 # the sampler's unroll and command buffers play no part in a train step
-                row = dict(base, case="train", batch=b, unroll=None, cmdbuf=None, gemm_search=None,
-                           params_dtype="fp32")
+                row = dict(base, case="train", batch=b, unroll=None, cmdbuf=None,
+                           gemm_search=None, params_dtype="fp32")
                 try:
                     row.update(train_row(b))
                 except Exception as e:  # noqa: BLE001
