@@ -2,10 +2,11 @@
 
 Why: at batch 1 the packed UNet is ~785 kernels per action chunk, and XLA's PDL (on by default
 in jaxlib 0.11.2: a kernel may start while its predecessor drains and waits on it in-kernel)
-was worth ~1.1 ms per chunk on an H100 (3.9 vs 5.0 ms, thirtieth session). XLA applies it to its own GEMMs
-and fusions only; the Pallas-Triton epilogues between the GEMMs launch without it. Pallas'
-Mosaic GPU backend can: a kernel calling ``griddepcontrol_wait`` is marked ``uses_pdl``
-(jax >= 0.11) and launched so. This measures that on a chain of ``--links`` links, each
+was worth ~1.1 ms per chunk on an H100 (3.9 vs 5.0 ms, thirtieth session). XLA applies it to
+its own GEMMs and fusions only; the Pallas-Triton epilogues between the GEMMs launch without
+it. Pallas' Mosaic GPU backend can: a kernel calling ``griddepcontrol_wait`` is marked
+``uses_pdl`` (jax >= 0.11) and launched so. This measures that on a chain of ``--links``
+links, each
 ``x <- act(x @ W_i)`` at the UNet's shapes (x (M, N), M = 16 rows = horizon, N channels,
 distinct weights so they stream from DRAM as the UNet's do), the act done by:
 
@@ -17,8 +18,9 @@ distinct weights so they stream from DRAM as the UNet's do), the act done by:
   right before its first read and letting its successor launch after it.
 
 Each row: ms per chain, us per link, us per link above ``gemm`` in the same process, the max
-error against a float32 numpy chain relative to its largest value, with XLA's PDL on and off (jit compiler option
-``xla_gpu_enable_pdl``) and command buffers off (every kernel launched, as ``--cmdbuf off``).
+error against a float32 numpy chain relative to its largest value, with XLA's PDL on and off
+(jit compiler option ``xla_gpu_enable_pdl``) and command buffers off (every kernel launched,
+as ``--cmdbuf off``).
 
     python benchmarks/pdl_chain.py                          # H100/H200: every variant, PDL on/off
     python benchmarks/pdl_chain.py --small                  # CPU check: gemm, xla, triton
