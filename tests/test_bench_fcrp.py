@@ -2,7 +2,8 @@
 benchmarks/persist_timeline.py and pdl_chain.py (a wrong flag there wastes a scarce GPU call),
 and a --small run gives error-free rows in which the packed sampler agrees with the flax module
 on the same params, batch and key; pdl_chain's chains match numpy and its Mosaic GPU kernels
-lower for CUDA, the PDL one with the grid-dependency instructions."""
+lower for CUDA, the PDL one with the grid-dependency instructions; skinny_gemm's split-K
+layout gives x @ W and its Hopper matmul lowers for CUDA."""
 import importlib.util
 import json
 import pathlib
@@ -27,6 +28,7 @@ def _load(script: str):
 
 bench = _load("fcrp")
 chain = _load("pdl_chain")
+skinny = _load("skinny_gemm")
 
 
 def _readme_commands(script: str = "fcrp") -> list[list[str]]:
@@ -68,6 +70,10 @@ def test_readme_commands_parse():
     assert any("--channels" in argv for argv in cmds), cmds
     for argv in cmds:
         chain.parse_args(argv)
+    cmds = _readme_commands("skinny_gemm")
+    assert any("--shapes" in argv for argv in cmds), cmds
+    for argv in cmds:
+        skinny.parse_args(argv)
 
 
 def test_bad_flag_rejected():
@@ -117,3 +123,45 @@ def test_pdl_chain_mosaic_kernels_lower_for_cuda_and_only_the_pdl_one_waits():
     assert "griddepcontrol" not in text["mosaic"]
     with pytest.raises(SystemExit):
         chain.parse_args(["--channels", "1000", "--block", "256"])
+
+
+@pytest.mark.parametrize("rows,split", [(20, 2), (12, 4), (8, 8), (8, 1)])
+def test_skinny_gemm_split_layout_is_the_product(rows, split):
+    import jax.numpy as jnp
+    import numpy as np
+
+    r = np.random.default_rng(split)
+    x, w = r.standard_normal((rows, 64)), r.standard_normal((64, 48))
+    assert split in skinny.splits(rows)
+    a, ws = skinny.split_rows(jnp.asarray(x), split), skinny.split_weights(jnp.asarray(w), split)
+    assert a.shape == (64, 64 // split) and ws.shape == (64 // split, 48 * split)
+    got = skinny.split_product(lambda p, q: p @ q, jnp.asarray(x, jnp.float32),
+                               jnp.asarray(ws, jnp.float32), split, jnp.float32)
+    np.testing.assert_allclose(np.asarray(got), x @ w, rtol=1e-4, atol=1e-4)
+    assert skinny.splits(20) == [1, 2] and skinny.splits(8) == [1, 2, 4, 8]
+
+
+def test_skinny_gemm_small_rows_and_mgpu_lowering(capsys, monkeypatch):
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+    from jax.experimental.pallas.ops.gpu import hopper_matmul_mgpu as hm
+
+    skinny.main(["--small", "--iters", "1"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line]
+    assert [(r["variant"], r["split"]) for r in rows] == [
+        ("xla", 1), ("xla_split", 2), ("xla", 1), ("xla_split", 2), ("xla_split", 4)]
+    assert all(r["rel_err"] < 0.02 and r["us"] > 0 for r in rows), rows  # bf16 outputs
+    # the biggest conv's weight (2048 x 5 * 2048) at every config the sweep would time
+    cfgs = skinny.mgpu_configs(2048, 10240, 8, 2)
+    assert len({c[:2] for c in cfgs}) == len(cfgs) == 4  # the deepest ring per tile shape
+    assert len(skinny.mgpu_configs(2048, 10240, 8, 2, every_depth=True)) > len(cfgs)
+    monkeypatch.setattr(hm, "get_num_sms", lambda: 132)  # an H100's; no GPU here to ask
+    for tn, tk, steps in cfgs[:2]:
+        dot = functools.partial(skinny.mgpu_dot, tile_n=tn, tile_k=tk, steps=steps)
+        fn = jax.jit(lambda x, w: skinny.split_product(dot, x, w, 8, jnp.bfloat16))
+        text = jax.export.export(fn, platforms=("cuda",))(
+            jax.ShapeDtypeStruct((8, 2048), jnp.bfloat16),
+            jax.ShapeDtypeStruct((256, 8 * 10240), jnp.bfloat16)).mlir_module()
+        assert text.count("@mosaic_gpu_v2") == 1, (tn, tk, steps)
