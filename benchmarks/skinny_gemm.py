@@ -25,9 +25,10 @@ Variants, one JSON row each per conv shape (``stream_conv.DP3_SHAPES``):
                depth with --every-depth; CUDA only).
 ``us`` is per conv: the kernels' busy time in a ``jax.profiler`` trace of --iters calls over
 ``copies`` weight copies (> 4x the L2 cache, so each call reads HBM) / (iters x copies), as in
-``stream_conv.py``; ``rel_err``: max error of copy 0 against float32 numpy, relative to its
-largest value. On a machine without a GPU the trace has only host events and ``us`` means
-nothing; there only the XLA rows run.
+``stream_conv.py``; ``top_kernel_us`` the same for its longest kernel alone (the GEMM without
+the split's sum, which the UNet would fold into its epilogue); ``rel_err``: max error of copy
+0 against float32 numpy, relative to its largest value. On a machine without a GPU the trace
+has only host events and ``us`` means nothing; there only the XLA rows run.
 
     python benchmarks/skinny_gemm.py                           # H100/H200, bf16, every conv
     python benchmarks/skinny_gemm.py --shapes 2048x2048 1024x1024 --budget-s 60
@@ -170,11 +171,14 @@ def main(argv=None) -> None:
             with tempfile.TemporaryDirectory() as d:
                 s = traced(lambda: f(weights), args.iters, d, top=3)
             us = s["busy_ms_per_call"] * 1e3 / n
+            top = s["top"][0] if s["top"] else dict(name=None, total_ms=0.0)
             err = float(np.max(np.abs(out - ref)) / np.max(np.abs(ref)))
             emit(**base, variant=variant, **extra, us=round(us, 2),
                  GB_s=round(w_bytes / us / 1e3, 1),
                  us_vs_xla=None if xla_us is None else round(us - xla_us, 2),
                  kernels_per_conv=round(s["kernels_per_call"] / n, 2),
+                 top_kernel=str(top["name"])[:60],
+                 top_kernel_us=round(top["total_ms"] * 1e3 / (args.iters * n), 2),
                  rel_err=round(err, 5), timer=s["source"])
             return us
 
