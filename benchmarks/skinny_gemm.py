@@ -50,7 +50,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import emit, traced  # noqa: E402
-from stream_conv import DP3_SHAPES, K, SMALL_SHAPES, copies  # noqa: E402
+from stream_conv import K, copies, select_shapes  # noqa: E402
 
 from sfcrp_jax.nn.unet1d_packed import _gemm  # noqa: E402
 
@@ -135,14 +135,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--small", action="store_true", help="tiny shapes, XLA rows (CPU check)")
     args = p.parse_args(argv)
-    shapes = SMALL_SHAPES if args.small else DP3_SHAPES
-    if args.shapes:
-        known = {f"{sh[0]}x{sh[1]}": sh for sh in shapes}
-        unknown = sorted(set(args.shapes) - set(known))
-        if unknown:
-            p.error(f"--shapes {' '.join(unknown)}: not among {' '.join(known)}")
-        shapes = [known[name] for name in args.shapes]
-    args.shape_list = shapes
+    args.shape_list = select_shapes(p, args.shapes, args.small)
     return args
 
 
@@ -169,24 +162,25 @@ def main(argv=None) -> None:
             out = np.asarray(f(weights)[0], np.float32).reshape(ref.shape)
             jax.block_until_ready(f(weights))
             with tempfile.TemporaryDirectory() as d:
-                s = traced(lambda: f(weights), args.iters, d, top=3)
-            us = s["busy_ms_per_call"] * 1e3 / n
-            top = s["top"][0] if s["top"] else dict(name=None, total_ms=0.0)
+                tr = traced(lambda: f(weights), args.iters, d, top=3)
+            us = tr["busy_ms_per_call"] * 1e3 / n
+            top = tr["top"][0] if tr["top"] else dict(name=None, total_ms=0.0)
             err = float(np.max(np.abs(out - ref)) / np.max(np.abs(ref)))
             emit(**base, variant=variant, **extra, us=round(us, 2),
                  GB_s=round(w_bytes / us / 1e3, 1),
                  us_vs_xla=None if xla_us is None else round(us - xla_us, 2),
-                 kernels_per_conv=round(s["kernels_per_call"] / n, 2),
+                 kernels_per_conv=round(tr["kernels_per_call"] / n, 2),
                  top_kernel=str(top["name"])[:60],
                  top_kernel_us=round(top["total_ms"] * 1e3 / (args.iters * n), 2),
-                 rel_err=round(err, 5), timer=s["source"])
+                 rel_err=round(err, 5), timer=tr["source"])
             return us
 
         xla_us = row("xla", lambda w: _gemm(x[None], w, t, dt), ws, split=1)
         t0 = time.perf_counter()
         for s in args.splits or splits(rows):
             if s not in splits(rows) or cin % s:
-                emit(**base, variant="split", split=s, error=f"{rows} rows do not fit 64 / {s}")
+                emit(**base, variant="split", split=s,
+                     error=f"split {s}: {rows} rows need <= 64 / {s} and Cin {cin} a multiple")
                 continue
             w_split = [split_weights(w, s) for w in ws]
             if s > 1:

@@ -56,6 +56,19 @@ SMALL_SHAPES = [(32, 32, False, 16, 1), (32, 64, True, 8, 1)]
 L2_BYTES = 50 * 2 ** 20
 
 
+def select_shapes(parser: argparse.ArgumentParser, names, small: bool) -> list[tuple]:
+    """The conv shapes named CINxCOUT in ``names`` (all of them if None), in that order, from
+    SMALL_SHAPES or DP3_SHAPES; a name not among them is a parser error listing those."""
+    shapes = SMALL_SHAPES if small else DP3_SHAPES
+    if not names:
+        return shapes
+    known = {f"{sh[0]}x{sh[1]}": sh for sh in shapes}
+    unknown = sorted(set(names) - set(known))
+    if unknown:
+        parser.error(f"--shapes {' '.join(unknown)}: not among {' '.join(known)}")
+    return [known[name] for name in names]
+
+
 def copies(cin, cout, t, itemsize, small) -> int:
     if small:
         return 2
@@ -85,13 +98,7 @@ def main() -> None:
     p.add_argument("--shapes", nargs="+", metavar="CINxCOUT",
                    help="only these convs of the shape list (default: all)")
     args = p.parse_args()
-    shapes = SMALL_SHAPES if args.small else DP3_SHAPES
-    if args.shapes:
-        known = {f"{cin}x{cout}": sh for sh in shapes for cin, cout in [sh[:2]]}
-        unknown = sorted(set(args.shapes) - set(known))
-        if unknown:
-            p.error(f"--shapes {' '.join(unknown)}: not among {' '.join(known)}")
-        shapes = [known[name] for name in args.shapes]
+    shapes = select_shapes(p, args.shapes, args.small)
     r = np.random.default_rng(0)
     for dt_name in args.dtypes:
         dt = jnp.bfloat16 if dt_name == "bf16" else jnp.float32

@@ -148,6 +148,8 @@ def test_skinny_gemm_small_rows_and_mgpu_lowering(capsys, monkeypatch):
     import jax.numpy as jnp
     from jax.experimental.pallas.ops.gpu import hopper_matmul_mgpu as hm
 
+    with pytest.raises(SystemExit):  # a conv the UNet does not have
+        skinny.parse_args(["--shapes", "2048x1000"])
     skinny.main(["--small", "--iters", "1"])
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line]
     assert [(r["variant"], r["split"]) for r in rows] == [
