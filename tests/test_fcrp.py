@@ -170,13 +170,13 @@ def test_command_buffer_setting_reaches_the_jit_and_bad_values_name_the_key():
 
 
 def test_gemm_search_setting_merges_with_command_buffers_and_bad_values_name_the_key():
-    from sfcrp_jax.policy import GEMM_SEARCHES, act_compiler_options
+    from sfcrp_jax.policy import act_compiler_options
 
     cfg = dataclasses.replace(TINY, gemm_search="exhaustive", command_buffers="off")
     opts = act_compiler_options(cfg)
     assert opts == {"xla_gpu_enable_command_buffer": "", "xla_gpu_exhaustive_tiling_search": True}
-    for o in GEMM_SEARCHES.values():  # XLA knows the option (a misspelt one fails to compile)
-        assert float(jax.jit(lambda x: x * 2, compiler_options={**o, **opts})(1.0)) == 2.0
+    # XLA knows both options (a misspelt one fails to compile)
+    assert float(jax.jit(lambda x: x * 2, compiler_options=opts)(1.0)) == 2.0
     with pytest.raises(ValueError, match=r"gemm_search='full'"):
         act_compiler_options(dataclasses.replace(TINY, gemm_search="full"))
 
