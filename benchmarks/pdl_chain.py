@@ -163,6 +163,8 @@ def main(argv=None) -> None:
     ws = (jax.random.normal(kw, (args.links, n, n), jnp.float32) * (2.0 / n) ** 0.5).astype(dt)
     x_np, ws_np = np.asarray(x, np.float32), np.asarray(ws, np.float32)
     on_gpu = jax.default_backend() == "gpu"
+    # the float32 chain without (gemm) and with the act: the same for every PDL setting
+    refs = {v: reference(v, x_np, ws_np) for v in ("gemm", "xla")}
     for rep, pdl in enumerate(args.pdl if on_gpu else ["n/a"]):  # the option is XLA:GPU's
         base_us = None
         for variant in args.variants:
@@ -172,7 +174,7 @@ def main(argv=None) -> None:
             fn = jax.jit(functools.partial(chain, variant, block=args.block),
                          compiler_options=opts)
             out = np.asarray(fn(x, ws), np.float32)
-            ref = reference(variant, x_np, ws_np)
+            ref = refs["gemm" if variant == "gemm" else "xla"]
             err = float(np.max(np.abs(out - ref)) / max(float(np.max(np.abs(ref))), 1e-9))
             ms = time_fn(fn, x, ws, warmup=args.warmup, iters=args.iters)
             us = ms * 1e3 / args.links
