@@ -17,12 +17,20 @@ x_i W_i on its diagonal blocks, which a small XLA fusion sums. The weights are s
 once, s times as many tiles keep the SMs busy, and the off-diagonal blocks cost compute (free
 at this M) and s x the output bytes.
 
+The other way round (``mgpu_t``, "swap AB"): out^T = W^T x^T, the weight (T Cout, Cin) as
+the wgmma's 64-row A operand, so its many rows tile the SMs with no padding, and x^T (Cin,
+Mp) as B, its rows padded to one B tile (Mp = 64 with the two warpgroups splitting the
+weight's rows, ``wg=M``; 128 with them splitting x's columns, ``wg=N``). W^T is a one-off
+re-layout; x^T and the transpose back are two small XLA fusions that the UNet would fold into
+its epilogues (``top_kernel_us`` is the GEMM alone).
+
 Variants, one JSON row each per conv shape (``stream_conv.DP3_SHAPES``):
   xla          the packed path's GEMM (XLA's autotuned Triton/cuBLAS GEMM, its own split-K);
   xla_split    XLA's GEMM on the split layout (s > 1) and the diagonal sum;
   mgpu         the Hopper matmul on the split layout (s >= 1) and, for s > 1, the sum, at
                each (tile_n, tile_k) with its deepest ring that fits shared memory (every
-               depth with --every-depth; CUDA only).
+               depth with --every-depth; CUDA only);
+  mgpu_t       the Hopper matmul on W^T x^T at each (wg, tile_k) and its deepest ring.
 ``us`` is per conv: the kernels' busy time in a ``jax.profiler`` trace of --iters calls over
 ``copies`` weight copies (> 4x the L2 cache, so each call reads HBM) / (iters x copies), as in
 ``stream_conv.py``; ``top_kernel_us`` the same for its longest kernel alone (the GEMM without
@@ -101,6 +109,34 @@ def mgpu_dot(a, b, tile_n: int, tile_k: int, steps: int):
     return hm.matmul(a, b, None, cfg)
 
 
+def mgpu_t_dot(x, w_t, wg: str, tile_k: int, steps: int, dtype):
+    """x (M, K) @ W through W^T (N, K): (W^T x^T)^T by jax's Hopper Mosaic GPU matmul, x^T's
+    columns zero-padded to one CTA's B tile (64 for wg "M", 128 for wg "N")."""
+    from jax.experimental.pallas.ops.gpu import hopper_matmul_mgpu as hm
+
+    dim = hm.MatmulDimension[wg]
+    mp = WGMMA_M * (2 if dim == hm.MatmulDimension.N else 1)
+    cfg = hm.TuningConfig(tile_m=WGMMA_M, tile_n=WGMMA_M, tile_k=tile_k,
+                          max_concurrent_steps=steps, epi_tile_m=WGMMA_M, epi_tile_n=WGMMA_M,
+                          grid_minor_dim=hm.MatmulDimension.M, wg_dimension=dim)
+    b = jnp.pad(x, ((0, mp - x.shape[0]), (0, 0))).T
+    return hm.matmul(w_t, b, None, cfg)[:, :x.shape[0]].T.astype(dtype)
+
+
+def mgpu_t_configs(k: int, n: int, itemsize: int) -> list[tuple[str, int, int]]:
+    """(wg, tile_k, steps) for W^T (n, k): the weight's rows a multiple of the CTA's, the
+    deepest ring in shared memory per (wg, tile_k)."""
+    out = []
+    for wg, tk in itertools.product(("N", "M"), (128, 64)):
+        a_rows, b_cols = (WGMMA_M, 2 * WGMMA_M) if wg == "N" else (2 * WGMMA_M, WGMMA_M)
+        stage = (a_rows + b_cols) * tk * itemsize
+        epilogue = 2 * WGMMA_M * WGMMA_M * itemsize
+        steps = min(8, (SMEM_BYTES - epilogue) // stage)
+        if n % a_rows == 0 and k % tk == 0 and steps >= 2:
+            out.append((wg, tk, steps))
+    return out
+
+
 def splits(rows: int) -> list[int]:
     """The splits s whose Mp = 64 / s holds ``rows`` (a multiple of 8: TMA's row tile)."""
     return [s for s in (1, 2, 4, 8) if WGMMA_M // s >= -(-rows // 8) * 8]
@@ -176,6 +212,15 @@ def main(argv=None) -> None:
             return us
 
         xla_us = row("xla", lambda w: _gemm(x[None], w, t, dt), ws, split=1)
+        if on_gpu and rows <= WGMMA_M:
+            w_t = [w.T for w in ws]  # (N, K): a layout made once, as packing does
+            for wg, tk, steps in mgpu_t_configs(cin, n_cols, 2):
+                cfg = dict(split=1, wg=wg, tile_k=tk, steps=steps)
+                dot = functools.partial(mgpu_t_dot, wg=wg, tile_k=tk, steps=steps, dtype=dt)
+                try:
+                    row("mgpu_t", lambda w, dot=dot: dot(x, w), w_t, xla_us, **cfg)
+                except Exception as e:  # a tiling Mosaic GPU rejects
+                    emit(**base, variant="mgpu_t", **cfg, error=str(e)[:200])
         t0 = time.perf_counter()
         for s in args.splits or splits(rows):
             if s not in splits(rows) or cin % s:

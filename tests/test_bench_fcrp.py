@@ -167,3 +167,16 @@ def test_skinny_gemm_small_rows_and_mgpu_lowering(capsys, monkeypatch):
             jax.ShapeDtypeStruct((8, 2048), jnp.bfloat16),
             jax.ShapeDtypeStruct((256, 8 * 10240), jnp.bfloat16)).mlir_module()
         assert text.count("@mosaic_gpu_v2") == 1, (tn, tk, steps)
+    # swap AB: W^T (T Cout, Cin) @ x^T, both ways of splitting the CTA between warpgroups
+    cfgs = skinny.mgpu_t_configs(2048, 10240, 2)
+    assert {c[0] for c in cfgs} == {"M", "N"} and all(c[2] >= 4 for c in cfgs), cfgs
+    for wg, tk, steps in (cfgs[0], cfgs[-1]):
+        fn = jax.jit(functools.partial(skinny.mgpu_t_dot, wg=wg, tile_k=tk, steps=steps,
+                                       dtype=jnp.bfloat16))
+        out = jax.eval_shape(fn, jax.ShapeDtypeStruct((20, 2048), jnp.bfloat16),
+                             jax.ShapeDtypeStruct((10240, 2048), jnp.bfloat16))
+        assert out.shape == (20, 10240), (wg, out.shape)
+        text = jax.export.export(fn, platforms=("cuda",))(
+            jax.ShapeDtypeStruct((20, 2048), jnp.bfloat16),
+            jax.ShapeDtypeStruct((10240, 2048), jnp.bfloat16)).mlir_module()
+        assert text.count("@mosaic_gpu_v2") == 1, (wg, tk, steps)
