@@ -22,6 +22,8 @@ or inside each step, FCrPConfig.film_precompute),
 --unet module packed stream (the sampler's UNet: the flax module, the packed inference path
 with one GEMM + one fused epilogue per conv block, or the weight-streaming path with one
 kernel per conv, nn/unet1d_stream.py; .unet_infer; act only: packed/stream rows run no train),
+--packed-gemm xla mosaic (the packed UNet's conv GEMMs: XLA's, or the small bf16 ones on jax's
+Hopper Mosaic GPU matmul, nn/hopper_gemm.py, .packed_gemm),
 --stream-programs 256 1024, --stream-cols 32 64, --stream-stages 2 3 (the stream UNet's
 tiling, FCrPConfig.stream_programs / stream_cols / stream_stages: its rows repeat per
 combination), --unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off
@@ -58,6 +60,7 @@ from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
 from sfcrp_jax.nn.fcrp import UNET_INFERS, FCrPNet
 from sfcrp_jax.nn.fused_norm import NORM_IMPLS
+from sfcrp_jax.nn.hopper_gemm import GEMM_IMPLS
 from sfcrp_jax.policy import (COMMAND_BUFFERS, GEMM_SEARCHES, STREAMED, act_compiler_options,
                               init_params, make_act_fn, make_loss_fn, prepared_params)
 from sfcrp_jax.train.optim import make_optimizer
@@ -161,13 +164,16 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                                      [None], [None]))
     per_sm = [t[:3] + pw for t in tilings
               for pw in itertools.product(args.persist_per_sm, args.persist_warps)]
-    unets = [(ui, st) for ui in args.unet for st in
-             (per_sm if ui == "persist" else tilings if ui in STREAMED else [None])]
-    for dt, conv, film, nimpl, (ui, st) in itertools.product(args.dtypes, args.conv, args.film,
-                                                             args.norm, unets):
+    unets = [(ui, st, pg) for ui in args.unet for st in
+             (per_sm if ui == "persist" else tilings if ui in STREAMED else [None])
+             for pg in (args.packed_gemm if ui == "packed" else [None])]
+    for dt, conv, film, nimpl, (ui, st, pg) in itertools.product(
+            args.dtypes, args.conv, args.film, args.norm, unets):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
                                   film_precompute=film == "pre", norm_impl=nimpl,
-                                  unet_infer=ui)
+                                  unet_infer=ui, packed_gemm=pg or cfg0.packed_gemm)
+        # --unet packed: the GEMMs' tag where not XLA's
+        sp_gemm = "" if pg in (None, "xla") else f"_{pg}"
         if st is not None:
             cfg = dataclasses.replace(cfg, stream_programs=st[0], stream_cols=st[1],
                                       stream_stages=st[2],
@@ -181,7 +187,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
             if v is not None and v != d)
         model = FCrPNet(cfg)
         base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
-                    norm=nimpl, unet=ui, **dict(zip(
+                    norm=nimpl, unet=ui, packed_gemm=pg, **dict(zip(
                         ("stream_programs", "stream_cols", "stream_stages", "persist_per_sm",
                          "persist_warps"), st or (None,) * 5)),
                     horizon=cfg.horizon,
@@ -208,14 +214,14 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                            compile_s=round(compile_s, 1), **res,
                            chunks_per_s=b / res["ms"] * 1e3)
                 # same params, batch and key: every variant must give the same actions
-                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}_{cb}_{gs}"
+                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_gemm}_{cb}_{gs}"
                 ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
                 if ref[0] != variant:
                     row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
                         np.abs(np.asarray(out) - ref[1]).max())
                 if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
-                    tag = (f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}{sp or ''}_{cb}"
-                           f"_{gs}_u{unroll}_b{b}")
+                    tag = (f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_gemm}"
+                           f"_{cb}_{gs}_u{unroll}_b{b}")
                     traced.append(tag)
                     try:  # a profiler failure (no CUPTI, ...) must not lose the row
                         os.makedirs(args.trace, exist_ok=True)
@@ -303,6 +309,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="UNet GroupNorm-Mish epilogues (FCrPConfig.norm_impl)")
     p.add_argument("--unet", nargs="+", default=[FCrPConfig().unet_infer], choices=UNET_INFERS,
                    help="the sampler's UNet: flax module, packed or streaming path (act only)")
+    p.add_argument("--packed-gemm", nargs="+", default=[FCrPConfig().packed_gemm],
+                   choices=GEMM_IMPLS,
+                   help="--unet packed: the convs' GEMMs (FCrPConfig.packed_gemm; mosaic: "
+                        "the small bf16 ones on jax's Hopper Mosaic GPU matmul)")
     p.add_argument("--stream-programs", type=int, nargs="+",
                    default=[FCrPConfig().stream_programs],
                    help="--unet stream: ~programs per conv kernel (FCrPConfig.stream_programs)")

@@ -186,15 +186,17 @@ def main(argv=None) -> None:
         n = copies(cin, cout, t, 2, args.small)
         ws = [jnp.asarray(0.02 * r.standard_normal((cin, n_cols), np.float32), dt)
               for _ in range(n)]
-        x = jnp.asarray(r.standard_normal((rows, cin)), dt)
-        ref = np.asarray(x, np.float32) @ np.asarray(ws[0], np.float32)
+        # one x per weight copy: GEMMs sharing an operand would be merged by XLA into one
+        # GEMM on the concatenated weights (its dot merger), a weight copy per call
+        xs = [jnp.asarray(r.standard_normal((rows, cin)), dt) for _ in range(n)]
+        ref = np.asarray(xs[0], np.float32) @ np.asarray(ws[0], np.float32)
         w_bytes = cin * n_cols * 2
         base = dict(bench="skinny_gemm", dtype="bf16", cin=cin, cout=cout, taps=t, m=rows,
                     k=cin, n=n_cols, convs_per_eval=per_eval, weight_MB=w_bytes / 1e6,
                     copies=n)
 
         def row(variant, fn, weights, xla_us=None, **extra):
-            f = jax.jit(lambda w_all: [fn(w) for w in w_all])
+            f = jax.jit(lambda w_all: [fn(x, w) for x, w in zip(xs, w_all)])
             out = np.asarray(f(weights)[0], np.float32).reshape(ref.shape)
             jax.block_until_ready(f(weights))
             with tempfile.TemporaryDirectory() as d:
@@ -211,14 +213,14 @@ def main(argv=None) -> None:
                  rel_err=round(err, 5), timer=tr["source"])
             return us
 
-        xla_us = row("xla", lambda w: _gemm(x[None], w, t, dt), ws, split=1)
+        xla_us = row("xla", lambda x, w: _gemm(x[None], w, t, dt), ws, split=1)
         if on_gpu and rows <= WGMMA_M:
             w_t = [w.T for w in ws]  # (N, K): a layout made once, as packing does
             for wg, tk, steps in mgpu_t_configs(cin, n_cols, 2):
                 cfg = dict(split=1, wg=wg, tile_k=tk, steps=steps)
                 dot = functools.partial(mgpu_t_dot, wg=wg, tile_k=tk, steps=steps, dtype=dt)
                 try:
-                    row("mgpu_t", lambda w, dot=dot: dot(x, w), w_t, xla_us, **cfg)
+                    row("mgpu_t", dot, w_t, xla_us, **cfg)
                 except Exception as e:  # a tiling Mosaic GPU rejects
                     emit(**base, variant="mgpu_t", **cfg, error=str(e)[:200])
         t0 = time.perf_counter()
@@ -229,7 +231,7 @@ def main(argv=None) -> None:
                 continue
             w_split = [split_weights(w, s) for w in ws]
             if s > 1:
-                row("xla_split", lambda w, s=s: split_product(
+                row("xla_split", lambda x, w, s=s: split_product(
                     functools.partial(xla_dot, dtype=dt), x, w, s, dt), w_split, xla_us, split=s)
             if not on_gpu:
                 continue
@@ -240,7 +242,7 @@ def main(argv=None) -> None:
                 dot = functools.partial(mgpu_dot, tile_n=tn, tile_k=tk, steps=steps)
                 cfg = dict(split=s, tile_n=tn, tile_k=tk, steps=steps)
                 try:
-                    row("mgpu", lambda w, s=s, dot=dot: split_product(dot, x, w, s, dt),
+                    row("mgpu", lambda x, w, s=s, dot=dot: split_product(dot, x, w, s, dt),
                         w_split, xla_us, **cfg)
                 except Exception as e:  # a tiling Mosaic GPU rejects
                     emit(**base, variant="mgpu", **cfg, error=str(e)[:200])

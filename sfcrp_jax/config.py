@@ -186,6 +186,10 @@ class FCrPConfig:
     # (H200: 4.8 vs 3.9 ms; H100: 4.64 vs 4.56 at stream_cols=64, stream_stages=3)
     # (benchmarks/README.md, "FCrP")
     unet_infer: str = "module"
+    # unet_infer=packed: the convs' GEMMs, "xla" | "mosaic" (nn/hopper_gemm.py: the bf16 convs
+    # with weights <= 16 MB on jax's Hopper Mosaic GPU matmul, at <= 64 rows; XLA's elsewhere
+    # and off CUDA)
+    packed_gemm: str = "xla"
     # unet_infer=stream/persist: ~programs per conv (nn/stream_conv.default_tiles: the Cin
     # split; more programs keep more weight bytes in flight, more partials to add); tiling only
     stream_programs: int = 256

@@ -81,6 +81,8 @@ def repacked(cfg: FCrPConfig) -> tuple:
                                   stages=cfg.stream_stages)
     if cfg.unet_infer == "persist":
         apply = functools.partial(apply, per_sm=cfg.persist_per_sm, warps=cfg.persist_warps)
+    if cfg.unet_infer == "packed":
+        apply = functools.partial(apply, gemm=cfg.packed_gemm)
     return pack, apply
 
 

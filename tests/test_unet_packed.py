@@ -196,7 +196,48 @@ def test_lowered_for_cuda_one_gemm_and_one_triton_epilogue_per_conv_block():
     assert TRITON not in cpu
 
 
+def test_mosaic_gemms_take_the_small_bf16_convs(monkeypatch):
+    """packed_gemm=mosaic: each conv whose GEMM fits (``hopper_gemm.mosaic_fits``) lowers for
+    CUDA to one Mosaic GPU kernel instead of XLA's dot, the rest (the 5-channel input conv,
+    the output projection) stay XLA's; on the CPU the same function computes as gemm=xla."""
+    from sfcrp_jax.nn import hopper_gemm
+
+    fits = []
+    real = hopper_gemm.mosaic_fits
+    monkeypatch.setattr(hopper_gemm, "mosaic_fits",
+                        lambda *a: fits.append(real(*a)) or fits[-1])
+    u = _unet((64, 128), "pallas", jnp.bfloat16)
+    x, t, g = jnp.ones((1, 16, 5)), jnp.array([3]), jnp.ones((1, 12))
+    params = jax.eval_shape(u.init, jax.random.key(0), x, t, g)["params"]
+    cuda = lowered_text(lambda pk, f: apply_packed(pk, u, x, f, gemm="mosaic"),
+                        jax.eval_shape(lambda p: pack_unet(p, u), params),
+                        jax.eval_shape(lambda p: u.apply({"params": p}, None, t, g), params),
+                        platform="cuda")
+    n_fit = sum(fits)
+    assert 0 < n_fit < len(fits)
+    assert cuda.count("@mosaic_gpu_v2") == n_fit
+    conv_blocks = 2 * len(u.block_features()) + 1
+    assert cuda.count("stablehlo.dot_general") == conv_blocks + 2 + 1 - n_fit
+    # rows, K, N, dtype and size decide it
+    assert real(20, 2048, 3072, jnp.bfloat16)  # the 2048 -> 512 conv, 12.6 MB
+    assert not real(8, 2048, 10240, jnp.bfloat16)  # a 2048 -> 2048 conv, 42 MB: XLA's
+    assert not real(20, 512, 2560, jnp.float32)  # wgmma on float32 would be TF32
+    assert not real(65, 512, 2560, jnp.bfloat16) and not real(20, 32, 2560, jnp.bfloat16)
+    assert not real(20, 512, 2500, jnp.bfloat16)
+    with pytest.raises(ValueError, match="gemm impl must be one of"):
+        hopper_gemm.gemm(jnp.zeros((4, 64)), jnp.zeros((64, 128)), jnp.float32, "cublas")
+    # on the CPU: the same numbers as XLA's GEMMs
+    params = random_params(u, x, t, g, seed=1)
+    films, _ = flax_reference(u, params, x, t, g)
+    packed = pack_unet(params, u)
+    got = {impl: np.asarray(jax.jit(lambda pk, f, impl=impl: apply_packed(
+        pk, u, x, f, gemm=impl))(packed, films)) for impl in ("xla", "mosaic")}
+    np.testing.assert_array_equal(got["mosaic"], got["xla"])
+
+
 def test_bad_settings_are_clear_errors():
+    with pytest.raises(ValueError, match=r"packed_gemm='fast'.*'xla', 'mosaic'"):
+        inference_params({}, dataclasses.replace(FCrPConfig(), packed_gemm="fast"))
     with pytest.raises(ValueError, match=r"unet_infer='fast'.*'module', 'packed'"):
         inference_params({}, dataclasses.replace(FCrPConfig(), unet_infer="fast"))
     with pytest.raises(ValueError, match=r"stream_programs=0: expected >= 1"):

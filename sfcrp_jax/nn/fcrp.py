@@ -13,6 +13,7 @@ from sfcrp_jax.config import FCrPConfig
 from sfcrp_jax.nn.conv1d import check_conv_impl
 from sfcrp_jax.nn.fused_norm import check_norm_impl
 from sfcrp_jax.nn.dp3 import MLP, DP3PointEncoder, FlowEncoder
+from sfcrp_jax.nn.hopper_gemm import GEMM_IMPLS
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 
 
@@ -23,6 +24,9 @@ def unet_from_config(c: FCrPConfig) -> ConditionalUnet1D:
     """The UNet of ``FCrPNet(c)`` (unbound: for ``nn.unet1d_packed``, which reads its fields)."""
     if c.unet_infer not in UNET_INFERS:
         raise ValueError(f"FCrPConfig.unet_infer={c.unet_infer!r}: expected one of {UNET_INFERS}")
+    if c.packed_gemm not in GEMM_IMPLS:
+        raise ValueError(f"FCrPConfig.packed_gemm={c.packed_gemm!r}: expected one of "
+                         f"{GEMM_IMPLS}")
     if c.stream_programs < 1:
         raise ValueError(f"FCrPConfig.stream_programs={c.stream_programs}: expected >= 1")
     if c.stream_stages < 1:

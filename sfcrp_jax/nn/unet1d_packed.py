@@ -25,6 +25,7 @@ from jax import lax
 
 from sfcrp_jax.nn.conv1d import conv_transpose_padding
 from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue
+from sfcrp_jax.nn.hopper_gemm import gemm as matmul
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 
 BLOCK = "ConditionalResidualBlock1D_{}"
@@ -78,12 +79,16 @@ def pack_unet(params, unet: ConditionalUnet1D, lay=None) -> dict:
                 out=resample(params[f"Conv_{n - 1}"], None))
 
 
-def _gemm(x, w, n_taps: int, dtype) -> jax.Array:
+def _gemm(x, w, n_taps: int, dtype, impl: str = "xla") -> jax.Array:
     """x (B, Lp, Cin) @ w (Cin, T * Cout) -> (B, Lp, T, Cout) in ``dtype``: the compute
     dtype, as the module's convs store their outputs (accumulated in float32 either way), so
     in bf16 the tap tensor, T times the conv's output, costs half the bytes; its readers sum
-    it in float32."""
-    y = lax.dot_general(x, w, (((2,), (0,)), ((), ())), preferred_element_type=dtype)
+    it in float32. impl: ``nn.hopper_gemm.gemm``'s ("mosaic": the small bf16 convs on the
+    Hopper Mosaic GPU matmul)."""
+    if impl == "xla":
+        y = lax.dot_general(x, w, (((2,), (0,)), ((), ())), preferred_element_type=dtype)
+        return y.reshape(x.shape[:2] + (n_taps, -1))
+    y = matmul(x.reshape(-1, x.shape[2]), w, dtype, impl)
     return y.reshape(x.shape[:2] + (n_taps, -1))
 
 
@@ -91,20 +96,20 @@ def _pad(y, pad: int, dtype) -> jax.Array:
     return jnp.pad(y.astype(dtype), ((0, 0), (pad, pad), (0, 0)))
 
 
-def down_conv(p, xp, pad: int, dtype) -> jax.Array:
+def down_conv(p, xp, pad: int, dtype, gemm: str = "xla") -> jax.Array:
     """The down-sampling Conv(3, stride 2, padding 1) of a padded sequence xp (B, L + 2 pad,
     C) -> (B, L / 2 + 2 pad, C): out[i] = sum_j x[2i + j - 1] W[j], a GEMM plus one fusion."""
-    t = _gemm(xp, p["w"], 3, dtype).astype(jnp.float32)
+    t = _gemm(xp, p["w"], 3, dtype, gemm).astype(jnp.float32)
     lo = (xp.shape[1] - 2 * pad) // 2
     y = sum(t[:, pad - 1 + j:pad - 1 + j + 2 * lo - 1:2, j] for j in range(3)) + p["b"]
     return _pad(y, pad, dtype)
 
 
-def up_conv(p, xp, pad: int, dtype) -> jax.Array:
+def up_conv(p, xp, pad: int, dtype, gemm: str = "xla") -> jax.Array:
     """The up-sampling ConvTranspose(4, stride 2, 'SAME') of xp (B, L + 2 pad, C) ->
     (B, 2 L + 2 pad, C): out[2i + r] = sum x[i + d] W[k], a GEMM plus one fusion."""
     kt = p["w"].shape[1] // p["b"].shape[0]
-    t = _gemm(xp, p["w"], kt, dtype).astype(jnp.float32)
+    t = _gemm(xp, p["w"], kt, dtype, gemm).astype(jnp.float32)
     length, (lo, _) = xp.shape[1] - 2 * pad, conv_transpose_padding(kt, 2, "SAME")
     phases = []
     for r in range(2):
@@ -132,11 +137,13 @@ def repacked_inputs(unet: ConditionalUnet1D, x, films, who: str):
     return jnp.concatenate(films, axis=-1), film_offsets(films)
 
 
-def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> jax.Array:
+def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
+                 gemm: str = "xla") -> jax.Array:
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``.
 
     films: the FiLM projections of every block ((B, 2 C_i) each, ``unet`` with x None).
-    ``unet.norm_impl`` picks the epilogue ("pallas": one kernel per conv block).
+    ``unet.norm_impl`` picks the epilogue ("pallas": one kernel per conv block); ``gemm``
+    the convs' GEMMs (``nn.hopper_gemm.GEMM_IMPLS``; the output projection's is XLA's).
     """
     k, dt, impl, groups = unet.kernel_size, unet.dtype, unet.norm_impl, unet.n_groups
     film_all, offsets = repacked_inputs(unet, x, films, "apply_packed")
@@ -150,13 +157,13 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
     def res_block(xp):
         blk, film_offset = next(step)
         c1, c2 = blk["c1"], blk["c2"]
-        t1 = _gemm(xp, c1["w"], c1["w"].shape[1] // c2["w"].shape[0], dt)
+        t1 = _gemm(xp, c1["w"], c1["w"].shape[1] // c2["w"].shape[0], dt, gemm)
         h = epilogue(c1, t1, film=film_all, film_offset=film_offset)
         if "res_b" in c1:  # the residual 1x1 conv is tap K of the first GEMM
             res, res_tap, res_b = t1, k, c1["res_b"]
         else:
             res, res_tap, res_b = xp[:, :, None], 0, None
-        return epilogue(c2, _gemm(h, c2["w"], k, dt), res=res, res_tap=res_tap, res_bias=res_b)
+        return epilogue(c2, _gemm(h, c2["w"], k, dt, gemm), res=res, res_tap=res_tap, res_bias=res_b)
 
     h = x.shape[1]
     xp = _pad(x, pad, dt)
@@ -165,12 +172,12 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films) -> 
         xp = res_block(res_block(xp))
         skips.append(xp)
         if i < n - 1:
-            xp = down_conv(packed["down"][i], xp, pad, dt)
+            xp = down_conv(packed["down"][i], xp, pad, dt, gemm)
     xp = res_block(res_block(xp))
     for j, i in enumerate(reversed(range(1, n))):
         xp = res_block(res_block(jnp.concatenate([xp, skips[i]], axis=-1)))
-        xp = up_conv(packed["up"][j], xp, pad, dt)
+        xp = up_conv(packed["up"][j], xp, pad, dt, gemm)
     fin = packed["final"]
-    xp = epilogue(fin, _gemm(xp, fin["w"], k, dt))
+    xp = epilogue(fin, _gemm(xp, fin["w"], k, dt, gemm))
     y = _gemm(xp, packed["out"]["w"], 1, jnp.float32)[:, pad:pad + h, 0] + packed["out"]["b"]
     return y
