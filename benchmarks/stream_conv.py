@@ -110,7 +110,10 @@ def main() -> None:
             w_all = 0.02 * r.standard_normal((n, t, cin, cout), np.float32)
             kernels = [jnp.asarray(w_all[i], dt) for i in range(n)]
             a = jnp.asarray(r.normal(size=(lay.rows, cin)), dt)
-            xp = lay.to_padded(a)
+            # the XLA rows: one input per weight copy, as XLA merges GEMMs that share an
+            # operand into one on the concatenated weights (a weight copy per call)
+            xps = [lay.to_padded(jnp.asarray(r.normal(size=(lay.rows, cin)), dt))
+                   for _ in range(n)]
             w_bytes = cin * cout * t * jnp.dtype(dt).itemsize
             base = dict(bench="stream_conv", dtype=dt_name, cin=cin, cout=cout, res=res,
                         length=length, convs_per_eval=per_eval, weight_MB=w_bytes / 1e6,
@@ -129,12 +132,12 @@ def main() -> None:
                 return us
 
             taps = [_taps(w, dtype=dt) for w in kernels]
-            row("xla", lambda ws: [_gemm(xp, w, t, dt) for w in ws], taps)
+            row("xla", lambda ws: [_gemm(xp, w, t, dt) for xp, w in zip(xps, ws)], taps)
             vecs = [jnp.full((cout,), v, jnp.float32) for v in (0.0, 1.0, 0.0)]
             # the whole conv block: GEMM + the packed path's Pallas epilogue (GroupNorm 8)
             row("xla+epilogue", lambda ws: [conv_block_epilogue(
-                "pallas", _gemm(xp, w, t, dt), K, *vecs, 8, K // 2, out_dtype=dt) for w in ws],
-                taps)
+                "pallas", _gemm(xp, w, t, dt), K, *vecs, 8, K // 2, out_dtype=dt)
+                for xp, w in zip(xps, ws)], taps)
 
             def fused(ws):  # the same block as one stream_conv kernel, counters threaded
                 outs, cnt = [], counters_for(cout)
