@@ -1,12 +1,12 @@
 """Skinny bf16 GEMMs on jax's Hopper Mosaic GPU matmul, for the packed UNet's small convs.
 
 Why: at batch 1 a packed conv is one GEMM of M = L + 4 rows (8-20) against a (Cin, T * Cout)
-weight. XLA streams the 42-50 MB weights at ~2.6 TB/s on an H100 but the 3-25 MB ones well
-below that; jax's own Hopper matmul (``jax.experimental.pallas.ops.gpu.hopper_matmul_mgpu``:
-one CTA per SM looping over output tiles, a warp-specialised TMA ring feeding two wgmma
-warpgroups) keeps more weight bytes in flight on them (``benchmarks/skinny_gemm.py``). Its M
-tile is wgmma's 64 rows, so the rows are zero-padded to a multiple of 64 (free: the weight
-stream is the cost at this M).
+weight. XLA streams the 25-50 MB weights at 2.4-2.6 TB/s on an H100, better than the kernel
+here, but by the whole chunk's GEMMs (62 % of the bandwidth) the 3-13 MB ones well below
+that; jax's own Hopper matmul (``jax.experimental.pallas.ops.gpu.hopper_matmul_mgpu``: one CTA
+per SM looping over output tiles, a warp-specialised TMA ring feeding two wgmma warpgroups)
+streams those at 0.5-1.3 TB/s (``benchmarks/skinny_gemm.py``). Its M tile is wgmma's 64 rows,
+so the rows are zero-padded to 64 (free: the weight stream is the cost at this M).
 
 ``gemm(x, w, dtype, impl)`` is the packed UNet's GEMM: with ``impl = "mosaic"``, for a bf16
 weight of at most ``MOSAIC_MAX_BYTES`` whose shape tiles, the Mosaic kernel when lowered for
@@ -23,8 +23,8 @@ from jax import lax
 
 GEMM_IMPLS = ("xla", "mosaic")
 WGMMA_M = 64
-# the convs below this weight size (the DP3 UNet's 512-2048-channel ones, 2.6-12.6 MB) are
-# those XLA streams at 0.3-1 TB/s at batch 1 (H100; benchmarks/README.md, session 32)
+# the DP3 UNet's convs below this weight size are its 2.6-12.6 MB ones; from 25 MB up XLA's
+# GEMM beats the kernel (H100; benchmarks/README.md, "Thirty-second session")
 MOSAIC_MAX_BYTES = 16 * 2 ** 20
 H100_SMS = 132  # the grid when lowering for CUDA on a machine without a GPU to ask
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 
 from sfcrp_jax.nn.conv1d import conv_transpose_padding
 from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue
@@ -85,9 +84,6 @@ def _gemm(x, w, n_taps: int, dtype, impl: str = "xla") -> jax.Array:
     in bf16 the tap tensor, T times the conv's output, costs half the bytes; its readers sum
     it in float32. impl: ``nn.hopper_gemm.gemm``'s ("mosaic": the small bf16 convs on the
     Hopper Mosaic GPU matmul)."""
-    if impl == "xla":
-        y = lax.dot_general(x, w, (((2,), (0,)), ((), ())), preferred_element_type=dtype)
-        return y.reshape(x.shape[:2] + (n_taps, -1))
     y = matmul(x.reshape(-1, x.shape[2]), w, dtype, impl)
     return y.reshape(x.shape[:2] + (n_taps, -1))
 
