@@ -64,6 +64,29 @@ def test_epilogue_matches_numpy(impl, length, pad, with_res, film_offset):
     assert not np.asarray(got)[:, :pad].any() and not np.asarray(got)[:, lp - pad:].any()
 
 
+@pytest.mark.parametrize("impl", ["xla", "pallas"])
+def test_epilogue_reads_only_its_rows_of_a_taller_tile(impl):
+    """rows=Lp: taps (and a residual GEMM's taps) of 64 rows, a Mosaic GEMM tile, give the
+    result of their first Lp rows; what lies below is never read."""
+    r = np.random.default_rng(5)
+    b, lp, c, groups, pad = 1, 12, 32, 4, 2
+    taps = r.normal(size=(b, 64, 6, c)).astype(np.float32)
+    res = r.normal(size=(b, 64, 6, c)).astype(np.float32)
+    vecs = [r.normal(size=c).astype(np.float32) for _ in range(4)]
+
+    def run(tp, rs, rows):
+        return np.asarray(jax.jit(lambda tp, rs, *v: conv_block_epilogue(
+            impl, tp, 5, *v[:3], groups, pad, res=rs, res_tap=5, res_bias=v[3], rows=rows))(
+            tp, rs, *vecs))
+
+    want = run(taps[:, :lp], res[:, :lp], None)
+    got = run(taps, res, lp)
+    assert got.shape == (b, lp, c)
+    np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="rows=70 but taps hold 64 and res 12"):
+        conv_block_epilogue(impl, taps, 5, *vecs[:3], groups, pad, res=res[:, :lp], rows=70)
+
+
 def test_epilogue_errors_name_the_shapes():
     taps = jnp.zeros((1, 8, 5, 32))
     v = jnp.zeros(32)

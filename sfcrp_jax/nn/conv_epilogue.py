@@ -34,8 +34,8 @@ def film_mul_add(film, offset: int, c: int):
 
 
 def _epilogue_jnp(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res,
-                  res_tap, res_bias, out_dtype):
-    length, c = taps.shape[1] - 2 * pad, taps.shape[-1]
+                  res_tap, res_bias, out_dtype, rows):
+    length, c = rows - 2 * pad, taps.shape[-1]
     y = sum(taps[:, k:k + length, k].astype(jnp.float32) for k in range(n_taps)) + bias
     mul, add = film_mul_add(film, film_offset, c)
     h = group_norm_mish_jnp(y, scale.reshape(1, c), gbias.reshape(1, c), groups, mul, add)
@@ -100,20 +100,22 @@ def _kernel(*refs, n_taps: int, length: int, pad: int, channels: int,
 
 
 def _epilogue_pallas(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res,
-                     res_tap, res_bias, out_dtype):
+                     res_tap, res_bias, out_dtype, rows):
     from jax.experimental import pallas as pl
 
-    b, lp, t, c = taps.shape
-    cg = c // groups
+    b, lt, t, c = taps.shape
+    lp, cg = rows, c // groups
     chan = pl.BlockSpec((1, cg), lambda i, g: (0, g))
     args = [taps, bias.reshape(1, c), scale.reshape(1, c), gbias.reshape(1, c)]
-    specs = [pl.BlockSpec((1, lp, t, cg), lambda i, g: (i, 0, 0, g)), chan, chan, chan]
+    # every row of taps and res (Triton blocks are whole or power-of-two dims); the kernel
+    # reads the first lp
+    specs = [pl.BlockSpec((1, lt, t, cg), lambda i, g: (i, 0, 0, g)), chan, chan, chan]
     if film is not None:  # the whole row of sequence i; the kernel slices its group
         args.append(film)
         specs.append(pl.BlockSpec((1, film.shape[1]), lambda i, g: (i, 0)))
     if res is not None:
         args.append(res)
-        specs.append(pl.BlockSpec((1, lp, res.shape[2], cg), lambda i, g: (i, 0, 0, g)))
+        specs.append(pl.BlockSpec((1,) + res.shape[1:3] + (cg,), lambda i, g: (i, 0, 0, g)))
     if res_bias is not None:
         args.append(res_bias.reshape(1, c))
         specs.append(chan)
@@ -130,7 +132,7 @@ def _epilogue_pallas(taps, n_taps, bias, scale, gbias, groups, pad, film, film_o
 
 def conv_block_epilogue(impl: str, taps, n_taps: int, bias, scale, gbias, groups: int,
                         pad: int, film=None, film_offset: int = 0, res=None, res_tap: int = 0,
-                        res_bias=None, out_dtype=jnp.float32) -> jax.Array:
+                        res_bias=None, out_dtype=jnp.float32, rows=None) -> jax.Array:
     """(B, L + 2 pad, C) in ``out_dtype``, rows [pad, pad + L) =
     mish(GroupNorm(sum_k taps[:, k:k + L, k] + bias)) * mul + add + res[:, pad:pad + L, res_tap]
     + res_bias, the other rows zero.
@@ -140,9 +142,16 @@ def conv_block_epilogue(impl: str, taps, n_taps: int, bias, scale, gbias, groups
     (mul 1, add 0): FiLM projections of several blocks side by side, this block's
     mul = film[:, film_offset:film_offset + C] and add the next C columns (so one array per
     step feeds every block, no per-block slices); res (B, L + 2 pad, Tr, C) or None (a
-    padded sequence or another GEMM's taps); res_bias (C,) float32 or None.
+    padded sequence or another GEMM's taps); res_bias (C,) float32 or None. rows: the
+    padded length L + 2 pad where taps and res hold more rows (a GEMM's 64-row tile, as
+    ``nn.hopper_gemm.gemm(..., tile_rows=True)`` returns it; the rest are not read); default
+    taps.shape[1].
     """
-    b, lp, _, c = taps.shape
+    b, lt, _, c = taps.shape
+    rows = lt if rows is None else rows
+    if rows > lt or (res is not None and rows > res.shape[1]):
+        raise ValueError(f"conv_block_epilogue: rows={rows} but taps hold {lt}"
+                         + ("" if res is None else f" and res {res.shape[1]}"))
     if c % groups:
         raise ValueError(f"conv_block_epilogue: {c} channels not divisible by {groups} groups")
     if film is not None and film.shape[1] < film_offset + 2 * c:
@@ -152,4 +161,4 @@ def conv_block_epilogue(impl: str, taps, n_taps: int, bias, scale, gbias, groups
     if check_norm_impl(impl) == "pallas" and is_pow2(c // groups):
         fn = _epilogue_pallas
     return fn(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res, res_tap,
-              res_bias, out_dtype)
+              res_bias, out_dtype, rows)

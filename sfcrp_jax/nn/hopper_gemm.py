@@ -62,9 +62,12 @@ def mosaic_matmul(a: jax.Array, b: jax.Array) -> jax.Array:
     return call(a, b, None)
 
 
-def gemm(x: jax.Array, w: jax.Array, dtype, impl: str = "xla") -> jax.Array:
+def gemm(x: jax.Array, w: jax.Array, dtype, impl: str = "xla",
+         tile_rows: bool = False) -> jax.Array:
     """x (M, K) @ w (K, N) -> (M, N) in ``dtype`` (accumulated in float32), by ``impl``
-    ("xla" | "mosaic", see the module docstring)."""
+    ("xla" | "mosaic", see the module docstring). tile_rows: where the Mosaic kernel takes
+    it, its whole (64, N) tile (rows M.. zero), so a reader of the first M rows needs no
+    slice copy; the XLA dot's (M, N) otherwise."""
     if impl not in GEMM_IMPLS:
         raise ValueError(f"gemm impl must be one of {GEMM_IMPLS}, got {impl!r}")
 
@@ -75,7 +78,14 @@ def gemm(x: jax.Array, w: jax.Array, dtype, impl: str = "xla") -> jax.Array:
     if impl == "xla" or w.dtype != x.dtype or not mosaic_fits(m, k, n, dtype):
         return xla(x, w)
 
-    def mosaic(x, w):
-        return mosaic_matmul(jnp.pad(x, ((0, WGMMA_M - m), (0, 0))), w)[:m]
+    def pad(x):
+        return jnp.pad(x, ((0, WGMMA_M - m), (0, 0)))
 
-    return lax.platform_dependent(x, w, cuda=mosaic, default=xla)
+    def mosaic(x, w):
+        y = mosaic_matmul(pad(x), w)
+        return y if tile_rows else y[:m]
+
+    def xla_rows(x, w):  # the same shape off CUDA, as platform_dependent's branches must be
+        return pad(xla(x, w)) if tile_rows else xla(x, w)
+
+    return lax.platform_dependent(x, w, cuda=mosaic, default=xla_rows)

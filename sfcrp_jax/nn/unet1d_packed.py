@@ -79,13 +79,16 @@ def pack_unet(params, unet: ConditionalUnet1D, lay=None) -> dict:
 
 
 def _gemm(x, w, n_taps: int, dtype, impl: str = "xla") -> jax.Array:
-    """x (B, Lp, Cin) @ w (Cin, T * Cout) -> (B, Lp, T, Cout) in ``dtype``: the compute
+    """x (B, Lp, Cin) @ w (Cin, T * Cout) -> (B, Lr, T, Cout) in ``dtype``: the compute
     dtype, as the module's convs store their outputs (accumulated in float32 either way), so
     in bf16 the tap tensor, T times the conv's output, costs half the bytes; its readers sum
     it in float32. impl: ``nn.hopper_gemm.gemm``'s ("mosaic": the small bf16 convs on the
-    Hopper Mosaic GPU matmul)."""
-    y = matmul(x.reshape(-1, x.shape[2]), w, dtype, impl)
-    return y.reshape(x.shape[:2] + (n_taps, -1))
+    Hopper Mosaic GPU matmul). Lr = Lp, except for a single sequence on that kernel: its
+    64-row tile, Lr = 64 (rows Lp.. zero), which the readers take as it is (every one slices
+    the rows it needs), so no copy cuts it to Lp."""
+    b, lp, cin = x.shape
+    y = matmul(x.reshape(b * lp, cin), w, dtype, impl, tile_rows=b == 1)
+    return y.reshape((b, y.shape[0] // b, n_taps, -1))
 
 
 def _pad(y, pad: int, dtype) -> jax.Array:
@@ -146,20 +149,20 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
     pad, n = k // 2, len(unet.down_dims)
     step = iter(zip(packed["blocks"], offsets))
 
-    def epilogue(p, taps, **kw):
+    def epilogue(p, taps, rows, **kw):
         return conv_block_epilogue(impl, taps, k, p["b"], p["scale"], p["gbias"], groups, pad,
-                                   out_dtype=dt, **kw)
+                                   out_dtype=dt, rows=rows, **kw)
 
     def res_block(xp):
         blk, film_offset = next(step)
         c1, c2 = blk["c1"], blk["c2"]
         t1 = _gemm(xp, c1["w"], c1["w"].shape[1] // c2["w"].shape[0], dt, gemm)
-        h = epilogue(c1, t1, film=film_all, film_offset=film_offset)
+        h = epilogue(c1, t1, xp.shape[1], film=film_all, film_offset=film_offset)
         if "res_b" in c1:  # the residual 1x1 conv is tap K of the first GEMM
             res, res_tap, res_b = t1, k, c1["res_b"]
         else:
             res, res_tap, res_b = xp[:, :, None], 0, None
-        return epilogue(c2, _gemm(h, c2["w"], k, dt, gemm), res=res, res_tap=res_tap, res_bias=res_b)
+        return epilogue(c2, _gemm(h, c2["w"], k, dt, gemm), xp.shape[1], res=res, res_tap=res_tap, res_bias=res_b)
 
     h = x.shape[1]
     xp = _pad(x, pad, dt)
@@ -174,6 +177,6 @@ def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
         xp = res_block(res_block(jnp.concatenate([xp, skips[i]], axis=-1)))
         xp = up_conv(packed["up"][j], xp, pad, dt, gemm)
     fin = packed["final"]
-    xp = epilogue(fin, _gemm(xp, fin["w"], k, dt, gemm))
+    xp = epilogue(fin, _gemm(xp, fin["w"], k, dt, gemm), xp.shape[1])
     y = _gemm(xp, packed["out"]["w"], 1, jnp.float32)[:, pad:pad + h, 0] + packed["out"]["b"]
     return y
