@@ -60,9 +60,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import emit, traced  # noqa: E402
 from stream_conv import K, copies, select_shapes  # noqa: E402
 
+from sfcrp_jax.nn.hopper_gemm import WGMMA_M, mosaic_matmul  # noqa: E402
 from sfcrp_jax.nn.unet1d_packed import _gemm  # noqa: E402
 
-WGMMA_M = 64
 SMEM_BYTES = 220 * 1024  # of the H100's 227 KiB per block, a margin for barriers
 
 
@@ -106,7 +106,7 @@ def mgpu_dot(a, b, tile_n: int, tile_k: int, steps: int):
 
     cfg = hm.TuningConfig(tile_m=WGMMA_M, tile_n=tile_n, tile_k=tile_k,
                           max_concurrent_steps=steps, epi_tile_m=WGMMA_M, epi_tile_n=64)
-    return hm.matmul(a, b, None, cfg)
+    return mosaic_matmul(a, b, cfg)
 
 
 def mgpu_t_dot(x, w_t, wg: str, tile_k: int, steps: int, dtype):
@@ -120,7 +120,7 @@ def mgpu_t_dot(x, w_t, wg: str, tile_k: int, steps: int, dtype):
                           max_concurrent_steps=steps, epi_tile_m=WGMMA_M, epi_tile_n=WGMMA_M,
                           grid_minor_dim=hm.MatmulDimension.M, wg_dimension=dim)
     b = jnp.pad(x, ((0, mp - x.shape[0]), (0, 0))).T
-    return hm.matmul(w_t, b, None, cfg)[:, :x.shape[0]].T.astype(dtype)
+    return mosaic_matmul(w_t, b, cfg)[:, :x.shape[0]].T.astype(dtype)
 
 
 def mgpu_t_configs(k: int, n: int, itemsize: int) -> list[tuple[str, int, int]]:

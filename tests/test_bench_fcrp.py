@@ -141,12 +141,11 @@ def test_skinny_gemm_split_layout_is_the_product(rows, split):
     assert skinny.splits(20) == [1, 2] and skinny.splits(8) == [1, 2, 4, 8]
 
 
-def test_skinny_gemm_small_rows_and_mgpu_lowering(capsys, monkeypatch):
+def test_skinny_gemm_small_rows_and_mgpu_lowering(capsys):
     import functools
 
     import jax
     import jax.numpy as jnp
-    from jax.experimental.pallas.ops.gpu import hopper_matmul_mgpu as hm
 
     with pytest.raises(SystemExit):  # a conv the UNet does not have
         skinny.parse_args(["--shapes", "2048x1000"])
@@ -159,7 +158,6 @@ def test_skinny_gemm_small_rows_and_mgpu_lowering(capsys, monkeypatch):
     cfgs = skinny.mgpu_configs(2048, 10240, 8, 2)
     assert len({c[:2] for c in cfgs}) == len(cfgs) == 4  # the deepest ring per tile shape
     assert len(skinny.mgpu_configs(2048, 10240, 8, 2, every_depth=True)) > len(cfgs)
-    monkeypatch.setattr(hm, "get_num_sms", lambda: 132)  # an H100's; no GPU here to ask
     for tn, tk, steps in cfgs[:2]:
         dot = functools.partial(skinny.mgpu_dot, tile_n=tn, tile_k=tk, steps=steps)
         fn = jax.jit(lambda x, w: skinny.split_product(dot, x, w, 8, jnp.bfloat16))

@@ -42,17 +42,20 @@ def _num_sms() -> int:
     return int(getattr(d, "core_count", 0) or H100_SMS) if d.platform == "gpu" else H100_SMS
 
 
-def mosaic_matmul(a: jax.Array, b: jax.Array) -> jax.Array:
-    """a (64 i, K) @ b (K, N) -> (64 i, N) bf16 by the Hopper Mosaic GPU kernel (CUDA, sm_90a
-    only): 64 x 64 tiles per warpgroup, K tiles of 128 (64 where K is not a multiple), the
-    deepest ring that the H100's shared memory holds."""
+def mosaic_matmul(a: jax.Array, b: jax.Array, cfg=None) -> jax.Array:
+    """a (64 i, K) @ b (K, N) -> (64 i, N) in a's dtype by the Hopper Mosaic GPU kernel (CUDA,
+    sm_90a only), one persistent CTA per SM (``hopper_matmul_mgpu.matmul`` asks the default
+    device for the SM count, which a CPU lowering for CUDA cannot). cfg: its
+    ``TuningConfig``; by default 64 x 64 tiles per warpgroup, K tiles of 128 (64 where K is
+    not a multiple), the deepest ring that the H100's shared memory holds."""
     from jax.experimental.pallas import mosaic_gpu as plgpu
     from jax.experimental.pallas.ops.gpu import hopper_matmul_mgpu as hm
 
-    tile_k = 128 if a.shape[1] % 128 == 0 else 64
-    cfg = hm.TuningConfig(tile_m=WGMMA_M, tile_n=64, tile_k=tile_k,
-                          max_concurrent_steps=4 if tile_k == 128 else 8,
-                          epi_tile_m=WGMMA_M, epi_tile_n=64)
+    if cfg is None:
+        tile_k = 128 if a.shape[1] % 128 == 0 else 64
+        cfg = hm.TuningConfig(tile_m=WGMMA_M, tile_n=64, tile_k=tile_k,
+                              max_concurrent_steps=4 if tile_k == 128 else 8,
+                              epi_tile_m=WGMMA_M, epi_tile_n=64)
     call = plgpu.kernel(functools.partial(hm.kernel, config=cfg),
                         out_type=jax.ShapeDtypeStruct((a.shape[0], b.shape[1]), a.dtype),
                         grid=(_num_sms(),), grid_names=("cluster_grid",), cluster=(1,),
