@@ -37,9 +37,10 @@ def mosaic_fits(m: int, k: int, n: int, dtype) -> bool:
             and n % 128 == 0 and k * n * 2 <= MOSAIC_MAX_BYTES)
 
 
-def _num_sms() -> int:
+def sm_count(fallback: int) -> int:
+    """The first GPU's SM count; ``fallback`` without a GPU (or one that does not say)."""
     d = jax.devices()[0]
-    return int(getattr(d, "core_count", 0) or H100_SMS) if d.platform == "gpu" else H100_SMS
+    return int(getattr(d, "core_count", 0) or fallback) if d.platform == "gpu" else fallback
 
 
 def mosaic_matmul(a: jax.Array, b: jax.Array, cfg=None) -> jax.Array:
@@ -58,7 +59,7 @@ def mosaic_matmul(a: jax.Array, b: jax.Array, cfg=None) -> jax.Array:
                               epi_tile_m=WGMMA_M, epi_tile_n=64)
     call = plgpu.kernel(functools.partial(hm.kernel, config=cfg),
                         out_type=jax.ShapeDtypeStruct((a.shape[0], b.shape[1]), a.dtype),
-                        grid=(_num_sms(),), grid_names=("cluster_grid",), cluster=(1,),
+                        grid=(sm_count(H100_SMS),), grid_names=("cluster_grid",), cluster=(1,),
                         cluster_names=("cluster",), num_threads=3, thread_name="wg",
                         compiler_params=plgpu.CompilerParams(
                             lowering_semantics=plgpu.LoweringSemantics.Warpgroup))

@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from sfcrp_jax.nn.fused_norm import is_pow2, run_pallas
+from sfcrp_jax.nn.hopper_gemm import sm_count
 from sfcrp_jax.nn.stream_conv import (MIN_DOT, TARGET_PROGRAMS, ConvUnit, ResampleUnit,
                                       RowLayout, _bump, _parts_shape, conv_unit,
                                       conv_unit_plan, first_weights, resample_unit,
@@ -53,8 +54,7 @@ from sfcrp_jax.nn.unet1d_stream import flat_input, project_out, walk_blocks
 def resident_programs() -> int:
     """Programs that are resident at once when there is one per SM: the first GPU's SM count,
     else 1."""
-    d = jax.devices()[0]
-    return int(getattr(d, "core_count", 0) or 1) if d.platform == "gpu" else 1
+    return sm_count(1)
 
 
 @dataclasses.dataclass(frozen=True)
