@@ -22,8 +22,9 @@ or inside each step, FCrPConfig.film_precompute),
 --unet module packed stream (the sampler's UNet: the flax module, the packed inference path
 with one GEMM + one fused epilogue per conv block, or the weight-streaming path with one
 kernel per conv, nn/unet1d_stream.py; .unet_infer; act only: packed/stream rows run no train),
---packed-gemm xla mosaic (the packed UNet's conv GEMMs: XLA's, or the small bf16 ones on jax's
-Hopper Mosaic GPU matmul, nn/hopper_gemm.py, .packed_gemm),
+--split-k 1 2 and --epilogue-warps 4 8 (the packed UNet's K split of its widest batch-1
+convs, partials added by the epilogues, and the epilogues' Triton warps; .packed_split_k,
+.epilogue_warps: packed rows repeat per combination),
 --stream-programs 256 1024, --stream-cols 32 64, --stream-stages 2 3 (the stream UNet's
 tiling, FCrPConfig.stream_programs / stream_cols / stream_stages: its rows repeat per
 combination), --unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off
@@ -60,7 +61,6 @@ from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
 from sfcrp_jax.nn.fcrp import UNET_INFERS, FCrPNet
 from sfcrp_jax.nn.fused_norm import NORM_IMPLS
-from sfcrp_jax.nn.hopper_gemm import GEMM_IMPLS
 from sfcrp_jax.policy import (COMMAND_BUFFERS, GEMM_SEARCHES, STREAMED, act_compiler_options,
                               init_params, make_act_fn, make_loss_fn, prepared_params)
 from sfcrp_jax.train.optim import make_optimizer
@@ -166,14 +166,19 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
               for pw in itertools.product(args.persist_per_sm, args.persist_warps)]
     unets = [(ui, st, pg) for ui in args.unet for st in
              (per_sm if ui == "persist" else tilings if ui in STREAMED else [None])
-             for pg in (args.packed_gemm if ui == "packed" else [None])]
+             for pg in (itertools.product(args.split_k, args.epilogue_warps)
+                        if ui == "packed" else [None])]
     for dt, conv, film, nimpl, (ui, st, pg) in itertools.product(
             args.dtypes, args.conv, args.film, args.norm, unets):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
                                   film_precompute=film == "pre", norm_impl=nimpl,
-                                  unet_infer=ui, packed_gemm=pg or cfg0.packed_gemm)
-        # --unet packed: the GEMMs' tag where not XLA's
-        sp_gemm = "" if pg in (None, "xla") else f"_{pg}"
+                                  unet_infer=ui)
+        if pg is not None:
+            cfg = dataclasses.replace(cfg, packed_split_k=pg[0], epilogue_warps=pg[1])
+        # --unet packed: k<split> w<warps> in the tag where not the defaults
+        sp_gemm = "" if pg is None else "".join(
+            f"_{k}{v}" for k, v, d in zip("kw", pg, (cfg0.packed_split_k, cfg0.epilogue_warps))
+            if v != d)
         if st is not None:
             cfg = dataclasses.replace(cfg, stream_programs=st[0], stream_cols=st[1],
                                       stream_stages=st[2],
@@ -187,7 +192,8 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
             if v is not None and v != d)
         model = FCrPNet(cfg)
         base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
-                    norm=nimpl, unet=ui, packed_gemm=pg, **dict(zip(
+                    norm=nimpl, unet=ui, **dict(zip(("packed_split_k", "epilogue_warps"),
+                                                      pg or (None, None))), **dict(zip(
                         ("stream_programs", "stream_cols", "stream_stages", "persist_per_sm",
                          "persist_warps"), st or (None,) * 5)),
                     horizon=cfg.horizon,
@@ -309,10 +315,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="UNet GroupNorm-Mish epilogues (FCrPConfig.norm_impl)")
     p.add_argument("--unet", nargs="+", default=[FCrPConfig().unet_infer], choices=UNET_INFERS,
                    help="the sampler's UNet: flax module, packed or streaming path (act only)")
-    p.add_argument("--packed-gemm", nargs="+", default=[FCrPConfig().packed_gemm],
-                   choices=GEMM_IMPLS,
-                   help="--unet packed: the convs' GEMMs (FCrPConfig.packed_gemm; mosaic: "
-                        "the small bf16 ones on jax's Hopper Mosaic GPU matmul)")
+    p.add_argument("--split-k", type=int, nargs="+", default=[FCrPConfig().packed_split_k],
+                   help="--unet packed: K split of the widest batch-1 convs "
+                        "(FCrPConfig.packed_split_k)")
+    p.add_argument("--epilogue-warps", type=int, nargs="+",
+                   default=[FCrPConfig().epilogue_warps],
+                   help="--unet packed: Triton warps of the conv epilogues "
+                        "(FCrPConfig.epilogue_warps)")
     p.add_argument("--stream-programs", type=int, nargs="+",
                    default=[FCrPConfig().stream_programs],
                    help="--unet stream: ~programs per conv kernel (FCrPConfig.stream_programs)")

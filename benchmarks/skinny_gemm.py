@@ -60,8 +60,29 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import emit, traced  # noqa: E402
 from stream_conv import K, copies, select_shapes  # noqa: E402
 
-from sfcrp_jax.nn.hopper_gemm import WGMMA_M, mosaic_matmul  # noqa: E402
+from sfcrp_jax.nn.fused_norm import sm_count  # noqa: E402
 from sfcrp_jax.nn.unet1d_packed import _gemm  # noqa: E402
+
+WGMMA_M = 64  # wgmma's M: the kernel's row tile
+H100_SMS = 132  # the grid when lowering for CUDA on a machine without a GPU to ask
+
+
+def mosaic_matmul(a: jax.Array, b: jax.Array, cfg) -> jax.Array:
+    """a (64 i, K) @ b (K, N) -> (64 i, N) in a's dtype by jax's Hopper Mosaic GPU matmul
+    (CUDA, sm_90a only) with TuningConfig ``cfg``, one persistent CTA per SM
+    (``hopper_matmul_mgpu.matmul`` asks the default device for the SM count, which a CPU
+    lowering for CUDA cannot)."""
+    from jax.experimental.pallas import mosaic_gpu as plgpu
+    from jax.experimental.pallas.ops.gpu import hopper_matmul_mgpu as hm
+
+    call = plgpu.kernel(functools.partial(hm.kernel, config=cfg),
+                        out_type=jax.ShapeDtypeStruct((a.shape[0], b.shape[1]), a.dtype),
+                        grid=(sm_count(H100_SMS),), grid_names=("cluster_grid",), cluster=(1,),
+                        cluster_names=("cluster",), num_threads=3, thread_name="wg",
+                        compiler_params=plgpu.CompilerParams(
+                            lowering_semantics=plgpu.LoweringSemantics.Warpgroup))
+    return call(a, b, None)
+
 
 SMEM_BYTES = 220 * 1024  # of the H100's 227 KiB per block, a margin for barriers
 

@@ -186,10 +186,16 @@ class FCrPConfig:
     # (H200: 4.8 vs 3.9 ms; H100: 4.64 vs 4.56 at stream_cols=64, stream_stages=3)
     # (benchmarks/README.md, "FCrP")
     unet_infer: str = "module"
-    # unet_infer=packed: the convs' GEMMs, "xla" | "mosaic" (nn/hopper_gemm.py: the bf16 convs
-    # with weights <= 16 MB on jax's Hopper Mosaic GPU matmul, at <= 64 rows; XLA's elsewhere
-    # and off CUDA)
-    packed_gemm: str = "xla"
+    # unet_infer=packed: the K split of the widest convs' GEMMs (Cin >= 2048) at batch-1 sizes
+    # (<= 64 rows), their partials added by the epilogue instead of XLA's own split-K
+    # reduction kernel (nn/unet1d_packed.conv_split; 90 fewer kernels per DP3-dims chunk);
+    # 1: XLA decides
+    packed_split_k: int = 2
+    # unet_infer=packed, norm_impl=pallas: Triton warps per program of the conv epilogues
+    # (8 programs per conv at batch 1; 8 warps: 0.15 ms less busy per bf16 chunk than 4).
+    # With split 2: 4.24 vs 4.52 ms per bf16 chunk (H100, DP3 dims, mean of 4 A/B runs;
+    # benchmarks/README.md, "Thirty-third session")
+    epilogue_warps: int = 8
     # unet_infer=stream/persist: ~programs per conv (nn/stream_conv.default_tiles: the Cin
     # split; more programs keep more weight bytes in flight, more partials to add); tiling only
     stream_programs: int = 256

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from sfcrp_jax import diffusion, normalizer as nz
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig
 from sfcrp_jax.nn.fcrp import FCrPNet, denoiser_input, unet_from_config
-from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_unet
+from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_films, pack_unet, packed_films
 from sfcrp_jax.nn.unet1d_persist import apply_persist
 from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
 from sfcrp_jax.policy_obs import PolicyObs, absolute_actions, build_batch, relative_actions
@@ -82,7 +82,8 @@ def repacked(cfg: FCrPConfig) -> tuple:
     if cfg.unet_infer == "persist":
         apply = functools.partial(apply, per_sm=cfg.persist_per_sm, warps=cfg.persist_warps)
     if cfg.unet_infer == "packed":
-        apply = functools.partial(apply, gemm=cfg.packed_gemm)
+        apply = functools.partial(apply, split_k=cfg.packed_split_k,
+                                  warps=cfg.epilogue_warps)
     return pack, apply
 
 
@@ -94,9 +95,9 @@ def inference_params(params, cfg: FCrPConfig):
       the act function reads 2-byte weights;
     - with ``cfg.unet_infer = "packed"`` / ``"stream"`` / ``"persist"`` the UNet's conv
       weights repacked for ``nn.unet1d_packed`` / ``nn.unet1d_stream`` (both streaming UNets)
-      under ``"unet_<unet_infer>"``;
-      ``"unet"`` keeps only what the FiLM projections read (the Dense layers). Params already
-      repacked pass through.
+      under ``"unet_<unet_infer>"``, and the FiLM projections' Dense layers, every block's
+      side by side, under ``"unet_film"`` (``nn.unet1d_packed.pack_films``) in place of
+      ``"unet"``. Params already repacked pass through.
     Without either, ``params`` unchanged."""
     if any(f"unet_{k}" in params for k in REPACKED):
         return params
@@ -109,12 +110,10 @@ def inference_params(params, cfg: FCrPConfig):
         params = jax.tree.map(cast, params)
     unet = unet_from_config(cfg)  # validates cfg.unet_infer
     if cfg.unet_infer in REPACKED:
-        p = params["unet"]
-        dense = {k: v for k, v in p.items() if k.startswith("Dense_")}
-        dense.update({k: {"Dense_0": v["Dense_0"]} for k, v in p.items()
-                      if k.startswith("ConditionalResidualBlock1D_")})
+        p = {k: v for k, v in params.items() if k != "unet"}
         pack = repacked(cfg)[0]
-        params = dict(params, unet=dense, **{f"unet_{cfg.unet_infer}": pack(p, unet)})
+        params = dict(p, unet_film=pack_films(params["unet"], unet),
+                      **{f"unet_{cfg.unet_infer}": pack(params["unet"], unet)})
     return params
 
 
@@ -155,14 +154,15 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
                 return model.apply(variables, x[None], t[None], c_[None], exec_mask[None],
                                    films, method=FCrPNet.denoise)[0]
             if films is None:
-                films = model.apply(variables, t[None], c_[None], method=FCrPNet.films)
+                films = packed_films(params["unet_film"], packed, t[None], c_[None])
             x = denoiser_input(cfg, x[None], exec_mask[None])
             return apply(params[f"unet_{cfg.unet_infer}"], packed, x, films)[0]
 
         step_films = None
-        if cfg.film_precompute:  # tuple of (S, 2 C_block), S inference steps
-            step_films = model.apply(variables, ts, jnp.broadcast_to(c, (ts.shape[0],) + c.shape),
-                                     method=FCrPNet.films)
+        if cfg.film_precompute:  # (S, 2 C_block) per block (repacked: side by side), S steps
+            cs = jnp.broadcast_to(c, (ts.shape[0],) + c.shape)
+            step_films = (model.apply(variables, ts, cs, method=FCrPNet.films)
+                          if packed is None else packed_films(params["unet_film"], packed, ts, cs))
         return diffusion.sample_from_config(denoise, c, k, shape, dcfg, schedule,
                                             step_cond=step_films)
 

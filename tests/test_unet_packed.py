@@ -1,6 +1,7 @@
 """The packed inference UNet (``nn/unet1d_packed.py``) and its conv-block epilogue
 (``nn/conv_epilogue.py``): numpy references, the flax UNet, the sampler, the CUDA lowering."""
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -13,7 +14,7 @@ from sfcrp_jax.config import DiffusionConfig, FCrPConfig
 from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue, pow2_chunks
 from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
-from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_unet
+from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_films, pack_unet, packed_films
 from sfcrp_jax.policy import inference_params, sample_actions
 from test_fcrp import TINY, _obs, random_params
 
@@ -65,26 +66,21 @@ def test_epilogue_matches_numpy(impl, length, pad, with_res, film_offset):
 
 
 @pytest.mark.parametrize("impl", ["xla", "pallas"])
-def test_epilogue_reads_only_its_rows_of_a_taller_tile(impl):
-    """rows=Lp: taps (and a residual GEMM's taps) of 64 rows, a Mosaic GEMM tile, give the
-    result of their first Lp rows; what lies below is never read."""
-    r = np.random.default_rng(5)
-    b, lp, c, groups, pad = 1, 12, 32, 4, 2
-    taps = r.normal(size=(b, 64, 6, c)).astype(np.float32)
-    res = r.normal(size=(b, 64, 6, c)).astype(np.float32)
-    vecs = [r.normal(size=c).astype(np.float32) for _ in range(4)]
-
-    def run(tp, rs, rows):
-        return np.asarray(jax.jit(lambda tp, rs, *v: conv_block_epilogue(
-            impl, tp, 5, *v[:3], groups, pad, res=rs, res_tap=5, res_bias=v[3], rows=rows))(
-            tp, rs, *vecs))
-
-    want = run(taps[:, :lp], res[:, :lp], None)
-    got = run(taps, res, lp)
-    assert got.shape == (b, lp, c)
-    np.testing.assert_array_equal(got, want)
-    with pytest.raises(ValueError, match="rows=70 but taps hold 64 and res 12"):
-        conv_block_epilogue(impl, taps, 5, *vecs[:3], groups, pad, res=res[:, :lp], rows=70)
+def test_epilogue_adds_split_k_partials(impl):
+    """taps and res as S = 2 split-K partials (S, B, Lp, T, C): the result of their sums."""
+    r = np.random.default_rng(11)
+    b, lp, c, groups, pad = 2, 12, 32, 4, 2
+    taps = r.normal(size=(2, b, lp, 6, c)).astype(np.float32)
+    res = r.normal(size=(2, b, lp, 6, c)).astype(np.float32)
+    bias, scale, gbias, res_bias = (r.normal(size=c).astype(np.float32) for _ in range(4))
+    got = jax.jit(lambda tp, rs: conv_block_epilogue(
+        impl, tp, 5, bias, scale, gbias, groups, pad, res=rs, res_tap=5, res_bias=res_bias))(
+        taps, res)
+    want = numpy_epilogue(taps.sum(0), 5, bias, scale, gbias, groups, pad, np.ones((b, c)),
+                          np.zeros((b, c)), res.sum(0), 5, res_bias)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=3e-5, atol=3e-5)
+    with pytest.raises(ValueError, match=r"taps \(2, 12, 32\)"):
+        conv_block_epilogue(impl, taps[:, 0, :, 0], 5, bias, scale, gbias, groups, pad)
 
 
 def test_epilogue_errors_name_the_shapes():
@@ -138,6 +134,30 @@ def test_packed_unet_is_the_flax_unet(norm_impl, dims, horizon):
                                   np.asarray(first["Conv1dBlock_0"]["Conv_0"]["kernel"][2]))
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_packed_films_are_the_blocks_films_side_by_side(dtype):
+    """One GEMM on the blocks' FiLM kernels laid side by side at pack time = the module's
+    per-block projections concatenated; apply_packed takes either form."""
+    u = _unet((16, 32), "xla", dtype)
+    r = np.random.default_rng(4)
+    x = jnp.asarray(r.normal(size=(3, 8, 5)), jnp.float32)
+    t, g = jnp.array([0, 7, 99]), jnp.asarray(r.normal(size=(3, 12)), jnp.float32)
+    params = random_params(u, x, t, g, seed=9)
+    films, _ = flax_reference(u, params, x, t, g)
+    pf = pack_films(params, u)
+    assert pf["films"]["kernel"].shape == (8 + 12, 2 * sum(u.block_features()))
+    got = jax.jit(lambda p, t_, g_: packed_films(p, u, t_, g_))(pf, t, g)
+    np.testing.assert_allclose(np.asarray(got, np.float32),
+                               np.asarray(jnp.concatenate(films, -1), np.float32),
+                               rtol=1e-6 if dtype == jnp.float32 else 1e-2, atol=1e-6)
+    packed = pack_unet(params, u)
+    both = [np.asarray(jax.jit(lambda pk, x_, f: apply_packed(pk, u, x_, f))(packed, x, f))
+            for f in (films, jnp.concatenate(films, -1))]
+    np.testing.assert_array_equal(both[0], both[1])
+    with pytest.raises(ValueError, match="FiLM projections of width 10, expected 384"):
+        apply_packed(packed, u, x, jnp.zeros((3, 10)))
+
+
 @pytest.mark.parametrize("norm_impl", ["xla", "pallas"])
 def test_bf16_packed_is_as_accurate_as_the_bf16_module(norm_impl):
     """bf16: the GEMMs store their taps in bf16 (half the bytes; the module's convs store
@@ -183,9 +203,7 @@ def test_repacked_samplers_give_the_module_actions_and_pack_once():
         p = inference_params(params, cfg)
         if infer != "module":
             assert f"unet_{infer}" in p and inference_params(p, cfg) is p  # packed once
-            kept = {jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_leaves_with_path(
-                p["unet"])}
-            assert kept and all("Dense_" in k for k in kept)  # only what the FiLMs read
+            assert "unet" not in p and set(p["unet_film"]) == {"Dense_0", "Dense_1", "films"}
         m = FCrPNet(cfg)
         acts[infer, pre] = np.asarray(jax.jit(
             lambda p, o: sample_actions(p, m, o, key, sched, dcfg))(p, _obs()))
@@ -219,48 +237,42 @@ def test_lowered_for_cuda_one_gemm_and_one_triton_epilogue_per_conv_block():
     assert TRITON not in cpu
 
 
-def test_mosaic_gemms_take_the_small_bf16_convs(monkeypatch):
-    """packed_gemm=mosaic: each conv whose GEMM fits (``hopper_gemm.mosaic_fits``) lowers for
-    CUDA to one Mosaic GPU kernel instead of XLA's dot, the rest (the 5-channel input conv,
-    the output projection) stay XLA's; on the CPU the same function computes as gemm=xla."""
-    from sfcrp_jax.nn import hopper_gemm
+def test_split_k_takes_the_widest_batch1_convs(monkeypatch):
+    """packed_split_k: the GEMMs of convs with Cin >= SPLIT_MIN_CIN (lowered here to the tiny
+    UNet's 64) at <= 64 rows become batched GEMMs over Cin's slices whose partials the
+    epilogues add: the same function, and still one Triton epilogue per conv block."""
+    from sfcrp_jax.nn import unet1d_packed
 
-    fits = []
-    real = hopper_gemm.mosaic_fits
-    monkeypatch.setattr(hopper_gemm, "mosaic_fits",
-                        lambda *a: fits.append(real(*a)) or fits[-1])
-    u = _unet((64, 128), "pallas", jnp.bfloat16)
-    x, t, g = jnp.ones((1, 16, 5)), jnp.array([3]), jnp.ones((1, 12))
-    params = jax.eval_shape(u.init, jax.random.key(0), x, t, g)["params"]
-    cuda = lowered_text(lambda pk, f: apply_packed(pk, u, x, f, gemm="mosaic"),
-                        jax.eval_shape(lambda p: pack_unet(p, u), params),
-                        jax.eval_shape(lambda p: u.apply({"params": p}, None, t, g), params),
-                        platform="cuda")
-    n_fit = sum(fits)
-    assert 0 < n_fit < len(fits)
-    assert cuda.count("@mosaic_gpu_v2") == n_fit
-    conv_blocks = 2 * len(u.block_features()) + 1
-    assert cuda.count("stablehlo.dot_general") == conv_blocks + 2 + 1 - n_fit
-    # rows, K, N, dtype and size decide it
-    assert real(20, 2048, 3072, jnp.bfloat16)  # the 2048 -> 512 conv, 12.6 MB
-    assert not real(8, 2048, 10240, jnp.bfloat16)  # a 2048 -> 2048 conv, 42 MB: XLA's
-    assert not real(20, 512, 2560, jnp.float32)  # wgmma on float32 would be TF32
-    assert not real(65, 512, 2560, jnp.bfloat16) and not real(20, 32, 2560, jnp.bfloat16)
-    assert not real(20, 512, 2500, jnp.bfloat16)
-    with pytest.raises(ValueError, match="gemm impl must be one of"):
-        hopper_gemm.gemm(jnp.zeros((4, 64)), jnp.zeros((64, 128)), jnp.float32, "cublas")
-    # on the CPU: the same numbers as XLA's GEMMs
-    params = random_params(u, x, t, g, seed=1)
-    films, _ = flax_reference(u, params, x, t, g)
+    assert unet1d_packed.conv_split(8, 2048, 2) == 2 and unet1d_packed.conv_split(8, 2048, 1) == 1
+    assert unet1d_packed.conv_split(65, 2048, 2) == 1  # batch > 1: XLA's tiling has the rows
+    assert unet1d_packed.conv_split(8, 1024, 2) == 1 and unet1d_packed.conv_split(8, 2050, 4) == 1
+    monkeypatch.setattr(unet1d_packed, "SPLIT_MIN_CIN", 64)
+    u = _unet((16, 32, 64), "pallas")
+    r = np.random.default_rng(2)
+    x = jnp.asarray(r.normal(size=(1, 16, 5)), jnp.float32)
+    t, g = jnp.array([30]), jnp.asarray(r.normal(size=(1, 12)), jnp.float32)
+    params = random_params(u, x, t, g, seed=5)
+    films, want = flax_reference(u, params, x, t, g)
     packed = pack_unet(params, u)
-    got = {impl: np.asarray(jax.jit(lambda pk, f, impl=impl: apply_packed(
-        pk, u, x, f, gemm=impl))(packed, films)) for impl in ("xla", "mosaic")}
-    np.testing.assert_array_equal(got["mosaic"], got["xla"])
+    fn = lambda pk, x_, f: apply_packed(pk, u, x_, f, split_k=2)  # noqa: E731
+    np.testing.assert_allclose(np.asarray(jax.jit(fn)(packed, x, films)), np.asarray(want),
+                               rtol=2e-5, atol=2e-5)
+    batched = [e for e in jax.make_jaxpr(fn)(packed, x, films).jaxpr.eqns
+               if e.primitive.name == "dot_general" and e.params["dimension_numbers"][1][0]]
+    # Cin >= 64: three convs of the 64-channel level, the middle blocks' four, the first conv
+    # of each up level (64 + 64 and 32 + 32 skip channels)
+    assert len(batched) == 9
+    assert all(e.outvars[0].aval.shape[0] == 2 for e in batched)
+    _, cuda, _ = lowered_unet(pack_unet, functools.partial(apply_packed, split_k=2, warps=2))
+    assert cuda.count(f"custom_call @{TRITON}") == 2 * len(u.block_features()) + 1
+    assert "num_warps = 2" in cuda and "num_warps = 8" not in cuda  # not the default
 
 
 def test_bad_settings_are_clear_errors():
-    with pytest.raises(ValueError, match=r"packed_gemm='fast'.*'xla', 'mosaic'"):
-        inference_params({}, dataclasses.replace(FCrPConfig(), packed_gemm="fast"))
+    with pytest.raises(ValueError, match=r"packed_split_k=3: expected one of \(1, 2, 4, 8\)"):
+        inference_params({}, dataclasses.replace(FCrPConfig(), packed_split_k=3))
+    with pytest.raises(ValueError, match=r"epilogue_warps=5: expected one of \(1, 2, 4, 8,"):
+        inference_params({}, dataclasses.replace(FCrPConfig(), epilogue_warps=5))
     with pytest.raises(ValueError, match=r"unet_infer='fast'.*'module', 'packed'"):
         inference_params({}, dataclasses.replace(FCrPConfig(), unet_infer="fast"))
     with pytest.raises(ValueError, match=r"stream_programs=0: expected >= 1"):
@@ -269,7 +281,7 @@ def test_bad_settings_are_clear_errors():
         inference_params({}, dataclasses.replace(FCrPConfig(), stream_stages=0))
     with pytest.raises(ValueError, match=r"persist_per_sm=0: expected >= 1"):
         inference_params({}, dataclasses.replace(FCrPConfig(), persist_per_sm=0))
-    with pytest.raises(ValueError, match=r"persist_warps=3: expected 1, 2, 4, 8 or 16"):
+    with pytest.raises(ValueError, match=r"persist_warps=3: expected one of \(1, 2, 4, 8, 16\)"):
         inference_params({}, dataclasses.replace(FCrPConfig(), persist_warps=3))
     with pytest.raises(ValueError, match=r"stream_cols=24: expected a power of two >= 16"):
         inference_params({}, dataclasses.replace(FCrPConfig(), stream_cols=24))

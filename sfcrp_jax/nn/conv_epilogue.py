@@ -5,7 +5,8 @@ sum of the shifted tap products -> + bias -> GroupNorm -> Mish -> * mul + add (F
 Layout: a stride-1 convolution with K taps and padding p = K // 2 on a sequence kept
 zero-padded, x (B, L + 2p, Cin), is one GEMM with the packed kernel (Cin, T * Cout) (the K taps
 side by side, then an optional residual 1x1 conv): ``taps`` (B, L + 2p, T, Cout), and output
-row l is sum_k taps[l + k, k]. Every slice the epilogue reads or writes is static and in
+row l is sum_k taps[l + k, k]. A GEMM split over K gives S partial tap tensors
+(S, B, L + 2p, T, Cout) instead; the epilogue adds them (so no separate reduction kernel). Every slice the epilogue reads or writes is static and in
 bounds, which is why activations stay padded between blocks.
 
 ``impl`` "xla": jnp (XLA fuses it into a statistics pass and an elementwise pass);
@@ -33,9 +34,17 @@ def film_mul_add(film, offset: int, c: int):
     return f[..., :c], f[..., c:]
 
 
+def unsplit(t: jax.Array) -> jax.Array:
+    """Tap tensors (B, Lp, T, C), or S split-K partials of one (S, B, Lp, T, C) -> their sum
+    (B, Lp, T, C) in float32."""
+    return t.astype(jnp.float32).sum(0) if t.ndim == 5 else t.astype(jnp.float32)
+
+
 def _epilogue_jnp(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res,
-                  res_tap, res_bias, out_dtype, rows):
-    length, c = rows - 2 * pad, taps.shape[-1]
+                  res_tap, res_bias, out_dtype, warps):
+    del warps
+    taps, res = unsplit(taps), None if res is None else unsplit(res)
+    length, c = taps.shape[1] - 2 * pad, taps.shape[-1]
     y = sum(taps[:, k:k + length, k].astype(jnp.float32) for k in range(n_taps)) + bias
     mul, add = film_mul_add(film, film_offset, c)
     h = group_norm_mish_jnp(y, scale.reshape(1, c), gbias.reshape(1, c), groups, mul, add)
@@ -69,10 +78,16 @@ def _kernel(*refs, n_taps: int, length: int, pad: int, channels: int,
     o_ref = refs[4]
     cg = o_ref.shape[-1]
 
+    def rows(ref, start, size, tap):  # summed over the split-K partials of a 5-D ref
+        if len(ref.shape) == 4:
+            return ref[0, pl.ds(start, size), tap, :].astype(jnp.float32)
+        return sum(ref[s, 0, pl.ds(start, size), tap, :].astype(jnp.float32)
+                   for s in range(ref.shape[0]))
+
     def conv_rows(start, size):  # (size, C / groups) rows of one group of one sequence
-        y = t_ref[0, pl.ds(start, size), 0, :].astype(jnp.float32)
+        y = rows(t_ref, start, size, 0)
         for k in range(1, n_taps):
-            y = y + t_ref[0, pl.ds(start + k, size), k, :].astype(jnp.float32)
+            y = y + rows(t_ref, start + k, size, k)
         return y + b_ref[...]
 
     chunks = pow2_chunks(length)
@@ -89,7 +104,7 @@ def _kernel(*refs, n_taps: int, length: int, pad: int, channels: int,
         if f_ref is not None:
             h = h * mul + add
         if r_ref is not None:
-            h = h + r_ref[0, pl.ds(pad + start, size), res_tap, :].astype(jnp.float32)
+            h = h + rows(r_ref, pad + start, size, res_tap)
         if rb_ref is not None:
             h = h + rb_ref[...]
         o_ref[0, pl.ds(pad + start, size), :] = h.astype(o_ref.dtype)
@@ -99,23 +114,32 @@ def _kernel(*refs, n_taps: int, length: int, pad: int, channels: int,
         o_ref[0, pad + length + r, :] = zero
 
 
-def _epilogue_pallas(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res,
-                     res_tap, res_bias, out_dtype, rows):
+def _group_spec(t, cg: int):
+    """The BlockSpec of sequence i, group g (cg channels) of a tap tensor (B, Lp, T, C) or of
+    its split-K partials (S, B, Lp, T, C) (every partial: the kernel adds them)."""
     from jax.experimental import pallas as pl
 
-    b, lt, t, c = taps.shape
-    lp, cg = rows, c // groups
+    *lead, lp, t_, _ = t.shape
+    if len(lead) == 2:
+        return pl.BlockSpec((lead[0], 1, lp, t_, cg), lambda i, g: (0, i, 0, 0, g))
+    return pl.BlockSpec((1, lp, t_, cg), lambda i, g: (i, 0, 0, g))
+
+
+def _epilogue_pallas(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res,
+                     res_tap, res_bias, out_dtype, warps):
+    from jax.experimental import pallas as pl
+
+    *_, b, lp, t, c = taps.shape
+    cg = c // groups
     chan = pl.BlockSpec((1, cg), lambda i, g: (0, g))
     args = [taps, bias.reshape(1, c), scale.reshape(1, c), gbias.reshape(1, c)]
-    # every row of taps and res (Triton blocks are whole or power-of-two dims); the kernel
-    # reads the first lp
-    specs = [pl.BlockSpec((1, lt, t, cg), lambda i, g: (i, 0, 0, g)), chan, chan, chan]
+    specs = [_group_spec(taps, cg), chan, chan, chan]
     if film is not None:  # the whole row of sequence i; the kernel slices its group
         args.append(film)
         specs.append(pl.BlockSpec((1, film.shape[1]), lambda i, g: (i, 0)))
     if res is not None:
         args.append(res)
-        specs.append(pl.BlockSpec((1,) + res.shape[1:3] + (cg,), lambda i, g: (i, 0, 0, g)))
+        specs.append(_group_spec(res, cg))
     if res_bias is not None:
         args.append(res_bias.reshape(1, c))
         specs.append(chan)
@@ -127,31 +151,30 @@ def _epilogue_pallas(taps, n_taps, bias, scale, gbias, groups, pad, film, film_o
         pl.pallas_call, kernel, out_shape=jax.ShapeDtypeStruct((b, lp, c), out_dtype),
         grid=(b, groups), in_specs=specs,
         out_specs=pl.BlockSpec((1, lp, cg), lambda i, g: (i, 0, g)))
-    return run_pallas(call, *args)
+    return run_pallas(call, *args, warps=warps)
 
 
 def conv_block_epilogue(impl: str, taps, n_taps: int, bias, scale, gbias, groups: int,
                         pad: int, film=None, film_offset: int = 0, res=None, res_tap: int = 0,
-                        res_bias=None, out_dtype=jnp.float32, rows=None) -> jax.Array:
+                        res_bias=None, out_dtype=jnp.float32, warps: int = 8) -> jax.Array:
     """(B, L + 2 pad, C) in ``out_dtype``, rows [pad, pad + L) =
     mish(GroupNorm(sum_k taps[:, k:k + L, k] + bias)) * mul + add + res[:, pad:pad + L, res_tap]
     + res_bias, the other rows zero.
 
-    taps (B, L + 2 pad, T, C) float32 or bfloat16 (T >= n_taps; summed in float32); bias,
+    taps (B, L + 2 pad, T, C) float32 or bfloat16 (T >= n_taps; summed in float32), or the
+    split-K partials of one, (S, B, L + 2 pad, T, C), which are added first; bias,
     scale, gbias (C,) float32 (the conv bias and the norm's affine); film (B, F) or None
     (mul 1, add 0): FiLM projections of several blocks side by side, this block's
     mul = film[:, film_offset:film_offset + C] and add the next C columns (so one array per
     step feeds every block, no per-block slices); res (B, L + 2 pad, Tr, C) or None (a
-    padded sequence or another GEMM's taps); res_bias (C,) float32 or None. rows: the
-    padded length L + 2 pad where taps and res hold more rows (a GEMM's 64-row tile, as
-    ``nn.hopper_gemm.gemm(..., tile_rows=True)`` returns it; the rest are not read); default
-    taps.shape[1].
+    padded sequence or another GEMM's taps or partials); res_bias (C,) float32 or None.
+    warps: Triton warps per program of the Pallas kernel (one program per (sequence, group)).
     """
-    b, lt, _, c = taps.shape
-    rows = lt if rows is None else rows
-    if rows > lt or (res is not None and rows > res.shape[1]):
-        raise ValueError(f"conv_block_epilogue: rows={rows} but taps hold {lt}"
-                         + ("" if res is None else f" and res {res.shape[1]}"))
+    c = taps.shape[-1]
+    if taps.ndim not in (4, 5) or (res is not None and res.ndim not in (4, 5)):
+        raise ValueError(f"conv_block_epilogue: taps {taps.shape} / res "
+                         f"{None if res is None else res.shape}: expected (B, Lp, T, C) or "
+                         "split-K partials (S, B, Lp, T, C)")
     if c % groups:
         raise ValueError(f"conv_block_epilogue: {c} channels not divisible by {groups} groups")
     if film is not None and film.shape[1] < film_offset + 2 * c:
@@ -161,4 +184,4 @@ def conv_block_epilogue(impl: str, taps, n_taps: int, bias, scale, gbias, groups
     if check_norm_impl(impl) == "pallas" and is_pow2(c // groups):
         fn = _epilogue_pallas
     return fn(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offset, res, res_tap,
-              res_bias, out_dtype, rows)
+              res_bias, out_dtype, warps)

@@ -13,29 +13,24 @@ from sfcrp_jax.config import FCrPConfig
 from sfcrp_jax.nn.conv1d import check_conv_impl
 from sfcrp_jax.nn.fused_norm import check_norm_impl
 from sfcrp_jax.nn.dp3 import MLP, DP3PointEncoder, FlowEncoder
-from sfcrp_jax.nn.hopper_gemm import GEMM_IMPLS
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 
 
 UNET_INFERS = ("module", "packed", "stream", "persist")
+WARPS = (1, 2, 4, 8, 16)  # Triton warps per program
 
 
 def unet_from_config(c: FCrPConfig) -> ConditionalUnet1D:
     """The UNet of ``FCrPNet(c)`` (unbound: for ``nn.unet1d_packed``, which reads its fields)."""
     if c.unet_infer not in UNET_INFERS:
         raise ValueError(f"FCrPConfig.unet_infer={c.unet_infer!r}: expected one of {UNET_INFERS}")
-    if c.packed_gemm not in GEMM_IMPLS:
-        raise ValueError(f"FCrPConfig.packed_gemm={c.packed_gemm!r}: expected one of "
-                         f"{GEMM_IMPLS}")
-    if c.stream_programs < 1:
-        raise ValueError(f"FCrPConfig.stream_programs={c.stream_programs}: expected >= 1")
-    if c.stream_stages < 1:
-        raise ValueError(f"FCrPConfig.stream_stages={c.stream_stages}: expected >= 1")
-    if c.persist_per_sm < 1:
-        raise ValueError(f"FCrPConfig.persist_per_sm={c.persist_per_sm}: expected >= 1")
-    if c.persist_warps not in (1, 2, 4, 8, 16):
-        raise ValueError(f"FCrPConfig.persist_warps={c.persist_warps}: expected 1, 2, 4, 8 "
-                         "or 16")
+    for name, allowed in (("packed_split_k", (1, 2, 4, 8)), ("epilogue_warps", WARPS),
+                          ("persist_warps", WARPS)):
+        if getattr(c, name) not in allowed:
+            raise ValueError(f"FCrPConfig.{name}={getattr(c, name)}: expected one of {allowed}")
+    for name in ("stream_programs", "stream_stages", "persist_per_sm"):
+        if getattr(c, name) < 1:
+            raise ValueError(f"FCrPConfig.{name}={getattr(c, name)}: expected >= 1")
     if c.stream_cols < 16 or c.stream_cols & (c.stream_cols - 1):
         raise ValueError(f"FCrPConfig.stream_cols={c.stream_cols}: expected a power of two "
                          ">= 16")

@@ -57,6 +57,12 @@ def _kernel(y_ref, s_ref, b_ref, m_ref, a_ref, o_ref):
     o_ref[...] = (mish(h) * m_ref[...] + a_ref[...]).astype(o_ref.dtype)
 
 
+def sm_count(fallback: int) -> int:
+    """The first GPU's SM count; ``fallback`` without a GPU (or one that does not say)."""
+    d = jax.devices()[0]
+    return int(getattr(d, "core_count", 0) or fallback) if d.platform == "gpu" else fallback
+
+
 def run_pallas(call, *args, warps: int = 4, stages: int = 1, interpret_call=None):
     """``call(**kw)(*args)`` for a ``functools.partial`` of ``pl.pallas_call``: lowered for
     CUDA with Triton compiler params (``warps`` per program, ``stages`` of software

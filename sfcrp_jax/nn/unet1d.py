@@ -33,6 +33,17 @@ def sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
     return jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], axis=-1)
 
 
+def film_condition(dense_0, dense_1, timesteps, global_cond, embed_dim: int) -> jax.Array:
+    """timesteps (B,) or () int, global_cond (B, D) -> (B, embed_dim + D) float32: the vector
+    every block's FiLM projects (after a Mish): the step's sinusoidal embedding through the
+    MLP dense_0 -> Mish -> dense_1 (callables: the UNet's ``Dense_0`` / ``Dense_1``), then the
+    global condition."""
+    b = global_cond.shape[0]
+    t = jnp.broadcast_to(jnp.asarray(timesteps), (b,))
+    emb = dense_1(mish(dense_0(sinusoidal_embedding(t, embed_dim))))
+    return jnp.concatenate([emb.astype(jnp.float32), global_cond.astype(jnp.float32)], -1)
+
+
 class Conv1dBlock(nn.Module):
     """Conv1d (same padding) -> GroupNorm -> Mish on (B, L, C), then ``* mul + add`` (the
     FiLM of the first conv of a residual block, the residual of its second) in the same pass."""
@@ -135,13 +146,10 @@ class ConditionalUnet1D(nn.Module):
         # created in call order, so names (ConditionalResidualBlock1D_i) follow that order
         blocks = [ConditionalResidualBlock1D(f, **block) for f in self.block_features()]
         if films is None:
-            b = global_cond.shape[0]
-            t = jnp.broadcast_to(jnp.asarray(timesteps), (b,))
-            emb = sinusoidal_embedding(t, self.step_embed_dim)
-            emb = nn.Dense(4 * self.step_embed_dim, dtype=self.dtype, name="Dense_0")(emb)
-            emb = nn.Dense(self.step_embed_dim, dtype=self.dtype, name="Dense_1")(mish(emb))
-            cond = jnp.concatenate([emb.astype(jnp.float32), global_cond.astype(jnp.float32)],
-                                   -1)
+            e = self.step_embed_dim
+            cond = film_condition(nn.Dense(4 * e, dtype=self.dtype, name="Dense_0"),
+                                  nn.Dense(e, dtype=self.dtype, name="Dense_1"), timesteps,
+                                  global_cond, e)
             films = tuple(blk(None, cond) for blk in blocks)
         if x is None:
             return films

@@ -40,8 +40,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from sfcrp_jax.nn.fused_norm import is_pow2, run_pallas
-from sfcrp_jax.nn.hopper_gemm import sm_count
+from sfcrp_jax.nn.fused_norm import is_pow2, run_pallas, sm_count
 from sfcrp_jax.nn.stream_conv import (MIN_DOT, TARGET_PROGRAMS, ConvUnit, ResampleUnit,
                                       RowLayout, _bump, _parts_shape, conv_unit,
                                       conv_unit_plan, first_weights, resample_unit,
