@@ -158,11 +158,15 @@ def test_packed_films_are_the_blocks_films_side_by_side(dtype):
         apply_packed(packed, u, x, jnp.zeros((3, 10)))
 
 
-@pytest.mark.parametrize("norm_impl", ["xla", "pallas"])
-def test_bf16_packed_is_as_accurate_as_the_bf16_module(norm_impl):
-    """bf16: the GEMMs store their taps in bf16 (half the bytes; the module's convs store
-    bf16 outputs too) and the epilogues sum them in float32, so against the float32 UNet the
-    packed path is no less accurate than the bf16 module."""
+@pytest.mark.parametrize("norm_impl,split_k", [("xla", 1), ("pallas", 1), ("pallas", 2)])
+def test_bf16_packed_is_as_accurate_as_the_bf16_module(norm_impl, split_k, monkeypatch):
+    """bf16: the GEMMs store their taps (split_k 2: their partials, the 64-channel convs
+    here) in bf16 (half the bytes; the module's convs store bf16 outputs too) and the
+    epilogues sum them in float32, so against the float32 UNet the packed path is no less
+    accurate than the bf16 module."""
+    from sfcrp_jax.nn import unet1d_packed
+
+    monkeypatch.setattr(unet1d_packed, "SPLIT_MIN_CIN", 64)
     dims, horizon = (16, 32, 64), 16
     u32, ub = _unet(dims, "xla"), _unet(dims, norm_impl, jnp.bfloat16)
     r = np.random.default_rng(7)
@@ -174,11 +178,12 @@ def test_bf16_packed_is_as_accurate_as_the_bf16_module(norm_impl):
     films, module = flax_reference(ub, pb, x, t, g)
     module_err = np.abs(np.asarray(module) - want).max()
     packed = pack_unet(pb, ub)
-    fn = lambda pk, x_, f: apply_packed(pk, ub, x_, f)  # noqa: E731
+    fn = lambda pk, x_, f: apply_packed(pk, ub, x_, f, split_k=split_k)  # noqa: E731
     packed_err = np.abs(np.asarray(jax.jit(fn)(packed, x, films)) - want).max()
     assert 0 < packed_err <= 1.25 * module_err < 0.05 * np.abs(want).max()
     dots = [e for e in jax.make_jaxpr(fn)(packed, x, films).jaxpr.eqns
             if e.primitive.name == "dot_general"]
+    assert any(e.params["dimension_numbers"][1][0] for e in dots) == (split_k > 1)
     out_dtypes = [e.outvars[0].aval.dtype for e in dots]
     # every conv's taps in bf16; only the output projection (4 channels) in float32
     assert out_dtypes[:-1] == [jnp.bfloat16] * (len(dots) - 1)

@@ -98,9 +98,11 @@ def _gemm(x, w, n_taps: int, dtype, split_k: int = 1) -> jax.Array:
     """x (B, Lp, Cin) @ w (Cin, T * Cout) -> (B, Lp, T, Cout) in ``dtype``: the compute
     dtype, as the module's convs store their outputs (accumulated in float32 either way), so
     in bf16 the tap tensor, T times the conv's output, costs half the bytes; its readers sum
-    it in float32. With ``conv_split(B Lp, Cin, split_k)`` = S > 1: the S float32 partial
-    products over Cin's S slices, (S, B, Lp, T, Cout), one batched GEMM whose partials the
-    epilogue adds (XLA's own split-K would add them in a separate kernel)."""
+    it in float32. With ``conv_split(B Lp, Cin, split_k)`` = S > 1: the S partial products
+    over Cin's S slices, (S, B, Lp, T, Cout) in ``dtype`` too, one batched GEMM whose partials
+    the epilogue adds (XLA's own split-K adds float32 partials in a separate kernel; in bf16
+    the partials, as the taps, cost half the bytes: with float32 ones the split convs'
+    epilogues took 3.2-3.7 us on an H100, the others 2.0-2.7)."""
     b, lp, cin = x.shape
     s = conv_split(b * lp, cin, split_k)
     if s == 1:
@@ -108,7 +110,7 @@ def _gemm(x, w, n_taps: int, dtype, split_k: int = 1) -> jax.Array:
         return y.reshape(x.shape[:2] + (n_taps, -1))
     xs = x.reshape(b * lp, s, cin // s)
     y = lax.dot_general(xs, w.reshape(s, cin // s, -1), (((2,), (1,)), ((1,), (0,))),
-                        preferred_element_type=jnp.float32)  # (S, B Lp, T Cout)
+                        preferred_element_type=dtype)  # (S, B Lp, T Cout)
     return y.reshape((s, b, lp, n_taps, -1))
 
 
