@@ -169,9 +169,9 @@ class FCrPConfig:
     # "xla" (XLA's default set) | "off" | "all" (+ the DDIM while loop and conds); policy.py
     command_buffers: str = "xla"
     # XLA's search over Triton GEMM tilings for the jitted act function and the deployed agent
-    # step: "default" | "exhaustive" (every tiling timed: ~3 min more compile at DP3 dims, which
-    # the persistent compilation cache keeps; H100, bf16, batch 1, packed: 4.44 / 4.74 vs
-    # 5.22 / 5.31 ms, fp32 even; benchmarks/README.md, "FCrP")
+    # step: "default" | "exhaustive" (every tiling timed: ~4 min more compile at DP3 dims, which
+    # the persistent compilation cache keeps; H100, bf16, batch 1, packed: 4 % less GPU busy
+    # time in a clean A/B; benchmarks/README.md, "Thirty-third session")
     gemm_search: str = "default"
     # the UNet inside the sampler: "module" (the flax module, conv_impl / norm_impl) | "packed"
     # (nn/unet1d_packed.py: weights repacked once by policy.inference_params, one GEMM + one
@@ -193,8 +193,8 @@ class FCrPConfig:
     packed_split_k: int = 2
     # unet_infer=packed, norm_impl=pallas: Triton warps per program of the conv epilogues
     # (8 programs per conv at batch 1; 8 warps: 0.15 ms less busy per bf16 chunk than 4).
-    # With split 2: 4.24 vs 4.52 ms per bf16 chunk (H100, DP3 dims, mean of 4 A/B runs;
-    # benchmarks/README.md, "Thirty-third session")
+    # With split 2: 3.58-3.63 vs 3.87-3.91 ms per bf16 chunk, 5.39 vs 5.61 fp32 (one quiet
+    # H100, DP3 dims; benchmarks/README.md, "Thirty-third session")
     epilogue_warps: int = 8
     # unet_infer=stream/persist: ~programs per conv (nn/stream_conv.default_tiles: the Cin
     # split; more programs keep more weight bytes in flight, more partials to add); tiling only
