@@ -6,8 +6,9 @@ Layout: a stride-1 convolution with K taps and padding p = K // 2 on a sequence 
 zero-padded, x (B, L + 2p, Cin), is one GEMM with the packed kernel (Cin, T * Cout) (the K taps
 side by side, then an optional residual 1x1 conv): ``taps`` (B, L + 2p, T, Cout), and output
 row l is sum_k taps[l + k, k]. A GEMM split over K gives S partial tap tensors
-(S, B, L + 2p, T, Cout) instead; the epilogue adds them (so no separate reduction kernel). Every slice the epilogue reads or writes is static and in
-bounds, which is why activations stay padded between blocks.
+(S, B, L + 2p, T, Cout) instead; the epilogue adds them (so no separate reduction kernel).
+Every slice the epilogue reads or writes is static and in bounds, which is why activations
+stay padded between blocks.
 
 ``impl`` "xla": jnp (XLA fuses it into a statistics pass and an elementwise pass);
 "pallas": one program per (sequence, group) does all of it; lowered for CUDA it is a Triton
