@@ -176,7 +176,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
         if pg is not None:
             cfg = dataclasses.replace(cfg, packed_split_k=pg[0], epilogue_warps=pg[1])
         # --unet packed: k<split> w<warps> in the tag where not the defaults
-        sp_gemm = "" if pg is None else "".join(
+        sp_packed = "" if pg is None else "".join(
             f"_{k}{v}" for k, v, d in zip("kw", pg, (cfg0.packed_split_k, cfg0.epilogue_warps))
             if v != d)
         if st is not None:
@@ -220,13 +220,13 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                            compile_s=round(compile_s, 1), **res,
                            chunks_per_s=b / res["ms"] * 1e3)
                 # same params, batch and key: every variant must give the same actions
-                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_gemm}_{cb}_{gs}"
+                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}_{cb}_{gs}"
                 ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
                 if ref[0] != variant:
                     row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
                         np.abs(np.asarray(out) - ref[1]).max())
                 if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
-                    tag = (f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_gemm}"
+                    tag = (f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}"
                            f"_{cb}_{gs}_u{unroll}_b{b}")
                     traced.append(tag)
                     try:  # a profiler failure (no CUPTI, ...) must not lose the row

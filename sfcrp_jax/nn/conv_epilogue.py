@@ -46,11 +46,11 @@ def _epilogue_jnp(taps, n_taps, bias, scale, gbias, groups, pad, film, film_offs
     del warps
     taps, res = unsplit(taps), None if res is None else unsplit(res)
     length, c = taps.shape[1] - 2 * pad, taps.shape[-1]
-    y = sum(taps[:, k:k + length, k].astype(jnp.float32) for k in range(n_taps)) + bias
+    y = sum(taps[:, k:k + length, k] for k in range(n_taps)) + bias  # float32 (unsplit)
     mul, add = film_mul_add(film, film_offset, c)
     h = group_norm_mish_jnp(y, scale.reshape(1, c), gbias.reshape(1, c), groups, mul, add)
     if res is not None:
-        h = h + res[:, pad:pad + length, res_tap].astype(jnp.float32)
+        h = h + res[:, pad:pad + length, res_tap]
     if res_bias is not None:
         h = h + res_bias
     return jnp.pad(h.astype(out_dtype), ((0, 0), (pad, pad), (0, 0)))

@@ -24,12 +24,14 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from sfcrp_jax.config import FCrPConfig
 from sfcrp_jax.nn.conv1d import conv_transpose_padding
 from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue, unsplit
 from sfcrp_jax.nn.fused_norm import mish
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D, film_condition
 
 BLOCK = "ConditionalResidualBlock1D_{}"
+_DEFAULTS = FCrPConfig()  # apply_packed's split_k / warps: the config's defaults
 
 
 def _taps(*kernels, dtype) -> jax.Array:
@@ -194,7 +196,8 @@ def repacked_inputs(unet: ConditionalUnet1D, x, films, who: str):
 
 
 def apply_packed(packed: dict, unet: ConditionalUnet1D, x: jax.Array, films,
-                 split_k: int = 2, warps: int = 8) -> jax.Array:
+                 split_k: int = _DEFAULTS.packed_split_k,
+                 warps: int = _DEFAULTS.epilogue_warps) -> jax.Array:
     """x (B, H, Cin) -> (B, H, out_channels) float32, as ``unet.apply(..., films=films)``.
 
     films: the FiLM projections of every block ((B, 2 C_i) each, ``unet`` with x None).
