@@ -54,6 +54,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import l2_pin
 from common import traced
 
 from sfcrp_jax import normalizer as nz
@@ -125,7 +126,20 @@ def timed(fn, iters: int, warmup: int) -> dict:
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         ts.append((time.perf_counter() - t0) * 1e3)
-    return {"ms": statistics.median(ts), "ms_min": min(ts)}
+    # dispatch_ms: until the call returns (host enqueue); pipelined_ms: per call of
+    # back-to-back calls, synchronised once (the device's pace if the host keeps ahead)
+    ds = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        out = fn()
+        ds.append((time.perf_counter() - t0) * 1e3)
+        jax.block_until_ready(out)
+    t0 = time.perf_counter()
+    outs = [fn() for _ in range(iters)]
+    jax.block_until_ready(outs[-1])  # in stream order: the last done, all done
+    pipelined = (time.perf_counter() - t0) * 1e3 / iters
+    return {"ms": statistics.median(ts), "ms_min": min(ts),
+            "dispatch_ms": statistics.median(ds), "pipelined_ms": pipelined}
 
 
 def trace_act(fn, n_calls: int, log_dir: str, top: int = 10) -> dict:
@@ -251,9 +265,15 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                 opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb,
                                                                 gemm_search=gs))
                 act = jax.jit(make_act_fn(model, dcfg), compiler_options=opts)
-                for b, batch in act_batches.items():
+                for (b, batch), pin_mb in itertools.product(act_batches.items(),
+                                                           args.l2_pin_mb or [None]):
                     try:  # a config that fails (Triton lowering, OOM) must not end the run
-                        row = act_row(b, batch, act, act_params, unroll, cb, gs)
+                        p, pin_row = (act_params, {}) if pin_mb is None else l2_pin.pin(
+                            act_params, pin_mb)
+                        row = dict(act_row(b, batch, act, p, unroll, cb, gs), **pin_row)
+                        if pin_mb is not None:
+                            row["l2_stream_after"] = l2_pin.stream()
+                        del p
                     except Exception as e:  # noqa: BLE001
                         row = dict(base, case="act", batch=b, unroll=unroll, cmdbuf=cb,
                                    gemm_search=gs, error=f"{type(e).__name__}: {e}"[:500])
@@ -342,6 +362,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         ".gemm_search; exhaustive: ~3 min more compile at DP3 dims)")
     p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(COMMAND_BUFFERS),
                    help="XLA command buffers (CUDA graphs) of the act function")
+    p.add_argument("--l2-pin-mb", type=float, nargs="+",
+                   help="GPU experiment (benchmarks/l2_pin.py): act rows with the packed "
+                        "UNet's smallest conv weights, up to this many MB, persisting in L2 "
+                        "(0: none); repeat values to alternate")
     p.add_argument("--precast", action=argparse.BooleanOptionalAction, default=True,
                    help="bf16 act: cast params to bf16 once before timing (row: params_dtype)")
     p.add_argument("--trace", metavar="DIR",

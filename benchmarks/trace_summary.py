@@ -67,13 +67,14 @@ def _busy_us(intervals: list[tuple[float, float]]) -> float:
     return total
 
 
-def summarize(path, top: int = 20, calls: int = 1) -> dict:
+def summarize(path, top: int = 20, calls: int = 1, host: bool = False) -> dict:
     """Summary dict: source ("device" kernels, or "host" events of XLA's threads when the
     trace has no device), trace_ms (first to last event of the whole capture, profiler
     start/stop included), wall_ms (first to last ranked event), busy_ms (union of the ranked
     events' time, per device summed), total_ms (sum of their durations), per-call values
     (/ ``calls``) and
-    ``top``: [{name, count, total_ms, pct}] by total time (pct of total_ms)."""
+    ``top``: [{name, count, total_ms, pct}] by total time (pct of total_ms). host: rank the
+    host's events instead (every thread, the Python one included), named "thread: event"."""
     files = trace_files(path)
     events, procs, threads = load_events(files)
     if not events:
@@ -81,11 +82,16 @@ def summarize(path, top: int = 20, calls: int = 1) -> dict:
     device = [e for e in events if procs.get(e["_key"], "").startswith("/device:")]
     # kernels are on the "Stream #" threads; other device threads (op/module summaries in
     # some xprof versions) would count the same time twice
-    streams = [e for e in device if threads.get(e["_tkey"], "").startswith("Stream")]
+    # (jax 0.11's profiler puts those threads under the host's process)
+    streams = [e for e in events if threads.get(e["_tkey"], "").startswith("Stream")]
     # no device: XLA's own host threads (not the Python thread with its tracer events)
-    host = [e for e in events if threads.get(e["_tkey"], "") != "python"] or events
+    host_events = [e for e in events if threads.get(e["_tkey"], "") != "python"] or events
     ranked, source = (streams, "device") if streams else (device, "device") if device else (
-        host, "host")
+        host_events, "host")
+    if host:  # where the host's time goes: launches, graph updates, dispatch
+        ranked = [dict(e, name=f"{threads.get(e['_tkey'], '?')}: {e.get('name', '')}")
+                  for e in events if not procs.get(e["_key"], "").startswith("/device:")]
+        source = "host"
     by_name: dict[str, list[float]] = collections.defaultdict(list)
     for e in ranked:
         by_name[str(e.get("name", ""))].append(float(e["dur"]))
@@ -110,6 +116,70 @@ def summarize(path, top: int = 20, calls: int = 1) -> dict:
                   pct=100 * sum(d) / max(total_us, 1e-9)) for n, d in rows])
 
 
+def timeline(path, start: str = "PjitFunction", limit: int = 60, skip: int = 0) -> list[str]:
+    """One line per event (host and device, in time order) from the ``skip``-th event whose
+    name starts with ``start`` (a jitted call) to its end, at most ``limit`` lines: offset and
+    duration in us, thread, name. Shows where a call's latency goes (host work before the first
+    kernel, device idle, the wait at the end)."""
+    files = trace_files(path)
+    events, procs, threads = load_events(files)
+    calls = sorted((e for e in events if str(e.get("name", "")).startswith(start)),
+                   key=lambda e: float(e["ts"]))
+    if len(calls) <= skip:
+        raise ValueError(f"{path}: fewer than {skip + 1} events named {start}*")
+    c = calls[skip]
+    t0, t1 = float(c["ts"]), float(c["ts"]) + float(c["dur"])
+    inside = sorted((e for e in events if t0 <= float(e["ts"]) <= t1 + 5e3),
+                    key=lambda e: float(e["ts"]))
+    return [f"{float(e['ts']) - t0:9.1f} {float(e['dur']):8.1f}  "
+            f"{threads.get(e['_tkey'], '?')[:24]:24s} {str(e.get('name', ''))[:90]}"
+            for e in inside[:limit]]
+
+
+def latency(path, start: str = "PjitFunction", gap_us: float = 3.0, top: int = 8) -> list[dict]:
+    """Where each jitted call's latency goes, one dict per call (events named ``start``*):
+    ``to_first_kernel_us`` (call start to its first kernel on a "Stream #" thread),
+    ``kernels_us`` (first kernel start to last kernel end), ``busy_us`` (union of the
+    kernels), ``idle_us`` (gaps between them), ``after_last_kernel_us`` (last kernel end to
+    the end of the call's ``block_until_ready``, or of the call itself), and the ``top``
+    widest gaps over ``gap_us`` with the kernels on either side."""
+    files = trace_files(path)
+    events, procs, threads = load_events(files)
+    kernels = sorted((e for e in events if threads.get(e["_tkey"], "").startswith("Stream")),
+                     key=lambda e: float(e["ts"]))
+    calls = sorted((e for e in events if str(e.get("name", "")).startswith(start)),
+                   key=lambda e: float(e["ts"]))
+    waits = sorted((e for e in events if "block_until_ready" in str(e.get("name", ""))),
+                   key=lambda e: float(e["ts"]))
+    out = []
+    for i, c in enumerate(calls):
+        t0 = float(c["ts"])
+        t_next = float(calls[i + 1]["ts"]) if i + 1 < len(calls) else float("inf")
+        ks = [k for k in kernels if t0 <= float(k["ts"]) < t_next]
+        if not ks:
+            continue
+        end = max(float(k["ts"]) + float(k["dur"]) for k in ks)
+        w = [float(e["ts"]) + float(e["dur"]) for e in waits if t0 <= float(e["ts"]) < t_next]
+        t_end = max(w) if w else t0 + float(c["dur"])
+        gaps, prev = [], ks[0]
+        reach = float(prev["ts"]) + float(prev["dur"])
+        for k in ks[1:]:
+            g = float(k["ts"]) - reach
+            if g > gap_us:
+                gaps.append((g, str(prev.get("name", "")), str(k.get("name", ""))))
+            if float(k["ts"]) + float(k["dur"]) > reach:
+                reach, prev = float(k["ts"]) + float(k["dur"]), k
+        busy = _busy_us([(float(k["ts"]), float(k["ts"]) + float(k["dur"])) for k in ks])
+        out.append(dict(
+            call=i, kernels=len(ks), to_first_kernel_us=round(float(ks[0]["ts"]) - t0, 1),
+            kernels_us=round(end - float(ks[0]["ts"]), 1), busy_us=round(busy, 1),
+            idle_us=round(end - float(ks[0]["ts"]) - busy, 1),
+            after_last_kernel_us=round(t_end - end, 1), call_us=round(t_end - t0, 1),
+            gaps=[dict(us=round(g, 1), after=a[:60], before=b[:60])
+                  for g, a, b in sorted(gaps, reverse=True)[:top]]))
+    return out
+
+
 def print_table(s: dict, width: int = 90, out=sys.stdout) -> None:
     print(f"trace: {', '.join(s['trace'])}", file=out)
     print(f"ranked: {s['source']} events of {', '.join(s['processes'])} "
@@ -130,10 +200,24 @@ def main(argv=None) -> int:
     p.add_argument("--top", type=int, default=20, help="kernels to list")
     p.add_argument("--calls", type=int, default=1,
                    help="calls of the traced function in the capture (per-call numbers)")
+    p.add_argument("--host", action="store_true",
+                   help="rank the host's events (launches, dispatch) instead of kernels")
+    p.add_argument("--timeline", type=int, metavar="N",
+                   help="print the first N events of the second jitted call in time order")
+    p.add_argument("--latency", action="store_true",
+                   help="per jitted call: host time to its first kernel, device busy / idle, "
+                        "the wait after its last kernel, the widest idle gaps")
     p.add_argument("--json", action="store_true", help="print one JSON line instead of a table")
     args = p.parse_args(argv)
+    if args.latency:
+        for row in latency(args.path):
+            print(json.dumps(row))
+        return 0
+    if args.timeline:
+        print("\n".join(timeline(args.path, limit=args.timeline, skip=1)))
+        return 0
     try:
-        s = summarize(args.path, args.top, args.calls)
+        s = summarize(args.path, args.top, args.calls, args.host)
     except (FileNotFoundError, ValueError) as e:
         print(f"trace_summary: {e}", file=sys.stderr)
         return 1

@@ -29,6 +29,8 @@ def _load(script: str):
 bench = _load("fcrp")
 chain = _load("pdl_chain")
 skinny = _load("skinny_gemm")
+overhead = _load("call_overhead")
+l2_pin = _load("l2_pin")
 
 
 def _readme_commands(script: str = "fcrp") -> list[list[str]]:
@@ -74,6 +76,10 @@ def test_readme_commands_parse():
     assert any("--shapes" in argv for argv in cmds), cmds
     for argv in cmds:
         skinny.parse_args(argv)
+    cmds = _readme_commands("call_overhead")
+    assert any("--cmdbuf" in argv for argv in cmds), cmds
+    for argv in cmds:
+        overhead.parse_args(argv)
 
 
 def test_bad_flag_rejected():
@@ -91,6 +97,8 @@ def test_small_run_rows(capsys):
     for r in rows:
         assert "error" not in r, r
         assert r["ms"] > 0 and r["batch"] == 2
+    for r in (rows[0], rows[2]):  # act rows: the host's enqueue and the back-to-back pace
+        assert 0 < r["dispatch_ms"] and 0 < r["pipelined_ms"], r
     diff = [v for k, v in rows[2].items() if k.startswith("max_abs_diff_vs_")]
     assert len(diff) == 1 and diff[0] < 1e-4, rows[2]  # metres
 
@@ -178,3 +186,32 @@ def test_skinny_gemm_small_rows_and_mgpu_lowering(capsys):
             jax.ShapeDtypeStruct((20, 2048), jnp.bfloat16),
             jax.ShapeDtypeStruct((10240, 2048), jnp.bfloat16)).mlir_module()
         assert text.count("@mosaic_gpu_v2") == 1, (wg, tk, steps)
+
+
+def test_l2_pin_selects_the_smallest_conv_weights_within_budget():
+    import jax
+    import jax.numpy as jnp
+    tree = {"blocks": [{"c1": {"w": jnp.zeros((4, 8)), "b": jnp.zeros(3)}},
+                       {"c1": {"w": jnp.zeros((40, 8)), "b": jnp.zeros(3)}}],
+            "up": [{"w": jnp.ones((2, 2))}]}
+    paths, xs = l2_pin.select(tree, budget_bytes=200)  # 16 + 128 bytes fit, 1280 do not
+    assert [jax.tree_util.keystr(p) for p in paths] == ["['up'][0]['w']",
+                                                         "['blocks'][0]['c1']['w']"]
+    copies = l2_pin.adjacent_copies(xs)
+    new = l2_pin.replace(tree, paths, [c + 1 for c in copies])
+    assert float(new["up"][0]["w"].sum()) == 8 and float(new["blocks"][0]["c1"]["w"].sum()) == 32
+    assert float(new["blocks"][1]["c1"]["w"].sum()) == 0 and new["blocks"][0]["c1"]["b"] is (
+        tree["blocks"][0]["c1"]["b"])  # the rest untouched
+    lo, n = l2_pin.span(copies)
+    assert lo > 0 and n >= sum(c.nbytes for c in copies)
+    assert l2_pin.select(tree, 0) == ([], [])
+
+
+def test_call_overhead_small_rows(capsys):
+    overhead.main(["--small", "--cmdbuf", "off"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line]
+    assert [r["case"] for r in rows] == ["gemm_chain", "act", "act_out_donated",
+                                         "trivial_same_args"]
+    for r in rows:
+        assert r["ms"] > 0 and r["dispatch_ms"] > 0 and r["pipelined_ms"] > 0, r
+    assert rows[2]["args"] == rows[1]["args"] + 1 > rows[3]["args"]

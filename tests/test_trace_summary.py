@@ -72,3 +72,45 @@ def test_missing_trace_is_a_clear_error(tmp_path, capsys):
         ts.summarize(tmp_path)
     assert ts.main([str(tmp_path)]) == 1
     assert "trace_summary:" in capsys.readouterr().err
+
+
+def _jax011_trace(tmp_path):
+    """Two calls laid out as jax 0.11's profiler writes them: the GPU's "Stream #" threads
+    under the host's process. Call 0: host 0-50 us, kernels [20, 30) [40, 50) [51, 151),
+    block_until_ready ends at 160. Call 1 from 200 us: kernels [230, 240) [300, 310)."""
+    x = lambda tid, name, t, d: {"ph": "X", "pid": 1, "tid": tid, "name": name,  # noqa
+                                 "ts": t, "dur": d}
+    events = (_meta(1, 10, "/host:CPU", "python3") + _meta(1, 20, "/host:CPU",
+                                                           "Stream #14(Compute)")
+              + [x(10, "PjitFunction(act)", 0, 50), x(10, "$api.py:1 block_until_ready", 60, 100),
+                 x(20, "k1", 20, 10), x(20, "k2", 40, 10), x(20, "k3", 51, 100),
+                 x(10, "PjitFunction(act)", 200, 20), x(10, "cuLaunchKernel", 205, 5),
+                 x(20, "k1", 230, 10), x(20, "k2", 300, 10)])
+    _write(tmp_path / "plugins" / "profile" / "r" / "vm.trace.json.gz", events)
+    return tmp_path
+
+
+def test_kernels_on_host_process_streams_latency_and_timeline(tmp_path):
+    path = _jax011_trace(tmp_path)
+    s = ts.summarize(path, top=5, calls=2)
+    assert s["source"] == "device" and s["events"] == 5  # the kernels, not the host events
+    assert s["busy_ms"] == pytest.approx(0.14)
+    h = ts.summarize(path, top=20, host=True)
+    assert h["source"] == "host"
+    assert {r["name"] for r in h["top"]} >= {"python3: PjitFunction(act)",
+                                             "Stream #14(Compute): k3"}
+    c0, c1 = ts.latency(path, gap_us=5.0)
+    assert c0 == dict(call=0, kernels=3, to_first_kernel_us=20.0, kernels_us=131.0,
+                      busy_us=120.0, idle_us=11.0, after_last_kernel_us=9.0, call_us=160.0,
+                      gaps=[dict(us=10.0, after="k1", before="k2")])  # the 1-us gap is below 5
+    assert (c1["to_first_kernel_us"], c1["busy_us"], c1["idle_us"]) == (30.0, 20.0, 60.0)
+    assert c1["after_last_kernel_us"] == pytest.approx(-90.0)  # the call returned before k2
+    assert c1["gaps"] == [dict(us=60.0, after="k1", before="k2")]
+    lines = ts.timeline(path, limit=3, skip=1)  # the second call, from its own start
+    assert [line.split()[:2] for line in lines] == [["0.0", "20.0"], ["5.0", "5.0"],
+                                                   ["30.0", "10.0"]]
+    assert lines[2].endswith("k1") and "Stream #14" in lines[2]
+    with pytest.raises(ValueError, match="fewer than 3"):
+        ts.timeline(path, skip=2)
+    assert ts.main([str(path), "--latency"]) == 0
+    assert ts.main([str(path), "--timeline", "4"]) == 0

@@ -1,0 +1,103 @@
+"""Where a batch-1 act call's latency goes beyond its GPU work. One JSON line per case and
+``--cmdbuf`` (XLA command buffers, policy.COMMAND_BUFFERS), each with ``fcrp.timed``'s
+fields: ``ms`` (one call, synchronised), ``dispatch_ms`` (until the call returns: the host's
+enqueue), ``pipelined_ms`` (per call of back-to-back calls: the GPU's pace when the host
+keeps ahead).
+
+Cases:
+  gemm_chain         a jitted chain of 96 dependent (16 x 4096) @ (4096 x 4096) bf16 GEMMs
+                     (~the act's length on an H100): the single-call overhead of any jax call
+  act                the act (DP3 mode and dims, packed UNet, --dtype), as benchmarks/fcrp.py
+  act_out_donated    the same, writing into the previous call's (donated) output, so the
+                     output's address and the CUDA graphs recorded over it stay put
+  trivial_same_args  a jitted function of the act's param leaves returning one element: the
+                     per-argument cost of a call
+
+  python benchmarks/call_overhead.py --cmdbuf off all xla
+  python benchmarks/call_overhead.py --small     # CPU check with tiny sizes
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+
+import fcrp
+from sfcrp_jax.config import DiffusionConfig
+from sfcrp_jax.nn.fcrp import FCrPNet
+from sfcrp_jax.policy import (COMMAND_BUFFERS, act_compiler_options, init_params, make_act_fn,
+                              prepared_params)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dtype", default="bf16", choices=["bf16", "fp32"])
+    p.add_argument("--cmdbuf", nargs="+", default=["off", "all"], choices=list(COMMAND_BUFFERS))
+    p.add_argument("--iters", type=int, default=50)
+    p.add_argument("--only-act", action="store_true", help="skip the GEMM chain")
+    p.add_argument("--small", action="store_true", help="tiny sizes for a CPU check")
+    args = p.parse_args(argv)
+    if args.small:
+        args.iters = min(args.iters, 2)
+    return args
+
+
+def row(case: str, cb: str, fn, opts: argparse.Namespace, **extra) -> None:
+    print(json.dumps(dict(case=case, cmdbuf=cb, **extra, **fcrp.timed(fn, opts.iters, 2))),
+          flush=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    cfg0, sizes = fcrp.mode_config("dp3", "dp3", args.small)
+    n = 64 if args.small else 4096
+    x = jnp.ones((16, n), jnp.bfloat16)
+    ws = [jnp.full((n, n), 1e-4, jnp.bfloat16) for _ in range(8)]
+
+    def chain(x, ws):
+        for _ in range(12):
+            for w in ws:
+                x = jnp.tanh(x @ w)
+        return x
+
+    for cb in [] if args.only_act else args.cmdbuf:
+        opts = act_compiler_options(dataclasses.replace(cfg0, command_buffers=cb))
+        f = jax.jit(chain, compiler_options=opts)
+        f(x, ws).block_until_ready()
+        row("gemm_chain", cb, lambda: f(x, ws), args, links=96)
+    cfg = dataclasses.replace(cfg0, bf16=args.dtype == "bf16", norm_impl="pallas",
+                              unet_infer="packed")
+    norm = fcrp.norm_for(cfg0)
+    batch = fcrp.raw_batch(1, cfg0, sizes)
+    params = jax.jit(lambda b, k: init_params(FCrPNet(cfg0), b, k, norm))(
+        batch, jax.random.PRNGKey(0))
+    params = prepared_params(params, cfg)
+    key = jax.random.PRNGKey(1)
+    leaves = jax.tree.leaves(params)
+    n_args = len(jax.tree.leaves((params, norm, batch, key)))
+    act = make_act_fn(FCrPNet(cfg), DiffusionConfig(num_inference_steps=10))
+    for cb in args.cmdbuf:
+        opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb))
+        f = jax.jit(act, compiler_options=opts)
+        f(params, norm, batch, key).block_until_ready()
+        row("act", cb, lambda: f(params, norm, batch, key), args, args=n_args)
+        fd = jax.jit(lambda p, n, b, k, out: act(p, n, b, k), donate_argnums=4,
+                     compiler_options=opts)
+        held = [f(params, norm, batch, key)]
+
+        def donated():
+            held[0] = fd(params, norm, batch, key, held[0])
+            return held[0]
+
+        donated().block_until_ready()
+        row("act_out_donated", cb, donated, args, args=n_args + 1)
+        g = jax.jit(lambda ls: ls[0].ravel()[:1], compiler_options=opts)
+        g(leaves).block_until_ready()
+        row("trivial_same_args", cb, lambda: g(leaves), args, args=len(leaves))
+
+
+if __name__ == "__main__":
+    main()
