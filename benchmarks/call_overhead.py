@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -48,6 +49,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def row(case: str, cb: str, fn, opts: argparse.Namespace, **extra) -> None:
     print(json.dumps(dict(case=case, cmdbuf=cb, **extra, **fcrp.timed(fn, opts.iters, 2))),
           flush=True)
+    # a marker in XLA's log stream (stderr): which case the log lines above it belong to
+    print(f"== call_overhead: {case} {cb} done", file=sys.stderr, flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:
