@@ -12,6 +12,8 @@ Cases:
                      output's address and the CUDA graphs recorded over it stay put
   trivial_same_args  a jitted function of the act's param leaves returning one element: the
                      per-argument cost of a call
+  *_wait             (--waits) the chain / the act timed with another wait for the result:
+                     block_until_ready, a spin on is_ready(), or np.asarray (host copy)
 
   python benchmarks/call_overhead.py --cmdbuf off all xla
   python benchmarks/call_overhead.py --small     # CPU check with tiny sizes
@@ -21,10 +23,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import statistics
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import fcrp
 from sfcrp_jax.config import DiffusionConfig
@@ -39,6 +44,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--cmdbuf", nargs="+", default=["off", "all"], choices=list(COMMAND_BUFFERS))
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--only-act", action="store_true", help="skip the GEMM chain")
+    p.add_argument("--waits", nargs="+", default=[], choices=WAITS,
+                   help="also time the GEMM chain and the act with these ways of waiting for "
+                        "the result (rows case=*_wait)")
     p.add_argument("--small", action="store_true", help="tiny sizes for a CPU check")
     args = p.parse_args(argv)
     if args.small:
@@ -51,6 +59,33 @@ def row(case: str, cb: str, fn, opts: argparse.Namespace, **extra) -> None:
           flush=True)
     # a marker in XLA's log stream (stderr): which case the log lines above it belong to
     print(f"== call_overhead: {case} {cb} done", file=sys.stderr, flush=True)
+
+
+WAITS = ("block", "spin", "host")
+
+
+def waited_ms(fn, wait: str, iters: int, warmup: int = 2) -> dict:
+    """Median / min ms of one call of ``fn`` and its wait for the result: ``block``
+    (``jax.block_until_ready``), ``spin`` (a busy loop on ``Array.is_ready()``) or ``host``
+    (``np.asarray``: the copy to the host a deployed robot needs anyway)."""
+    def one():
+        out = fn()
+        if wait == "block":
+            out.block_until_ready()
+        elif wait == "spin":
+            while not out.is_ready():
+                pass
+        else:
+            np.asarray(out)
+
+    for _ in range(warmup):
+        one()
+    ts = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        one()
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return {"ms": statistics.median(ts), "ms_min": min(ts)}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -71,6 +106,9 @@ def main(argv: list[str] | None = None) -> None:
         f = jax.jit(chain, compiler_options=opts)
         f(x, ws).block_until_ready()
         row("gemm_chain", cb, lambda: f(x, ws), args, links=96)
+        for w in args.waits:
+            print(json.dumps(dict(case="gemm_chain_wait", cmdbuf=cb, wait=w,
+                                  **waited_ms(lambda: f(x, ws), w, args.iters))), flush=True)
     cfg = dataclasses.replace(cfg0, bf16=args.dtype == "bf16", norm_impl="pallas",
                               unet_infer="packed")
     norm = fcrp.norm_for(cfg0)
@@ -87,6 +125,9 @@ def main(argv: list[str] | None = None) -> None:
         f = jax.jit(act, compiler_options=opts)
         f(params, norm, batch, key).block_until_ready()
         row("act", cb, lambda: f(params, norm, batch, key), args, args=n_args)
+        for w in args.waits:
+            print(json.dumps(dict(case="act_wait", cmdbuf=cb, wait=w, **waited_ms(
+                lambda: f(params, norm, batch, key), w, args.iters))), flush=True)
         fd = jax.jit(lambda p, n, b, k, out: act(p, n, b, k), donate_argnums=4,
                      compiler_options=opts)
         held = [f(params, norm, batch, key)]

@@ -208,10 +208,14 @@ def test_l2_pin_selects_the_smallest_conv_weights_within_budget():
 
 
 def test_call_overhead_small_rows(capsys):
-    overhead.main(["--small", "--cmdbuf", "off"])
+    overhead.main(["--small", "--cmdbuf", "off", "--waits", "spin", "host"])
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line]
-    assert [r["case"] for r in rows] == ["gemm_chain", "act", "act_out_donated",
-                                         "trivial_same_args"]
+    assert [(r["case"], r.get("wait")) for r in rows] == [
+        ("gemm_chain", None), ("gemm_chain_wait", "spin"), ("gemm_chain_wait", "host"),
+        ("act", None), ("act_wait", "spin"), ("act_wait", "host"), ("act_out_donated", None),
+        ("trivial_same_args", None)]
     for r in rows:
-        assert r["ms"] > 0 and r["dispatch_ms"] > 0 and r["pipelined_ms"] > 0, r
-    assert rows[2]["args"] == rows[1]["args"] + 1 > rows[3]["args"]
+        assert r["ms"] >= r["ms_min"] > 0, r
+        if r.get("wait") is None:
+            assert r["dispatch_ms"] > 0 and r["pipelined_ms"] > 0, r
+    assert rows[6]["args"] == rows[3]["args"] + 1 > rows[7]["args"]
