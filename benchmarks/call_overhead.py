@@ -25,7 +25,6 @@ import dataclasses
 import json
 import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -78,13 +77,7 @@ def waited_ms(fn, wait: str, iters: int, warmup: int = 2) -> dict:
         else:
             np.asarray(out)
 
-    for _ in range(warmup):
-        one()
-    ts = []
-    for _ in range(iters):
-        t0 = time.perf_counter()
-        one()
-        ts.append((time.perf_counter() - t0) * 1e3)
+    ts = fcrp.timed_calls(one, iters, warmup)
     return {"ms": statistics.median(ts), "ms_min": min(ts)}
 
 

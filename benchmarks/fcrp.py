@@ -118,14 +118,21 @@ def norm_for(cfg: FCrPConfig) -> nz.Normalizer:
     return nz.to_jax(n)
 
 
-def timed(fn, iters: int, warmup: int) -> dict:
+def timed_calls(one, iters: int, warmup: int) -> list[float]:
+    """ms of each of ``iters`` calls of ``one()`` (which waits for its own result) after
+    ``warmup`` untimed ones."""
     for _ in range(warmup):
-        jax.block_until_ready(fn())
+        one()
     ts = []
     for _ in range(iters):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn())
+        one()
         ts.append((time.perf_counter() - t0) * 1e3)
+    return ts
+
+
+def timed(fn, iters: int, warmup: int) -> dict:
+    ts = timed_calls(lambda: jax.block_until_ready(fn()), iters, warmup)
     # dispatch_ms: until the call returns (host enqueue); pipelined_ms: per call of
     # back-to-back calls, synchronised once (the device's pace if the host keeps ahead)
     ds = []

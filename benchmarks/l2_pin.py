@@ -20,7 +20,7 @@ from jax.experimental.buffer_callback import buffer_callback
 
 CU_LIMIT_PERSISTING_L2_CACHE_SIZE = 0x06
 CU_LAUNCH_ATTRIBUTE_ACCESS_POLICY_WINDOW = 1
-CU_ACCESS_PROPERTY_NORMAL, CU_ACCESS_PROPERTY_STREAMING, CU_ACCESS_PROPERTY_PERSISTING = 0, 1, 2
+CU_ACCESS_PROPERTY_NORMAL, CU_ACCESS_PROPERTY_PERSISTING = 0, 2
 CU_DEVICE_ATTRIBUTE_L2_CACHE_SIZE = 38
 CU_DEVICE_ATTRIBUTE_MAX_PERSISTING_L2_CACHE_SIZE = 108
 CU_DEVICE_ATTRIBUTE_MAX_ACCESS_POLICY_WINDOW_SIZE = 109
@@ -37,8 +37,7 @@ class _AttrValue(ctypes.Union):  # CUlaunchAttributeValue (64 bytes)
 
 
 def _cuda():
-    lib = ctypes.CDLL("libcuda.so.1")
-    return lib
+    return ctypes.CDLL("libcuda.so.1")
 
 
 def _check(rc: int, what: str) -> None:
@@ -96,32 +95,37 @@ def span(arrays: list) -> tuple[int, int]:
     return lo, max(p + n for p, n in ptrs) - lo
 
 
+def on_stream(fn):
+    """``fn(ctx)``'s result, run from a ``buffer_callback`` (``ctx.stream``: XLA's compute
+    stream, which nothing else in jax exposes)."""
+    seen = []
+    f = jax.jit(buffer_callback(lambda ctx, out, x: seen.append(fn(ctx)),
+                                jax.ShapeDtypeStruct((1,), jnp.float32), has_side_effect=True))
+    jax.block_until_ready(f(jnp.zeros((1,), jnp.float32)))
+    return seen[0]
+
+
 def set_window(base: int, nbytes: int, persist_bytes: int) -> dict:
     """Set the persisting L2 set-aside to ``persist_bytes`` and XLA's compute stream's access
     policy window to [base, base + nbytes) (hit ratio persist / window, at most 1); nbytes 0
     clears it and resets persisting lines. Returns the stream handle and the hit ratio."""
     cu = _cuda()
-    info = {}
+    hit = 0.0 if nbytes == 0 else min(1.0, persist_bytes / nbytes)
 
-    def cb(ctx, out, x):
-        del out, x
+    def cb(ctx):
         if nbytes == 0:
             _check(cu.cuCtxResetPersistingL2Cache(), "cuCtxResetPersistingL2Cache")
         _check(cu.cuCtxSetLimit(CU_LIMIT_PERSISTING_L2_CACHE_SIZE,
                                 ctypes.c_size_t(persist_bytes)), "cuCtxSetLimit")
         v = _AttrValue()
-        hit = 0.0 if nbytes == 0 else min(1.0, persist_bytes / nbytes)
         v.accessPolicyWindow = _Window(ctypes.c_void_p(base or None), nbytes, hit,
                                        CU_ACCESS_PROPERTY_PERSISTING, CU_ACCESS_PROPERTY_NORMAL)
         _check(cu.cuStreamSetAttribute(ctypes.c_void_p(ctx.stream),
                                        CU_LAUNCH_ATTRIBUTE_ACCESS_POLICY_WINDOW,
                                        ctypes.byref(v)), "cuStreamSetAttribute")
-        info.update(stream=int(ctx.stream), hit_ratio=hit)
+        return int(ctx.stream)
 
-    f = jax.jit(buffer_callback(cb, jax.ShapeDtypeStruct((1,), jnp.float32),
-                                has_side_effect=True))
-    jax.block_until_ready(f(jnp.zeros((1,), jnp.float32)))
-    return info
+    return dict(stream=on_stream(cb), hit_ratio=hit)
 
 
 def pin(tree, budget_mb: float) -> tuple:
@@ -142,13 +146,9 @@ def pin(tree, budget_mb: float) -> tuple:
     return replace(tree, paths, xs), dict(
         l2_pin_mb=budget_mb, l2_pinned_arrays=len(xs), l2_pinned_mb=round(total / 2**20, 2),
         l2_span_mb=round(n / 2**20, 2), l2_hit_ratio=round(w["hit_ratio"], 3),
-        l2_stream=w["stream"], **{k: v for k, v in info.items()})
+        l2_stream=w["stream"], **info)
 
 
 def stream() -> int:
     """XLA's compute stream as a buffer_callback sees it now."""
-    seen = []
-    f = jax.jit(buffer_callback(lambda ctx, out, x: seen.append(int(ctx.stream)),
-                                jax.ShapeDtypeStruct((1,), jnp.float32), has_side_effect=True))
-    jax.block_until_ready(f(jnp.zeros((1,), jnp.float32)))
-    return seen[0]
+    return on_stream(lambda ctx: int(ctx.stream))
