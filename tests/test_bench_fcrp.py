@@ -58,28 +58,18 @@ def _readme_commands(script: str = "fcrp") -> list[list[str]]:
 
 
 def test_readme_commands_parse():
-    cmds = _readme_commands()
-    assert len(cmds) >= 5, cmds
-    assert any("--persist-per-sm" in argv for argv in cmds)  # the device_run.sh specs too
-    for argv in cmds:
-        bench.parse_args(argv)  # argparse exits (SystemExit) on a flag or value it rejects
-    timeline = _load("persist_timeline")
-    cmds = _readme_commands("persist_timeline")
-    assert any("--prefetch" in argv for argv in cmds), cmds
-    for argv in cmds:
-        timeline.parse_args(argv)
-    cmds = _readme_commands("pdl_chain")
-    assert any("--channels" in argv for argv in cmds), cmds
-    for argv in cmds:
-        chain.parse_args(argv)
-    cmds = _readme_commands("skinny_gemm")
-    assert any("--shapes" in argv for argv in cmds), cmds
-    for argv in cmds:
-        skinny.parse_args(argv)
-    cmds = _readme_commands("call_overhead")
-    assert any("--cmdbuf" in argv for argv in cmds), cmds
-    for argv in cmds:
-        overhead.parse_args(argv)
+    # (script, its parser, a flag its README commands must include: the device_run.sh specs
+    # are read too)
+    for script, module, flag in (("fcrp", bench, "--persist-per-sm"),
+                                 ("persist_timeline", _load("persist_timeline"), "--prefetch"),
+                                 ("pdl_chain", chain, "--channels"),
+                                 ("skinny_gemm", skinny, "--shapes"),
+                                 ("call_overhead", overhead, "--waits")):
+        cmds = _readme_commands(script)
+        assert any(flag in argv for argv in cmds), (script, cmds)
+        for argv in cmds:
+            module.parse_args(argv)  # argparse exits (SystemExit) on a flag or value it rejects
+    assert len(_readme_commands()) >= 5
 
 
 def test_bad_flag_rejected():
