@@ -67,6 +67,17 @@ def _busy_us(intervals: list[tuple[float, float]]) -> float:
     return total
 
 
+def _on_stream(e: dict, threads: dict) -> bool:
+    """Whether ``e`` is a GPU kernel (or copy): an event of a "Stream #" thread."""
+    return threads.get(e["_tkey"], "").startswith("Stream")
+
+
+def _named(events: list[dict], start: str) -> list[dict]:
+    """The events whose name starts with ``start``, in time order."""
+    return sorted((e for e in events if str(e.get("name", "")).startswith(start)),
+                  key=lambda e: float(e["ts"]))
+
+
 def summarize(path, top: int = 20, calls: int = 1, host: bool = False) -> dict:
     """Summary dict: source ("device" kernels, or "host" events of XLA's threads when the
     trace has no device), trace_ms (first to last event of the whole capture, profiler
@@ -83,7 +94,7 @@ def summarize(path, top: int = 20, calls: int = 1, host: bool = False) -> dict:
     # kernels are on the "Stream #" threads; other device threads (op/module summaries in
     # some xprof versions) would count the same time twice
     # (jax 0.11's profiler puts those threads under the host's process)
-    streams = [e for e in events if threads.get(e["_tkey"], "").startswith("Stream")]
+    streams = [e for e in events if _on_stream(e, threads)]
     # no device: XLA's own host threads (not the Python thread with its tracer events)
     host_events = [e for e in events if threads.get(e["_tkey"], "") != "python"] or events
     ranked, source = (streams, "device") if streams else (device, "device") if device else (
@@ -122,9 +133,8 @@ def timeline(path, start: str = "PjitFunction", limit: int = 60, skip: int = 0) 
     duration in us, thread, name. Shows where a call's latency goes (host work before the first
     kernel, device idle, the wait at the end)."""
     files = trace_files(path)
-    events, procs, threads = load_events(files)
-    calls = sorted((e for e in events if str(e.get("name", "")).startswith(start)),
-                   key=lambda e: float(e["ts"]))
+    events, _, threads = load_events(files)
+    calls = _named(events, start)
     if len(calls) <= skip:
         raise ValueError(f"{path}: fewer than {skip + 1} events named {start}*")
     c = calls[skip]
@@ -144,13 +154,10 @@ def latency(path, start: str = "PjitFunction", gap_us: float = 3.0, top: int = 8
     the end of the call's ``block_until_ready``, or of the call itself), and the ``top``
     widest gaps over ``gap_us`` with the kernels on either side."""
     files = trace_files(path)
-    events, procs, threads = load_events(files)
-    kernels = sorted((e for e in events if threads.get(e["_tkey"], "").startswith("Stream")),
-                     key=lambda e: float(e["ts"]))
-    calls = sorted((e for e in events if str(e.get("name", "")).startswith(start)),
-                   key=lambda e: float(e["ts"]))
-    waits = sorted((e for e in events if "block_until_ready" in str(e.get("name", ""))),
-                   key=lambda e: float(e["ts"]))
+    events, _, threads = load_events(files)
+    kernels = sorted((e for e in events if _on_stream(e, threads)), key=lambda e: float(e["ts"]))
+    calls = _named(events, start)
+    waits = [e for e in events if "block_until_ready" in str(e.get("name", ""))]
     out = []
     for i, c in enumerate(calls):
         t0 = float(c["ts"])
@@ -209,14 +216,14 @@ def main(argv=None) -> int:
                         "the wait after its last kernel, the widest idle gaps")
     p.add_argument("--json", action="store_true", help="print one JSON line instead of a table")
     args = p.parse_args(argv)
-    if args.latency:
-        for row in latency(args.path):
-            print(json.dumps(row))
-        return 0
-    if args.timeline:
-        print("\n".join(timeline(args.path, limit=args.timeline, skip=1)))
-        return 0
     try:
+        if args.latency:
+            for row in latency(args.path):
+                print(json.dumps(row))
+            return 0
+        if args.timeline:
+            print("\n".join(timeline(args.path, limit=args.timeline, skip=1)))
+            return 0
         s = summarize(args.path, args.top, args.calls, args.host)
     except (FileNotFoundError, ValueError) as e:
         print(f"trace_summary: {e}", file=sys.stderr)

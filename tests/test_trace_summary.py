@@ -70,8 +70,9 @@ def test_real_cpu_capture_summarises_host_events(tmp_path):
 def test_missing_trace_is_a_clear_error(tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="no \\*.trace.json.gz"):
         ts.summarize(tmp_path)
-    assert ts.main([str(tmp_path)]) == 1
-    assert "trace_summary:" in capsys.readouterr().err
+    for extra in ([], ["--latency"], ["--timeline", "3"]):
+        assert ts.main([str(tmp_path)] + extra) == 1
+        assert "trace_summary:" in capsys.readouterr().err
 
 
 def _jax011_trace(tmp_path):
