@@ -58,6 +58,7 @@ import l2_pin
 from common import traced
 
 from sfcrp_jax import normalizer as nz
+from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
 from sfcrp_jax.nn.fcrp import UNET_INFERS, FCrPNet
@@ -229,26 +230,26 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
             act_params = prepared_params(params, cfg) if args.precast else params
             p_dtype = "bf16" if cfg.bf16 and args.precast else "fp32"
 
-            def act_row(b, batch, act, act_params, unroll, cb, gs) -> dict:
+            def act_row(b, batch, act, act_params, unroll, si, cb, gs) -> dict:
                 key = jax.random.PRNGKey(1)
                 t0 = time.perf_counter()
                 out = jax.block_until_ready(act(act_params, norm, batch, key))
                 compile_s = time.perf_counter() - t0
                 call = functools.partial(act, act_params, norm, batch, key)
                 res = timed(call, args.iters, args.warmup)
-                row = dict(base, case="act", batch=b, unroll=unroll, cmdbuf=cb,
-                           gemm_search=gs, params_dtype=p_dtype,
+                row = dict(base, case="act", batch=b, unroll=unroll, step_inputs=si,
+                           cmdbuf=cb, gemm_search=gs, params_dtype=p_dtype,
                            compile_s=round(compile_s, 1), **res,
                            chunks_per_s=b / res["ms"] * 1e3)
                 # same params, batch and key: every variant must give the same actions
-                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}_{cb}_{gs}"
+                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}_{si}_{cb}_{gs}"
                 ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
                 if ref[0] != variant:
                     row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
                         np.abs(np.asarray(out) - ref[1]).max())
                 if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
                     tag = (f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}"
-                           f"_{cb}_{gs}_u{unroll}_b{b}")
+                           f"_{si}_{cb}_{gs}_u{unroll}_b{b}")
                     traced.append(tag)
                     try:  # a profiler failure (no CUPTI, ...) must not lose the row
                         os.makedirs(args.trace, exist_ok=True)
@@ -267,8 +268,10 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                         row["trace_error"] = f"{type(e).__name__}: {e}"[:300]
                 return row
 
-            for unroll, cb, gs in itertools.product(args.unroll, args.cmdbuf, args.gemm_search):
-                dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps, scan_unroll=unroll)
+            for unroll, si, cb, gs in itertools.product(args.unroll, args.step_inputs,
+                                                        args.cmdbuf, args.gemm_search):
+                dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps, scan_unroll=unroll,
+                                       step_inputs=si)
                 opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb,
                                                                 gemm_search=gs))
                 act = jax.jit(make_act_fn(model, dcfg), compiler_options=opts)
@@ -277,13 +280,13 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                     try:  # a config that fails (Triton lowering, OOM) must not end the run
                         p, pin_row = (act_params, {}) if pin_mb is None else l2_pin.pin(
                             act_params, pin_mb)
-                        row = dict(act_row(b, batch, act, p, unroll, cb, gs), **pin_row)
+                        row = dict(act_row(b, batch, act, p, unroll, si, cb, gs), **pin_row)
                         if pin_mb is not None:
                             row["l2_stream_after"] = l2_pin.stream()
                         del p
                     except Exception as e:  # noqa: BLE001
-                        row = dict(base, case="act", batch=b, unroll=unroll, cmdbuf=cb,
-                                   gemm_search=gs, error=f"{type(e).__name__}: {e}"[:500])
+                        row = dict(base, case="act", batch=b, unroll=unroll, step_inputs=si,
+                                   cmdbuf=cb, gemm_search=gs, error=f"{type(e).__name__}: {e}"[:500])
                     emit(row, args)
             del act_params
         if "train" in args.cases and ui == "module":  # training never runs packed
@@ -335,6 +338,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="UNet convolution impls to compare (FCrPConfig.conv_impl)")
     p.add_argument("--unroll", type=int, nargs="+", default=[DiffusionConfig().scan_unroll],
                    help="lax.scan unrolls of the sampler to compare (= --ddim-steps: no loop)")
+    p.add_argument("--step-inputs", nargs="+", default=[DiffusionConfig().step_inputs],
+                   choices=list(STEP_INPUTS), help="how a DDIM step reads its timestep and "
+                   "FiLM row (DiffusionConfig.step_inputs; select: no dynamic slice in the loop)")
     p.add_argument("--film", nargs="+", default=["pre"], choices=["pre", "inline"],
                    help="FiLM projections before the DDIM loop (FCrPConfig.film_precompute) "
                         "or inside each step")

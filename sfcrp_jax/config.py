@@ -229,6 +229,7 @@ class DiffusionConfig:
     set_alpha_to_one: bool = True
     timestep_spacing: str = "leading"
     scan_unroll: int = 1  # lax.scan unroll of the sampler loop (num_inference_steps = no loop)
+    step_inputs: str = "slice"  # "slice" | "select": how a step reads its row (diffusion.sample)
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ import numpy as np
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 PREDICTION_TYPES = ("epsilon", "sample")
 SAMPLERS = ("ddim", "ddpm")
+STEP_INPUTS = ("slice", "select")
 
 DenoiseFn = Callable[[jax.Array, jax.Array, Any], jax.Array]
 
@@ -190,11 +191,26 @@ def ddpm_step(schedule: Schedule, model_output: jax.Array, t: jax.Array, prev_t:
     return mean + jnp.where(t > 0, jnp.sqrt(variance), 0.0) * noise
 
 
+def select_row(tree: Any, i: jax.Array) -> Any:
+    """Row ``i`` (int32 scalar) of every leaf of ``tree`` (leading axis S), as a masked sum
+    over S: exact (one row is kept, the rest add zeros) and a plain fusion, where the dynamic
+    slice of a scan's inputs feeding a custom call becomes a device-to-device copy that XLA's
+    CUDA graphs do not take. PRNG key leaves are picked through their key data."""
+    def row(a):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(row(jax.random.key_data(a)),
+                                            impl=jax.random.key_impl(a))
+        keep = (jnp.arange(a.shape[0]) == i).reshape((-1,) + (1,) * (a.ndim - 1))
+        return jnp.sum(jnp.where(keep, a, jnp.zeros((), a.dtype)), axis=0, dtype=a.dtype)
+    return jax.tree.map(row, tree)
+
+
 def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, ...],
            schedule: Schedule, timesteps: np.ndarray, *, sampler: str = "ddim",
            prediction_type: str = "sample", clip_sample: bool = True,
            clip_sample_range: float = 1.0, eta: float = 0.0, set_alpha_to_one: bool = True,
-           dtype=jnp.float32, unroll: int | bool = 1, step_cond: Any = None) -> jax.Array:
+           dtype=jnp.float32, unroll: int | bool = 1, step_cond: Any = None,
+           step_inputs: str = "slice") -> jax.Array:
     """Run the reverse process from pure noise: one ``lax.scan`` over ``timesteps``.
 
     denoise_fn(x (shape), t () int32, cond) -> model_output (shape); cond: any pytree passed
@@ -204,11 +220,16 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
     outside the loop, e.g. FiLM tables); key: PRNG key for the initial noise and every step's
     noise;
     timesteps: descending static int array (``ddim_timesteps``); unroll: ``lax.scan`` unroll
-    (True = fully unrolled, no device loop). Returns the clean sample (shape).
+    (True = fully unrolled, no device loop); step_inputs: how step i gets its timestep, key
+    and ``step_cond`` row: "slice" scans over them (XLA slices each row), "select" carries
+    the step index and picks every row with ``select_row`` (same values, a loop body of
+    fusions only). Returns the clean sample (shape).
     Vmap over (cond, key) for a batch, or over key alone for several samples per condition.
     """
     if sampler not in SAMPLERS:
         raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+    if step_inputs not in STEP_INPUTS:
+        raise ValueError(f"step_inputs must be one of {STEP_INPUTS}, got {step_inputs!r}")
     timesteps = np.asarray(timesteps, np.int32)
     step_ratio = schedule.num_train_timesteps // len(timesteps)
     prev_timesteps = timesteps - step_ratio
@@ -216,7 +237,7 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
     x = jax.random.normal(key_init, shape, dtype)
     step_keys = jax.random.split(key_steps, len(timesteps))
 
-    def body(x, inputs):
+    def step(x, inputs):
         t, prev_t, k, sc = inputs
         out = denoise_fn(x, t, cond if step_cond is None else (cond, sc)).astype(dtype)
         noise = jax.random.normal(k, shape, dtype)
@@ -227,10 +248,14 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
         else:
             x = ddpm_step(schedule, out, t, prev_t, x, noise, prediction_type=prediction_type,
                           clip_sample=clip_sample, clip_sample_range=clip_sample_range)
-        return x, None
+        return x
 
     xs = (jnp.asarray(timesteps), jnp.asarray(prev_timesteps), step_keys, step_cond)
-    x, _ = jax.lax.scan(body, x, xs, unroll=unroll)
+    if step_inputs == "slice":
+        x, _ = jax.lax.scan(lambda x, inputs: (step(x, inputs), None), x, xs, unroll=unroll)
+        return x
+    (x, _), _ = jax.lax.scan(lambda c, _: ((step(c[0], select_row(xs, c[1])), c[1] + 1), None),
+                             (x, jnp.int32(0)), None, length=len(timesteps), unroll=unroll)
     return x
 
 
@@ -249,4 +274,4 @@ def sample_from_config(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: 
                   prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample,
                   clip_sample_range=cfg.clip_sample_range, eta=cfg.eta,
                   set_alpha_to_one=cfg.set_alpha_to_one, unroll=cfg.scan_unroll,
-                  step_cond=step_cond)
+                  step_cond=step_cond, step_inputs=cfg.step_inputs)

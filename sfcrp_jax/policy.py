@@ -190,6 +190,8 @@ def make_act_fn(model: FCrPNet, dcfg: DiffusionConfig) -> Callable[..., jax.Arra
 # XLA command buffers (CUDA graphs) of a jitted act / agent step, as jit compiler_options
 # (FCrPConfig.command_buffers; ignored off the GPU): "xla" = XLA's default set, "off" = none,
 # "all" = every op kind including the DDIM while loop and the agent's conds, any sequence length
+# (with DiffusionConfig.step_inputs = "select" the whole act is then one graph: the per-step
+# rows' dynamic slices are what keeps the loop out of it; benchmarks/README.md, "FCrP")
 COMMAND_BUFFERS = {
     "xla": {},
     "off": {"xla_gpu_enable_command_buffer": ""},

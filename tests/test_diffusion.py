@@ -170,3 +170,36 @@ def test_batch_of_conditions_each_gets_its_own_result(batched_sampler):
     many = per_cond(conds[2], jax.random.split(jax.random.key(4), 5))
     assert many.shape == (5, 6, 2)
     assert not np.allclose(many[0], many[1])
+
+
+@pytest.mark.parametrize("sampler,eta,typed", [("ddim", 0.5, True), ("ddpm", 0.0, False)])
+def test_step_inputs_select_matches_slice(sampler, eta, typed):
+    """Carrying the step index and picking each row (select) is the same sampler as
+    scanning over the rows (slice): same timesteps, keys and step conditions, same result,
+    under vmap too; each step's row reaches its own step."""
+    s = D.make_schedule(100, "squaredcos_cap_v2")
+    ts = D.ddim_timesteps(100, 5)
+    rows = jnp.arange(5 * 3, dtype=jnp.float32).reshape(5, 3) / 7.0  # one row per step
+
+    def fn(x, t, cond):
+        c, row = cond
+        return jnp.tanh(x) * c + row.sum() / (1.0 + t)
+
+    def run(mode, cond, key):
+        return D.sample(fn, cond, key, (4, 3), s, ts, sampler=sampler, eta=eta,
+                        step_cond=rows, step_inputs=mode)
+
+    keys = (jax.random.split(jax.random.key(3), 2) if typed
+            else jax.random.split(jax.random.PRNGKey(3), 2))
+    conds = jnp.array([0.5, -0.25])
+    outs = {m: jax.jit(jax.vmap(lambda c, k, m=m: run(m, c, k)))(conds, keys)
+            for m in D.STEP_INPUTS}
+    np.testing.assert_array_equal(outs["select"], outs["slice"])
+    shuffled = D.sample(fn, conds[0], keys[0], (4, 3), s, ts, sampler=sampler, eta=eta,
+                        step_cond=rows[::-1], step_inputs="select")
+    assert not np.allclose(shuffled, outs["select"][0])
+    picked = D.select_row((rows, jnp.asarray(ts)), jnp.int32(3))
+    np.testing.assert_array_equal(picked[0], rows[3])
+    assert int(picked[1]) == int(ts[3])
+    with pytest.raises(ValueError, match="step_inputs"):
+        D.sample(fn, conds[0], keys[0], (4, 3), s, ts, step_cond=rows, step_inputs="gather")
