@@ -12,6 +12,9 @@ Cases:
                      output's address and the CUDA graphs recorded over it stay put
   trivial_same_args  a jitted function of the act's param leaves returning one element: the
                      per-argument cost of a call
+  act_packed_args    the act with every param / normaliser leaf under 64 k elements packed
+                     into one flat array per dtype (``pack_small``), unpacked inside the call:
+                     ~110 fewer arguments
   *_wait             (--waits) the chain / the act timed with another wait for the result:
                      block_until_ready, a spin on is_ready(), or np.asarray (host copy)
 
@@ -42,7 +45,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--dtype", default="bf16", choices=["bf16", "fp32"])
     p.add_argument("--cmdbuf", nargs="+", default=["off", "all"], choices=list(COMMAND_BUFFERS))
     p.add_argument("--iters", type=int, default=50)
-    p.add_argument("--only-act", action="store_true", help="skip the GEMM chain")
+    p.add_argument("--only-act", action="store_true", help="the act and act_packed_args only (no GEMM chain, donated act, trivial call)")
     p.add_argument("--waits", nargs="+", default=[], choices=WAITS,
                    help="also time the GEMM chain and the act with these ways of waiting for "
                         "the result (rows case=*_wait)")
@@ -79,6 +82,31 @@ def waited_ms(fn, wait: str, iters: int, warmup: int = 2) -> dict:
 
     ts = fcrp.timed_calls(one, iters, warmup)
     return {"ms": statistics.median(ts), "ms_min": min(ts)}
+
+
+def pack_small(tree, max_size: int = 1 << 16):
+    """(the leaves of ``tree`` with >= max_size elements, {dtype: the others raveled side by
+    side}, unpack) with ``unpack(big, flats) == tree`` (static slices: jit it inside the
+    call), so a call takes len(big) + len(flats) arrays instead of every leaf."""
+    leaves, treedef = jax.tree.flatten(tree)
+    is_small = [x.size < max_size for x in leaves]
+    dtypes = sorted({str(x.dtype) for x, sm in zip(leaves, is_small) if sm})
+    flats = {d: jnp.concatenate([x.ravel() for x, sm in zip(leaves, is_small)
+                                 if sm and str(x.dtype) == d]) for d in dtypes}
+    big = [x for x, sm in zip(leaves, is_small) if not sm]
+    spec = [(str(x.dtype), x.shape, x.size) if sm else None for x, sm in zip(leaves, is_small)]
+
+    def unpack(big, flats):
+        it, off, out = iter(big), dict.fromkeys(flats, 0), []
+        for sp in spec:
+            if sp is None:
+                out.append(next(it))
+                continue
+            d, shape, size = sp
+            out.append(flats[d][off[d]:off[d] + size].reshape(shape))
+            off[d] += size
+        return jax.tree.unflatten(treedef, out)
+    return big, flats, unpack
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -121,6 +149,15 @@ def main(argv: list[str] | None = None) -> None:
         for w in args.waits:
             print(json.dumps(dict(case="act_wait", cmdbuf=cb, wait=w, **waited_ms(
                 lambda: f(params, norm, batch, key), w, args.iters))), flush=True)
+        big, flats, unpack = pack_small((params, norm))
+        fp = jax.jit(lambda big, flats, b, k: act(*unpack(big, flats), b, k),
+                     compiler_options=opts)
+        same = np.abs(np.asarray(fp(big, flats, batch, key))
+                      - np.asarray(f(params, norm, batch, key))).max()
+        row("act_packed_args", cb, lambda: fp(big, flats, batch, key), args,
+            args=len(jax.tree.leaves((big, flats, batch, key))), max_abs_diff_vs_act=float(same))
+        if args.only_act:
+            continue
         fd = jax.jit(lambda p, n, b, k, out: act(p, n, b, k), donate_argnums=4,
                      compiler_options=opts)
         held = [f(params, norm, batch, key)]

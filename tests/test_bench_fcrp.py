@@ -11,6 +11,9 @@ import re
 import shlex
 import sys
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -202,10 +205,25 @@ def test_call_overhead_small_rows(capsys):
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line]
     assert [(r["case"], r.get("wait")) for r in rows] == [
         ("gemm_chain", None), ("gemm_chain_wait", "spin"), ("gemm_chain_wait", "host"),
-        ("act", None), ("act_wait", "spin"), ("act_wait", "host"), ("act_out_donated", None),
-        ("trivial_same_args", None)]
+        ("act", None), ("act_wait", "spin"), ("act_wait", "host"), ("act_packed_args", None),
+        ("act_out_donated", None), ("trivial_same_args", None)]
     for r in rows:
         assert r["ms"] >= r["ms_min"] > 0, r
         if r.get("wait") is None:
             assert r["dispatch_ms"] > 0 and r["pipelined_ms"] > 0, r
-    assert rows[6]["args"] == rows[3]["args"] + 1 > rows[7]["args"]
+    assert rows[7]["args"] == rows[3]["args"] + 1 > rows[8]["args"]
+    # the small leaves in one array per dtype: far fewer arguments, the same actions
+    assert rows[6]["args"] < rows[3]["args"] // 4 and rows[6]["max_abs_diff_vs_act"] == 0.0
+
+
+def test_pack_small_round_trips():
+    tree = {"w": jnp.ones((300, 300)), "b": jnp.arange(3.0), "s": jnp.full((2, 2), 2, jnp.bfloat16),
+            "n": {"lo": jnp.zeros(4), "hi": jnp.ones((1, 4), jnp.bfloat16)}}
+    big, flats, unpack = overhead.pack_small(tree, max_size=1000)
+    assert len(big) == 1 and sorted(flats) == ["bfloat16", "float32"]
+    assert flats["float32"].shape == (7,) and flats["bfloat16"].shape == (8,)
+    back = jax.jit(unpack)(big, flats)
+    assert jax.tree.structure(back) == jax.tree.structure(tree)
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(tree)):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
