@@ -45,7 +45,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--dtype", default="bf16", choices=["bf16", "fp32"])
     p.add_argument("--cmdbuf", nargs="+", default=["off", "all"], choices=list(COMMAND_BUFFERS))
     p.add_argument("--iters", type=int, default=50)
-    p.add_argument("--only-act", action="store_true", help="the act and act_packed_args only (no GEMM chain, donated act, trivial call)")
+    p.add_argument("--only-act", action="store_true",
+                   help="the act and act_packed_args only (no GEMM chain, donated act, "
+                        "trivial call)")
     p.add_argument("--waits", nargs="+", default=[], choices=WAITS,
                    help="also time the GEMM chain and the act with these ways of waiting for "
                         "the result (rows case=*_wait)")
