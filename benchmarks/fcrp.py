@@ -286,7 +286,8 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                         del p
                     except Exception as e:  # noqa: BLE001
                         row = dict(base, case="act", batch=b, unroll=unroll, step_inputs=si,
-                                   cmdbuf=cb, gemm_search=gs, error=f"{type(e).__name__}: {e}"[:500])
+                                   cmdbuf=cb, gemm_search=gs,
+                                   error=f"{type(e).__name__}: {e}"[:500])
                     emit(row, args)
             del act_params
         if "train" in args.cases and ui == "module":  # training never runs packed
