@@ -58,8 +58,8 @@ import l2_pin
 from common import traced
 
 from sfcrp_jax import normalizer as nz
-from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
+from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
 from sfcrp_jax.nn.fcrp import UNET_INFERS, FCrPNet
 from sfcrp_jax.nn.fused_norm import NORM_IMPLS
