@@ -14,7 +14,7 @@ Cases:
                      per-argument cost of a call
   act_packed_args    the act with every param / normaliser leaf under 64 k elements packed
                      into one flat array per dtype (``pack_small``), unpacked inside the call:
-                     ~110 fewer arguments
+                     159 -> 42-43 arguments at DP3 dims
   *_wait             (--waits) the chain / the act timed with another wait for the result:
                      block_until_ready, a spin on is_ready(), or np.asarray (host copy)
 
