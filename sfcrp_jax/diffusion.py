@@ -254,8 +254,13 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
     if step_inputs == "slice":
         x, _ = jax.lax.scan(lambda x, inputs: (step(x, inputs), None), x, xs, unroll=unroll)
         return x
-    (x, _), _ = jax.lax.scan(lambda c, _: ((step(c[0], select_row(xs, c[1])), c[1] + 1), None),
-                             (x, jnp.int32(0)), None, length=len(timesteps), unroll=unroll)
+
+    def select_step(carry, _):
+        x, i = carry
+        return (step(x, select_row(xs, i)), i + 1), None
+
+    (x, _), _ = jax.lax.scan(select_step, (x, jnp.int32(0)), None, length=len(timesteps),
+                             unroll=unroll)
     return x
 
 
