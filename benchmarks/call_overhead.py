@@ -35,6 +35,7 @@ import numpy as np
 
 import fcrp
 from sfcrp_jax.config import DiffusionConfig
+from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.policy import (COMMAND_BUFFERS, act_compiler_options, init_params, make_act_fn,
                               prepared_params)
@@ -51,6 +52,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--waits", nargs="+", default=[], choices=WAITS,
                    help="also time the GEMM chain and the act with these ways of waiting for "
                         "the result (rows case=*_wait)")
+    p.add_argument("--step-inputs", default="slice", choices=list(STEP_INPUTS),
+                   help="DiffusionConfig.step_inputs of the act (select + --cmdbuf all: the "
+                        "whole act one CUDA graph)")
     p.add_argument("--small", action="store_true", help="tiny sizes for a CPU check")
     args = p.parse_args(argv)
     if args.small:
@@ -142,12 +146,14 @@ def main(argv: list[str] | None = None) -> None:
     key = jax.random.PRNGKey(1)
     leaves = jax.tree.leaves(params)
     n_args = len(jax.tree.leaves((params, norm, batch, key)))
-    act = make_act_fn(FCrPNet(cfg), DiffusionConfig(num_inference_steps=10))
+    act = make_act_fn(FCrPNet(cfg), DiffusionConfig(num_inference_steps=10,
+                                                     step_inputs=args.step_inputs))
     for cb in args.cmdbuf:
         opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb))
         f = jax.jit(act, compiler_options=opts)
         f(params, norm, batch, key).block_until_ready()
-        row("act", cb, lambda: f(params, norm, batch, key), args, args=n_args)
+        row("act", cb, lambda: f(params, norm, batch, key), args, args=n_args,
+            step_inputs=args.step_inputs)
         for w in args.waits:
             print(json.dumps(dict(case="act_wait", cmdbuf=cb, wait=w, **waited_ms(
                 lambda: f(params, norm, batch, key), w, args.iters))), flush=True)
@@ -157,7 +163,8 @@ def main(argv: list[str] | None = None) -> None:
         same = np.abs(np.asarray(fp(big, flats, batch, key))
                       - np.asarray(f(params, norm, batch, key))).max()
         row("act_packed_args", cb, lambda: fp(big, flats, batch, key), args,
-            args=len(jax.tree.leaves((big, flats, batch, key))), max_abs_diff_vs_act=float(same))
+            args=len(jax.tree.leaves((big, flats, batch, key))), max_abs_diff_vs_act=float(same),
+            step_inputs=args.step_inputs)
         if args.only_act:
             continue
         fd = jax.jit(lambda p, n, b, k, out: act(p, n, b, k), donate_argnums=4,
