@@ -15,6 +15,8 @@ Cases:
   act_packed_args    the act with every param / normaliser leaf under 64 k elements packed
                      into one flat array per dtype (``pack_small``), unpacked inside the call:
                      159 -> 42-43 arguments at DP3 dims
+  act_packed_all     (--pack-all) every leaf so packed: 12-13 arguments, if XLA reads the
+                     weights in place (pipelined_ms says whether it copies them)
   *_wait             (--waits) the chain / the act timed with another wait for the result:
                      block_until_ready, a spin on is_ready(), or np.asarray (host copy)
 
@@ -37,7 +39,7 @@ import fcrp
 from sfcrp_jax.config import DiffusionConfig
 from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.nn.fcrp import FCrPNet
-from sfcrp_jax.policy import (COMMAND_BUFFERS, act_compiler_options, init_params, make_act_fn,
+from sfcrp_jax.policy import (COMMAND_BUFFERS, GEMM_SEARCHES, act_compiler_options, init_params, make_act_fn,
                               prepared_params)
 
 
@@ -55,6 +57,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--step-inputs", default="slice", choices=list(STEP_INPUTS),
                    help="DiffusionConfig.step_inputs of the act (select + --cmdbuf all: the "
                         "whole act one CUDA graph)")
+    p.add_argument("--gemm-search", default="default", choices=list(GEMM_SEARCHES),
+                   help="FCrPConfig.gemm_search of the act (exhaustive: ~3-5 min to compile on "
+                        "a GPU; the packed-argument act then reuses XLA's autotune cache)")
+    p.add_argument("--pack-all", action="store_true",
+                   help="also time act_packed_all (every leaf in one flat array per dtype)")
     p.add_argument("--small", action="store_true", help="tiny sizes for a CPU check")
     args = p.parse_args(argv)
     if args.small:
@@ -90,12 +97,12 @@ def waited_ms(fn, wait: str, iters: int, warmup: int = 2) -> dict:
     return {"ms": statistics.median(ts), "ms_min": min(ts)}
 
 
-def pack_small(tree, max_size: int = 1 << 16):
-    """(the leaves of ``tree`` with >= max_size elements, {dtype: the others raveled side by
+def pack_small(tree, max_size: int | None = 1 << 16):
+    """(the leaves of ``tree`` with >= max_size elements (None: none), {dtype: the others raveled side by
     side}, unpack) with ``unpack(big, flats) == tree`` (static slices: jit it inside the
     call), so a call takes len(big) + len(flats) arrays instead of every leaf."""
     leaves, treedef = jax.tree.flatten(tree)
-    is_small = [x.size < max_size for x in leaves]
+    is_small = [max_size is None or x.size < max_size for x in leaves]
     dtypes = sorted({str(x.dtype) for x, sm in zip(leaves, is_small) if sm})
     flats = {d: jnp.concatenate([x.ravel() for x, sm in zip(leaves, is_small)
                                  if sm and str(x.dtype) == d]) for d in dtypes}
@@ -137,7 +144,7 @@ def main(argv: list[str] | None = None) -> None:
             print(json.dumps(dict(case="gemm_chain_wait", cmdbuf=cb, wait=w,
                                   **waited_ms(lambda: f(x, ws), w, args.iters))), flush=True)
     cfg = dataclasses.replace(cfg0, bf16=args.dtype == "bf16", norm_impl="pallas",
-                              unet_infer="packed")
+                              unet_infer="packed", gemm_search=args.gemm_search)
     norm = fcrp.norm_for(cfg0)
     batch = fcrp.raw_batch(1, cfg0, sizes)
     params = jax.jit(lambda b, k: init_params(FCrPNet(cfg0), b, k, norm))(
@@ -153,18 +160,22 @@ def main(argv: list[str] | None = None) -> None:
         f = jax.jit(act, compiler_options=opts)
         f(params, norm, batch, key).block_until_ready()
         row("act", cb, lambda: f(params, norm, batch, key), args, args=n_args,
-            step_inputs=args.step_inputs)
+            step_inputs=args.step_inputs, gemm_search=args.gemm_search)
         for w in args.waits:
             print(json.dumps(dict(case="act_wait", cmdbuf=cb, wait=w, **waited_ms(
                 lambda: f(params, norm, batch, key), w, args.iters))), flush=True)
-        big, flats, unpack = pack_small((params, norm))
-        fp = jax.jit(lambda big, flats, b, k: act(*unpack(big, flats), b, k),
-                     compiler_options=opts)
-        same = np.abs(np.asarray(fp(big, flats, batch, key))
-                      - np.asarray(f(params, norm, batch, key))).max()
-        row("act_packed_args", cb, lambda: fp(big, flats, batch, key), args,
-            args=len(jax.tree.leaves((big, flats, batch, key))), max_abs_diff_vs_act=float(same),
-            step_inputs=args.step_inputs)
+        for case, max_size in (("act_packed_args", 1 << 16), ("act_packed_all", None))[
+                :2 if args.pack_all else 1]:
+            big, flats, unpack = pack_small((params, norm), max_size)
+            fp = jax.jit(lambda big, flats, b, k, unpack=unpack: act(*unpack(big, flats), b, k),
+                         compiler_options=opts)
+            same = np.abs(np.asarray(fp(big, flats, batch, key))
+                          - np.asarray(f(params, norm, batch, key))).max()
+            row(case, cb, lambda fp=fp, big=big, flats=flats: fp(big, flats, batch, key), args,
+                args=len(jax.tree.leaves((big, flats, batch, key))),
+                max_abs_diff_vs_act=float(same), step_inputs=args.step_inputs,
+                gemm_search=args.gemm_search)
+            del big, flats
         if args.only_act:
             continue
         fd = jax.jit(lambda p, n, b, k, out: act(p, n, b, k), donate_argnums=4,
