@@ -15,6 +15,9 @@ Cases:
   act_packed_args    the act with every param / normaliser leaf under 64 k elements packed
                      into one flat array per dtype (``pack_small``), unpacked inside the call:
                      159 -> 42-43 arguments at DP3 dims
+  act_const_params   (--const-params) params and normaliser closed over, as the deployed
+                     agent's plan_fn holds them: jax embeds closed-over arrays in the HLO as
+                     constants, so a call takes the 10 observation / key arrays only
   act_packed_all     (--pack-all) every leaf so packed: 12-13 arguments, if XLA reads the
                      weights in place (pipelined_ms says whether it copies them)
   *_wait             (--waits) the chain / the act timed with another wait for the result:
@@ -62,6 +65,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "a GPU; the packed-argument act then reuses XLA's autotune cache)")
     p.add_argument("--pack-all", action="store_true",
                    help="also time act_packed_all (every leaf in one flat array per dtype)")
+    p.add_argument("--const-params", action="store_true",
+                   help="also time act_const_params (params and normaliser closed over)")
     p.add_argument("--small", action="store_true", help="tiny sizes for a CPU check")
     args = p.parse_args(argv)
     if args.small:
@@ -176,6 +181,15 @@ def main(argv: list[str] | None = None) -> None:
                 max_abs_diff_vs_act=float(same), step_inputs=args.step_inputs,
                 gemm_search=args.gemm_search)
             del big, flats
+        if args.const_params:
+            # closed over, as the deployed agent's plan_fn does: jax embeds them in the HLO
+            fc = jax.jit(lambda b, k: act(params, norm, b, k), compiler_options=opts)
+            same = np.abs(np.asarray(fc(batch, key))
+                          - np.asarray(f(params, norm, batch, key))).max()
+            row("act_const_params", cb, lambda: fc(batch, key), args,
+                args=len(jax.tree.leaves((batch, key))), max_abs_diff_vs_act=float(same),
+                step_inputs=args.step_inputs, gemm_search=args.gemm_search)
+            del fc
         if args.only_act:
             continue
         fd = jax.jit(lambda p, n, b, k, out: act(p, n, b, k), donate_argnums=4,
