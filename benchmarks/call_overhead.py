@@ -13,8 +13,9 @@ Cases:
   trivial_same_args  a jitted function of the act's param leaves returning one element: the
                      per-argument cost of a call
   act_packed_args    the act with every param / normaliser leaf under 64 k elements packed
-                     into one flat array per dtype (``pack_small``), unpacked inside the call:
-                     159 -> 42-43 arguments at DP3 dims
+                     into one flat array per dtype (``packed_leaves.pack_leaves``, as the
+                     deployed agent holds them), unpacked inside the call: 159 -> 42-43
+                     arguments at DP3 dims
   act_const_params   (--const-params) params and normaliser closed over, as the deployed
                      agent's plan_fn holds them: jax embeds closed-over arrays in the HLO as
                      constants, so a call takes the 10 observation / key arrays only
@@ -42,6 +43,7 @@ import fcrp
 from sfcrp_jax.config import DiffusionConfig
 from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.nn.fcrp import FCrPNet
+from sfcrp_jax.packed_leaves import SMALL, pack_leaves
 from sfcrp_jax.policy import (COMMAND_BUFFERS, GEMM_SEARCHES, act_compiler_options, init_params, make_act_fn,
                               prepared_params)
 
@@ -102,31 +104,6 @@ def waited_ms(fn, wait: str, iters: int, warmup: int = 2) -> dict:
     return {"ms": statistics.median(ts), "ms_min": min(ts)}
 
 
-def pack_small(tree, max_size: int | None = 1 << 16):
-    """(the leaves of ``tree`` with >= max_size elements (None: none), {dtype: the others raveled side by
-    side}, unpack) with ``unpack(big, flats) == tree`` (static slices: jit it inside the
-    call), so a call takes len(big) + len(flats) arrays instead of every leaf."""
-    leaves, treedef = jax.tree.flatten(tree)
-    is_small = [max_size is None or x.size < max_size for x in leaves]
-    dtypes = sorted({str(x.dtype) for x, sm in zip(leaves, is_small) if sm})
-    flats = {d: jnp.concatenate([x.ravel() for x, sm in zip(leaves, is_small)
-                                 if sm and str(x.dtype) == d]) for d in dtypes}
-    big = [x for x, sm in zip(leaves, is_small) if not sm]
-    spec = [(str(x.dtype), x.shape, x.size) if sm else None for x, sm in zip(leaves, is_small)]
-
-    def unpack(big, flats):
-        it, off, out = iter(big), dict.fromkeys(flats, 0), []
-        for sp in spec:
-            if sp is None:
-                out.append(next(it))
-                continue
-            d, shape, size = sp
-            out.append(flats[d][off[d]:off[d] + size].reshape(shape))
-            off[d] += size
-        return jax.tree.unflatten(treedef, out)
-    return big, flats, unpack
-
-
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     cfg0, sizes = fcrp.mode_config("dp3", "dp3", args.small)
@@ -169,18 +146,16 @@ def main(argv: list[str] | None = None) -> None:
         for w in args.waits:
             print(json.dumps(dict(case="act_wait", cmdbuf=cb, wait=w, **waited_ms(
                 lambda: f(params, norm, batch, key), w, args.iters))), flush=True)
-        for case, max_size in (("act_packed_args", 1 << 16), ("act_packed_all", None))[
+        for case, small in (("act_packed_args", SMALL), ("act_packed_all", 1 << 62))[
                 :2 if args.pack_all else 1]:
-            big, flats, unpack = pack_small((params, norm), max_size)
-            fp = jax.jit(lambda big, flats, b, k, unpack=unpack: act(*unpack(big, flats), b, k),
-                         compiler_options=opts)
-            same = np.abs(np.asarray(fp(big, flats, batch, key))
+            pp, pn = pack_leaves(params, small), pack_leaves(norm, small)
+            same = np.abs(np.asarray(f(pp, pn, batch, key))
                           - np.asarray(f(params, norm, batch, key))).max()
-            row(case, cb, lambda fp=fp, big=big, flats=flats: fp(big, flats, batch, key), args,
-                args=len(jax.tree.leaves((big, flats, batch, key))),
+            row(case, cb, lambda pp=pp, pn=pn: f(pp, pn, batch, key), args,
+                args=len(jax.tree.leaves((pp, pn, batch, key))),
                 max_abs_diff_vs_act=float(same), step_inputs=args.step_inputs,
                 gemm_search=args.gemm_search)
-            del big, flats
+            del pp, pn
         if args.const_params:
             # closed over, as the deployed agent's plan_fn does: jax embeds them in the HLO
             fc = jax.jit(lambda b, k: act(params, norm, b, k), compiler_options=opts)

@@ -22,6 +22,7 @@ Without flow (DP3 baseline) the "flow state" is s_{t - fixed_offset}.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
@@ -217,35 +218,68 @@ def make_plan_fn(policy_params, norm, config: Config) -> PlanFn:
     return plan_fn
 
 
+def _jitted_step(models: Callable, cfg: FCrPConfig) -> Callable:
+    """``jit(step(params, state, obs, key))``: the agent step of ``models(params)``."""
+    from sfcrp_jax.packed_leaves import unpacked
+    from sfcrp_jax.policy import act_compiler_options
+
+    def step(params, state, obs, key):
+        return make_agent_step(*models(unpacked(params)), cfg)(state, obs, key)
+
+    return jax.jit(step, compiler_options=act_compiler_options(cfg))
+
+
+@functools.lru_cache(maxsize=8)
+def trained_step_fn(config: Config) -> Callable:
+    """The jitted step of ``SFCrPAgent.from_params`` agents of ``config``, shared by all of
+    them: params {sfcr, policy, norm} (packed or not) are its first argument."""
+    def models(p):
+        flow = make_flow_fn(p["sfcr"], config) if config.fcrp.use_flow else None
+        return flow, make_plan_fn(p["policy"], p["norm"], config)
+
+    return _jitted_step(models, config.fcrp)
+
+
 class SFCrPAgent:
     """Stateful convenience wrapper for one environment (or a vmapped batch via ``step_fn``).
 
-    ``agent = SFCrPAgent(flow_fn, plan_fn, cfg)``; ``agent.reset(obs, task_id)``;
-    ``action = agent.act(obs)`` each control step. ``from_params`` builds it from trained SFCr
-    and FCrP parameters, ``from_runs`` from their run directories. The jitted pure core is
-    ``agent.step_fn``; for batched simulation use ``make_batched_agent_step``.
+    ``agent = SFCrPAgent.from_params(...)`` (or ``from_runs``); ``agent.reset(obs, task_id)``;
+    ``action = agent.act(obs)`` each control step. The jitted pure core is
+    ``agent.step_fn(params, state, obs, key)`` with ``agent.params``; for batched simulation
+    use ``make_batched_agent_step``.
+
+    models(params) -> (flow_fn, plan_fn) builds the models inside the jitted step, so the
+    params are arguments of the call, not constants of the executable: one compilation serves
+    every checkpoint of a config, and no weights (~0.5-1 GB at DP3's dims) are written into
+    the compiled program. ``from_params`` packs their small leaves (``packed_leaves``), so a
+    call takes ~40 arrays, not ~150 (a GPU host pays per argument). Models without params
+    (tests): ``SFCrPAgent(lambda _: (flow_fn, plan_fn), None, cfg, ...)``.
     """
 
-    def __init__(self, flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig, n_queries: int,
-                 flow_horizon: int, seed: int = 0):
+    def __init__(self, models: Callable[[Any], tuple[Optional[FlowFn], PlanFn]], params,
+                 cfg: FCrPConfig, n_queries: int, flow_horizon: int, seed: int = 0,
+                 step_fn: Optional[Callable] = None):
+        """step_fn: the jitted step of these models, if one exists already (``from_params``
+        shares one per config); by default it is jitted here."""
         self.cfg = cfg
         self.n_queries, self.flow_horizon = n_queries, flow_horizon
-        from sfcrp_jax.policy import act_compiler_options
-
-        self.step_fn = jax.jit(make_agent_step(flow_fn, plan_fn, cfg),
-                               compiler_options=act_compiler_options(cfg))
+        self.params = params
+        self.step_fn = step_fn or _jitted_step(models, cfg)
         self.key = jax.random.PRNGKey(seed)
         self.state: Optional[AgentState] = None
         self.last_info: dict[str, Any] = {}
 
     @classmethod
     def from_params(cls, sfcr_params, policy_params, norm, config: Config, seed: int = 0):
-        """From trained params; the policy's are prepared for inference once, here."""
+        """From trained params (sfcr_params may be None without flow); the policy's are
+        prepared for inference once, here, and all of them packed for the calls."""
+        from sfcrp_jax.packed_leaves import pack_leaves
         from sfcrp_jax.policy import prepared_params
 
-        policy_params = prepared_params(policy_params, config.fcrp)
-        return cls(make_flow_fn(sfcr_params, config), make_plan_fn(policy_params, norm, config),
-                   config.fcrp, config.query.max_queries, config.sfcr.horizon, seed)
+        params = pack_leaves(dict(sfcr=sfcr_params, norm=norm,
+                                  policy=prepared_params(policy_params, config.fcrp)))
+        return cls(None, params, config.fcrp, config.query.max_queries, config.sfcr.horizon,
+                   seed, step_fn=trained_step_fn(config))
 
     @classmethod
     def from_runs(cls, flow_run, policy_run, seed: int = 0, flow_step: Optional[int] = None,
@@ -269,5 +303,5 @@ class SFCrPAgent:
         if self.state is None:
             raise RuntimeError("SFCrPAgent.act called before reset(obs, task_id)")
         self.key, k = jax.random.split(self.key)
-        self.state, action, self.last_info = self.step_fn(self.state, obs, k)
+        self.state, action, self.last_info = self.step_fn(self.params, self.state, obs, k)
         return action

@@ -23,6 +23,7 @@ from sfcrp_jax.nn.fcrp import FCrPNet, denoiser_input, unet_from_config
 from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_films, pack_unet, packed_films
 from sfcrp_jax.nn.unet1d_persist import apply_persist
 from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
+from sfcrp_jax.packed_leaves import PackedLeaves, unpacked
 from sfcrp_jax.policy_obs import PolicyObs, absolute_actions, build_batch, relative_actions
 
 
@@ -97,9 +98,10 @@ def inference_params(params, cfg: FCrPConfig):
       weights repacked for ``nn.unet1d_packed`` / ``nn.unet1d_stream`` (both streaming UNets)
       under ``"unet_<unet_infer>"``, and the FiLM projections' Dense layers, every block's
       side by side, under ``"unet_film"`` (``nn.unet1d_packed.pack_films``) in place of
-      ``"unet"``. Params already repacked pass through.
+      ``"unet"``. Params already repacked, or packed for calls (``packed_leaves``), pass
+      through.
     Without either, ``params`` unchanged."""
-    if any(f"unet_{k}" in params for k in REPACKED):
+    if isinstance(params, PackedLeaves) or any(f"unet_{k}" in params for k in REPACKED):
         return params
     if cfg.bf16:
         def cast(p):
@@ -136,7 +138,7 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
     ``cfg.unet_infer = "packed"`` / ``"stream"`` / ``"persist"`` the UNet runs on repacked
     weights (``nn.unet1d_packed`` / ``nn.unet1d_stream`` / ``nn.unet1d_persist``)."""
     cfg = model.cfg
-    params = inference_params(params, cfg)
+    params = inference_params(unpacked(params), cfg)
     variables = {"params": params}
     packed = unet_from_config(cfg) if cfg.unet_infer in REPACKED else None
     apply = repacked(cfg)[1] if packed is not None else None
@@ -173,11 +175,13 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
 def make_act_fn(model: FCrPNet, dcfg: DiffusionConfig) -> Callable[..., jax.Array]:
     """``act(params, norm, batch, key) -> (B, H, A)`` absolute actions (world gripper targets +
     command) from a raw batch: crop, centre, encode, sample, unnormalise, un-centre. Not jitted
-    (jit it once; ``norm`` is a pytree argument)."""
+    (jit it once; ``norm`` is a pytree argument). params / norm may be ``PackedLeaves``
+    (``packed_leaves.pack_leaves``: fewer arguments per call)."""
     schedule = diffusion.schedule_from_config(dcfg)
     cfg = model.cfg
 
     def act(params, norm, batch: dict, key: jax.Array) -> jax.Array:
+        params, norm = unpacked(params), unpacked(norm)
         k_obs, k_sample = jax.random.split(key)
         obs = observe(batch, k_obs, cfg, norm, train=False)
         rel = nz.unnormalize(norm, "action", sample_actions(params, model, obs, k_sample,

@@ -216,14 +216,3 @@ def test_call_overhead_small_rows(capsys):
     assert rows[6]["args"] < rows[3]["args"] // 4 and rows[6]["max_abs_diff_vs_act"] == 0.0
 
 
-def test_pack_small_round_trips():
-    tree = {"w": jnp.ones((300, 300)), "b": jnp.arange(3.0), "s": jnp.full((2, 2), 2, jnp.bfloat16),
-            "n": {"lo": jnp.zeros(4), "hi": jnp.ones((1, 4), jnp.bfloat16)}}
-    big, flats, unpack = overhead.pack_small(tree, max_size=1000)
-    assert len(big) == 1 and sorted(flats) == ["bfloat16", "float32"]
-    assert flats["float32"].shape == (7,) and flats["bfloat16"].shape == (8,)
-    back = jax.jit(unpack)(big, flats)
-    assert jax.tree.structure(back) == jax.tree.structure(tree)
-    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(tree)):
-        assert a.dtype == b.dtype and a.shape == b.shape
-        np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))

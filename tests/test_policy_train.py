@@ -99,11 +99,25 @@ def test_agent_runs_the_trained_policy_with_sfcr_in_the_loop(trained):
         return AgentObs(jnp.asarray(pts[t]), jnp.asarray(mask[t]), jnp.asarray(proprio[t]))
 
     agent.reset(obs(0), info.task_id)
-    log = []
+    log, actions = [], []
     for t in range(10):
         action = np.asarray(agent.act(obs(t)))
+        actions.append(action)
         log.append({k: bool(v) for k, v in agent.last_info.items() if k != "offset"})
         assert action.shape == (4,) and np.isfinite(action).all()
         assert np.linalg.norm(action[:3] - proprio[t, 0]) < 0.15  # an absolute target nearby
     assert [t for t, i in enumerate(log) if i["predicted_flow"]] == [0, 8]
     assert [t for t, i in enumerate(log) if i["replanned"]] == [0, 4, 8]
+    # the weights are arguments of the jitted step (packed: few arrays), not constants of it,
+    # so an agent of other params reuses the compiled step and gets its own actions
+    n_leaves = len(jax.tree.leaves((sfcr_params, params, norm)))
+    assert len(jax.tree.leaves(agent.params)) < n_leaves // 2
+    traced = agent.step_fn.trace(agent.params, agent.state, obs(10), jax.random.PRNGKey(0))
+    const_bytes = sum(np.asarray(c).nbytes for c in traced.jaxpr.consts)
+    param_bytes = sum(x.nbytes for x in jax.tree.leaves((sfcr_params, params)))
+    assert const_bytes < param_bytes / 100, (const_bytes, param_bytes)
+    other = SFCrPAgent.from_params(sfcr_params, jax.tree.map(lambda x: x * 0.5, params), norm,
+                                   cfg)
+    assert other.step_fn is agent.step_fn
+    other.reset(obs(0), info.task_id)
+    assert not np.allclose(np.asarray(other.act(obs(0))), actions[0], atol=1e-4)
