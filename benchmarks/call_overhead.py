@@ -13,12 +13,12 @@ Cases:
   trivial_same_args  a jitted function of the act's param leaves returning one element: the
                      per-argument cost of a call
   act_packed_args    the act with every param / normaliser leaf under 64 k elements packed
-                     into one flat array per dtype (``packed_leaves.pack_leaves``, as the
-                     deployed agent holds them), unpacked inside the call: 159 -> 42-43
-                     arguments at DP3 dims
-  act_const_params   (--const-params) params and normaliser closed over, as the deployed
-                     agent's plan_fn holds them: jax embeds closed-over arrays in the HLO as
-                     constants, so a call takes the 10 observation / key arrays only
+                     into one flat array per dtype (``packed_leaves.pack_leaves``, as
+                     SFCrPAgent with params_as="arguments"), unpacked inside the call:
+                     159 -> 44 arguments at DP3 dims
+  act_const_params   (--const-params) params and normaliser closed over, as SFCrPAgent holds
+                     them by default (params_as="constants"): jax embeds closed-over arrays in
+                     the program as constants, so a call takes the 10 observation / key arrays
   act_packed_all     (--pack-all) every leaf so packed: 12-13 arguments, if XLA reads the
                      weights in place (pipelined_ms says whether it copies them)
   *_wait             (--waits) the chain / the act timed with another wait for the result:
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> None:
                 gemm_search=args.gemm_search)
             del pp, pn
         if args.const_params:
-            # closed over, as the deployed agent's plan_fn does: jax embeds them in the HLO
+            # closed over, as SFCrPAgent's default does: jax embeds them in the program
             fc = jax.jit(lambda b, k: act(params, norm, b, k), compiler_options=opts)
             same = np.abs(np.asarray(fc(batch, key))
                           - np.asarray(f(params, norm, batch, key))).max()

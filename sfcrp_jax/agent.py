@@ -229,15 +229,21 @@ def _jitted_step(models: Callable, cfg: FCrPConfig) -> Callable:
     return jax.jit(step, compiler_options=act_compiler_options(cfg))
 
 
+PARAMS_AS = ("constants", "arguments")  # SFCrPAgent.from_params: how the step gets weights
+
+
+def _trained_models(p, config: Config) -> tuple[Optional[FlowFn], PlanFn]:
+    """(flow_fn, plan_fn) of trained params p = {sfcr, policy (prepared), norm}."""
+    flow = make_flow_fn(p["sfcr"], config) if config.fcrp.use_flow else None
+    return flow, make_plan_fn(p["policy"], p["norm"], config)
+
+
 @functools.lru_cache(maxsize=8)
 def trained_step_fn(config: Config) -> Callable:
-    """The jitted step of ``SFCrPAgent.from_params`` agents of ``config``, shared by all of
-    them: params {sfcr, policy, norm} (packed or not) are its first argument."""
-    def models(p):
-        flow = make_flow_fn(p["sfcr"], config) if config.fcrp.use_flow else None
-        return flow, make_plan_fn(p["policy"], p["norm"], config)
-
-    return _jitted_step(models, config.fcrp)
+    """The jitted step of ``SFCrPAgent.from_params(..., params_as="arguments")`` agents of
+    ``config``, shared by all of them: params {sfcr, policy, norm} (packed or not) are its
+    first argument."""
+    return _jitted_step(lambda p: _trained_models(p, config), config.fcrp)
 
 
 class SFCrPAgent:
@@ -245,15 +251,11 @@ class SFCrPAgent:
 
     ``agent = SFCrPAgent.from_params(...)`` (or ``from_runs``); ``agent.reset(obs, task_id)``;
     ``action = agent.act(obs)`` each control step. The jitted pure core is
-    ``agent.step_fn(params, state, obs, key)`` with ``agent.params``; for batched simulation
-    use ``make_batched_agent_step``.
+    ``agent.step_fn(agent.params, state, obs, key)``; for batched simulation use
+    ``make_batched_agent_step``.
 
-    models(params) -> (flow_fn, plan_fn) builds the models inside the jitted step, so the
-    params are arguments of the call, not constants of the executable: one compilation serves
-    every checkpoint of a config, and no weights (~0.5-1 GB at DP3's dims) are written into
-    the compiled program. ``from_params`` packs their small leaves (``packed_leaves``), so a
-    call takes ~40 arrays, not ~150 (a GPU host pays per argument). Models without params
-    (tests): ``SFCrPAgent(lambda _: (flow_fn, plan_fn), None, cfg, ...)``.
+    models(params) -> (flow_fn, plan_fn) builds the models inside the jitted step. Models
+    without params (tests): ``SFCrPAgent(lambda _: (flow_fn, plan_fn), None, cfg, ...)``.
     """
 
     def __init__(self, models: Callable[[Any], tuple[Optional[FlowFn], PlanFn]], params,
@@ -270,22 +272,41 @@ class SFCrPAgent:
         self.last_info: dict[str, Any] = {}
 
     @classmethod
-    def from_params(cls, sfcr_params, policy_params, norm, config: Config, seed: int = 0):
+    def from_params(cls, sfcr_params, policy_params, norm, config: Config, seed: int = 0,
+                    params_as: str = "constants"):
         """From trained params (sfcr_params may be None without flow); the policy's are
-        prepared for inference once, here, and all of them packed for the calls."""
+        prepared for inference once, here. params_as:
+
+        - ``"constants"``: compiled into this agent's step (jax embeds closed-over arrays in
+          the program), so a call passes only the state, observation and key: the fastest
+          control step (bf16 act at batch 1, DP3 dims, H100: 3.57 ms against 4.01 with the
+          weights as arguments; benchmarks/README.md, "Thirty-sixth session"), at the cost of
+          one compilation per agent, holding the weights (~0.5-1 GB at DP3's dims);
+        - ``"arguments"``: passed to one jitted step shared by every agent of ``config``
+          (``trained_step_fn``), their small leaves packed into one array per dtype
+          (``packed_leaves``: ~40 arrays per call instead of ~150; 3.90 ms above): swapping
+          checkpoints recompiles nothing.
+        """
         from sfcrp_jax.packed_leaves import pack_leaves
         from sfcrp_jax.policy import prepared_params
 
-        params = pack_leaves(dict(sfcr=sfcr_params, norm=norm,
-                                  policy=prepared_params(policy_params, config.fcrp)))
-        return cls(None, params, config.fcrp, config.query.max_queries, config.sfcr.horizon,
-                   seed, step_fn=trained_step_fn(config))
+        if params_as not in PARAMS_AS:
+            raise ValueError(f"SFCrPAgent.from_params: params_as must be one of {PARAMS_AS}, "
+                             f"got {params_as!r}")
+        params = dict(sfcr=sfcr_params, norm=norm,
+                      policy=prepared_params(policy_params, config.fcrp))
+        dims = (config.fcrp, config.query.max_queries, config.sfcr.horizon, seed)
+        if params_as == "arguments":
+            return cls(None, pack_leaves(params), *dims, step_fn=trained_step_fn(config))
+        return cls(lambda _: _trained_models(params, config), None, *dims)
 
     @classmethod
     def from_runs(cls, flow_run, policy_run, seed: int = 0, flow_step: Optional[int] = None,
-                  policy_step: Optional[int] = None) -> "SFCrPAgent":
+                  policy_step: Optional[int] = None,
+                  params_as: str = "constants") -> "SFCrPAgent":
         """Load a ``sfcrp train-flow`` and a ``sfcrp train-policy`` run directory (EMA params
-        where kept); the flow model's ``sfcr``/``query`` sections join the policy's config."""
+        where kept); the flow model's ``sfcr``/``query`` sections join the policy's config.
+        params_as: as ``from_params``."""
         from sfcrp_jax.config import replace
         from sfcrp_jax.policy_train import load_policy
         from sfcrp_jax.predict_flows import load_flow_model
@@ -293,7 +314,7 @@ class SFCrPAgent:
         flow_cfg, sfcr_params, _ = load_flow_model(flow_run, flow_step)
         policy_cfg, policy_params, norm = load_policy(policy_run, policy_step)
         config = replace(policy_cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query)
-        return cls.from_params(sfcr_params, policy_params, norm, config, seed)
+        return cls.from_params(sfcr_params, policy_params, norm, config, seed, params_as)
 
     def reset(self, obs: AgentObs, task_id: int = 0) -> None:
         self.state = init_state(obs, task_id, self.n_queries, self.flow_horizon, self.cfg)

@@ -108,16 +108,28 @@ def test_agent_runs_the_trained_policy_with_sfcr_in_the_loop(trained):
         assert np.linalg.norm(action[:3] - proprio[t, 0]) < 0.15  # an absolute target nearby
     assert [t for t, i in enumerate(log) if i["predicted_flow"]] == [0, 8]
     assert [t for t, i in enumerate(log) if i["replanned"]] == [0, 4, 8]
-    # the weights are arguments of the jitted step (packed: few arrays), not constants of it,
-    # so an agent of other params reuses the compiled step and gets its own actions
+    # params_as="arguments": the weights are arguments of one jitted step (packed: few
+    # arrays), not constants of it, so agents of other params reuse the compiled step; the
+    # actions are the embedded agent's
     n_leaves = len(jax.tree.leaves((sfcr_params, params, norm)))
-    assert len(jax.tree.leaves(agent.params)) < n_leaves // 2
-    traced = agent.step_fn.trace(agent.params, agent.state, obs(10), jax.random.PRNGKey(0))
-    const_bytes = sum(np.asarray(c).nbytes for c in traced.jaxpr.consts)
     param_bytes = sum(x.nbytes for x in jax.tree.leaves((sfcr_params, params)))
-    assert const_bytes < param_bytes / 100, (const_bytes, param_bytes)
+
+    def const_bytes(a):
+        traced = a.step_fn.trace(a.params, a.state, obs(0), jax.random.PRNGKey(0))
+        return sum(np.asarray(c).nbytes for c in traced.jaxpr.consts)
+
+    agent.reset(obs(0), info.task_id)
+    assert agent.params is None and const_bytes(agent) > param_bytes / 2  # embedded
+    args = SFCrPAgent.from_params(sfcr_params, params, norm, cfg, params_as="arguments")
+    assert len(jax.tree.leaves(args.params)) < n_leaves // 2
+    args.reset(obs(0), info.task_id)
+    assert const_bytes(args) < param_bytes / 100
+    for t in range(5):
+        np.testing.assert_allclose(np.asarray(args.act(obs(t))), actions[t], atol=1e-4)
     other = SFCrPAgent.from_params(sfcr_params, jax.tree.map(lambda x: x * 0.5, params), norm,
-                                   cfg)
-    assert other.step_fn is agent.step_fn
+                                   cfg, params_as="arguments")
+    assert other.step_fn is args.step_fn
     other.reset(obs(0), info.task_id)
     assert not np.allclose(np.asarray(other.act(obs(0))), actions[0], atol=1e-4)
+    with pytest.raises(ValueError, match="params_as"):
+        SFCrPAgent.from_params(sfcr_params, params, norm, cfg, params_as="weights")
