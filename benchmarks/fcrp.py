@@ -72,6 +72,24 @@ DIMS = {"default": (256, 512, 1024), "dp3": (512, 1024, 2048)}
 ANCHOR_MS = {("act", 1): 68.7, ("act", 256): 79.8, ("train", 256): 43.2}
 
 
+PARAMS_AS = ("arguments", "constants")
+
+
+class Embedded:
+    """``act(params, norm, batch, key)`` with ``params`` compiled into the jitted function as
+    constants (closed over: jax embeds them in the program), so a call passes norm, batch and
+    key only; the params given per call are ignored (they are the embedded ones)."""
+
+    def __init__(self, act, params, compiler_options):
+        self.fn = jax.jit(lambda n, b, k: act(params, n, b, k), compiler_options=compiler_options)
+
+    def __call__(self, params, norm, batch, key):
+        return self.fn(norm, batch, key)
+
+    def lower(self, params, norm, batch, key):
+        return self.fn.lower(norm, batch, key)
+
+
 def mode_config(mode: str, dims: str, small: bool) -> tuple[FCrPConfig, dict]:
     """(policy config, input sizes) of a benchmark mode (fp32, the config's conv impl)."""
     if mode == "fcrp":
@@ -230,7 +248,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
             act_params = prepared_params(params, cfg) if args.precast else params
             p_dtype = "bf16" if cfg.bf16 and args.precast else "fp32"
 
-            def act_row(b, batch, act, act_params, unroll, si, cb, gs) -> dict:
+            def act_row(b, batch, act, act_params, unroll, si, cb, gs, pa) -> dict:
                 key = jax.random.PRNGKey(1)
                 t0 = time.perf_counter()
                 out = jax.block_until_ready(act(act_params, norm, batch, key))
@@ -238,18 +256,18 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                 call = functools.partial(act, act_params, norm, batch, key)
                 res = timed(call, args.iters, args.warmup)
                 row = dict(base, case="act", batch=b, unroll=unroll, step_inputs=si,
-                           cmdbuf=cb, gemm_search=gs, params_dtype=p_dtype,
+                           cmdbuf=cb, gemm_search=gs, params_as=pa, params_dtype=p_dtype,
                            compile_s=round(compile_s, 1), **res,
                            chunks_per_s=b / res["ms"] * 1e3)
                 # same params, batch and key: every variant must give the same actions
-                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}_{si}_{cb}_{gs}"
+                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}_{si}_{cb}_{gs}_{pa}"
                 ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
                 if ref[0] != variant:
                     row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
                         np.abs(np.asarray(out) - ref[1]).max())
                 if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
                     tag = (f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}"
-                           f"_{si}_{cb}_{gs}_u{unroll}_b{b}")
+                           f"_{si}_{cb}_{gs}_{pa}_u{unroll}_b{b}")
                     traced.append(tag)
                     try:  # a profiler failure (no CUPTI, ...) must not lose the row
                         os.makedirs(args.trace, exist_ok=True)
@@ -268,25 +286,31 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                         row["trace_error"] = f"{type(e).__name__}: {e}"[:300]
                 return row
 
-            for unroll, si, cb, gs in itertools.product(args.unroll, args.step_inputs,
-                                                        args.cmdbuf, args.gemm_search):
+            for unroll, si, cb, gs, pa in itertools.product(
+                    args.unroll, args.step_inputs, args.cmdbuf, args.gemm_search,
+                    args.params_as):
                 dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps, scan_unroll=unroll,
                                        step_inputs=si)
                 opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb,
                                                                 gemm_search=gs))
                 act = jax.jit(make_act_fn(model, dcfg), compiler_options=opts)
+                if pa == "constants":
+                    act = Embedded(make_act_fn(model, dcfg), act_params, opts)
                 for (b, batch), pin_mb in itertools.product(act_batches.items(),
                                                            args.l2_pin_mb or [None]):
                     try:  # a config that fails (Triton lowering, OOM) must not end the run
+                        if pin_mb is not None and pa == "constants":
+                            raise ValueError("--l2-pin-mb needs the params as arguments")
                         p, pin_row = (act_params, {}) if pin_mb is None else l2_pin.pin(
                             act_params, pin_mb)
-                        row = dict(act_row(b, batch, act, p, unroll, si, cb, gs), **pin_row)
+                        row = dict(act_row(b, batch, act, p, unroll, si, cb, gs, pa),
+                                   **pin_row)
                         if pin_mb is not None:
                             row["l2_stream_after"] = l2_pin.stream()
                         del p
                     except Exception as e:  # noqa: BLE001
                         row = dict(base, case="act", batch=b, unroll=unroll, step_inputs=si,
-                                   cmdbuf=cb, gemm_search=gs,
+                                   cmdbuf=cb, gemm_search=gs, params_as=pa,
                                    error=f"{type(e).__name__}: {e}"[:500])
                     emit(row, args)
             del act_params
@@ -376,6 +400,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         ".gemm_search; exhaustive: ~3 min more compile at DP3 dims)")
     p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(COMMAND_BUFFERS),
                    help="XLA command buffers (CUDA graphs) of the act function")
+    p.add_argument("--params-as", nargs="+", default=["arguments"], choices=list(PARAMS_AS),
+                   help="act rows with the params as call arguments, or compiled into the "
+                        "function as constants (closed over, as SFCrPAgent's default)")
     p.add_argument("--l2-pin-mb", type=float, nargs="+",
                    help="GPU experiment (benchmarks/l2_pin.py): act rows with the packed "
                         "UNet's smallest conv weights, up to this many MB, persisting in L2 "

@@ -216,3 +216,15 @@ def test_call_overhead_small_rows(capsys):
     assert rows[6]["args"] < rows[3]["args"] // 4 and rows[6]["max_abs_diff_vs_act"] == 0.0
 
 
+
+
+def test_act_rows_with_params_as_constants(capsys):
+    # the params compiled into the act (SFCrPAgent's default) give the arguments' actions
+    bench.main(["--small", "--modes", "dp3", "--dtypes", "fp32", "--cases", "act",
+                "--act-batches", "1", "--unet", "packed", "--params-as", "arguments",
+                "constants", "--iters", "1"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line]
+    assert [r["params_as"] for r in rows] == ["arguments", "constants"]
+    assert all("error" not in r and r["ms"] > 0 for r in rows), rows
+    diff = [v for k, v in rows[1].items() if k.startswith("max_abs_diff_vs_")]
+    assert len(diff) == 1 and diff[0] < 1e-4, rows[1]  # metres
