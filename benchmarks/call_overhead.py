@@ -44,8 +44,8 @@ from sfcrp_jax.config import DiffusionConfig
 from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.packed_leaves import SMALL, pack_leaves
-from sfcrp_jax.policy import (COMMAND_BUFFERS, GEMM_SEARCHES, act_compiler_options, init_params, make_act_fn,
-                              prepared_params)
+from sfcrp_jax.policy import (COMMAND_BUFFERS, GEMM_SEARCHES, act_compiler_options, init_params,
+                              make_act_fn, prepared_params)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

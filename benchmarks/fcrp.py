@@ -58,6 +58,7 @@ import l2_pin
 from common import traced
 
 from sfcrp_jax import normalizer as nz
+from sfcrp_jax.agent import PARAMS_AS
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
@@ -72,16 +73,14 @@ DIMS = {"default": (256, 512, 1024), "dp3": (512, 1024, 2048)}
 ANCHOR_MS = {("act", 1): 68.7, ("act", 256): 79.8, ("train", 256): 43.2}
 
 
-PARAMS_AS = ("arguments", "constants")
-
-
 class Embedded:
     """``act(params, norm, batch, key)`` with ``params`` compiled into the jitted function as
     constants (closed over: jax embeds them in the program), so a call passes norm, batch and
     key only; the params given per call are ignored (they are the embedded ones)."""
 
     def __init__(self, act, params, compiler_options):
-        self.fn = jax.jit(lambda n, b, k: act(params, n, b, k), compiler_options=compiler_options)
+        self.fn = jax.jit(lambda n, b, k: act(params, n, b, k),
+                          compiler_options=compiler_options)
 
     def __call__(self, params, norm, batch, key):
         return self.fn(norm, batch, key)
@@ -293,9 +292,9 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                                        step_inputs=si)
                 opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb,
                                                                 gemm_search=gs))
-                act = jax.jit(make_act_fn(model, dcfg), compiler_options=opts)
-                if pa == "constants":
-                    act = Embedded(make_act_fn(model, dcfg), act_params, opts)
+                act_fn = make_act_fn(model, dcfg)
+                act = (Embedded(act_fn, act_params, opts) if pa == "constants"
+                       else jax.jit(act_fn, compiler_options=opts))
                 for (b, batch), pin_mb in itertools.product(act_batches.items(),
                                                            args.l2_pin_mb or [None]):
                     try:  # a config that fails (Triton lowering, OOM) must not end the run

@@ -8,6 +8,9 @@ dims, 110 of them under 64 k elements (biases, norm affines), so a batch-1 act c
 leaves as they are (unpacking a slice of a packed weight would cost a copy on the GPU) and
 ravels the small ones side by side; the result is a pytree of those few arrays, and
 ``unpacked`` inside the jitted function gives the original tree back with static slices.
+Measured (H100, bf16 act at DP3 dims, 159 -> 44 arrays): dispatch 0.29 ms less, GPU work
+0.09 ms more (the slices of the small leaves), one call 3.90 against 4.01 ms; weights compiled
+in as constants (``agent.SFCrPAgent``'s default) were faster still, 3.57 ms.
 """
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ class _Slot(NamedTuple):
 @jax.tree_util.register_pytree_node_class
 class PackedLeaves:
     """``pack_leaves``'s result: children = (the large leaves in tree order, {dtype: flat}).
-    Flattens to those arrays, so jit, device_put and checkpoints see only them."""
+    Flattens to those arrays, so a jitted function is passed only them."""
 
     def __init__(self, big: list, flats: dict, slots: tuple, treedef):
         self.big, self.flats, self.slots, self.treedef = list(big), dict(flats), slots, treedef

@@ -23,7 +23,7 @@ from sfcrp_jax.nn.fcrp import FCrPNet, denoiser_input, unet_from_config
 from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_films, pack_unet, packed_films
 from sfcrp_jax.nn.unet1d_persist import apply_persist
 from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
-from sfcrp_jax.packed_leaves import PackedLeaves, unpacked
+from sfcrp_jax.packed_leaves import unpacked
 from sfcrp_jax.policy_obs import PolicyObs, absolute_actions, build_batch, relative_actions
 
 
@@ -98,10 +98,11 @@ def inference_params(params, cfg: FCrPConfig):
       weights repacked for ``nn.unet1d_packed`` / ``nn.unet1d_stream`` (both streaming UNets)
       under ``"unet_<unet_infer>"``, and the FiLM projections' Dense layers, every block's
       side by side, under ``"unet_film"`` (``nn.unet1d_packed.pack_films``) in place of
-      ``"unet"``. Params already repacked, or packed for calls (``packed_leaves``), pass
-      through.
-    Without either, ``params`` unchanged."""
-    if isinstance(params, PackedLeaves) or any(f"unet_{k}" in params for k in REPACKED):
+      ``"unet"``. Params already repacked pass through.
+    Without either, ``params`` unchanged. Params packed for calls (``packed_leaves``) are
+    unpacked first."""
+    params = unpacked(params)
+    if any(f"unet_{k}" in params for k in REPACKED):
         return params
     if cfg.bf16:
         def cast(p):
@@ -138,7 +139,7 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
     ``cfg.unet_infer = "packed"`` / ``"stream"`` / ``"persist"`` the UNet runs on repacked
     weights (``nn.unet1d_packed`` / ``nn.unet1d_stream`` / ``nn.unet1d_persist``)."""
     cfg = model.cfg
-    params = inference_params(unpacked(params), cfg)
+    params = inference_params(params, cfg)
     variables = {"params": params}
     packed = unet_from_config(cfg) if cfg.unet_infer in REPACKED else None
     apply = repacked(cfg)[1] if packed is not None else None
