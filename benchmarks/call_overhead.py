@@ -54,8 +54,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--cmdbuf", nargs="+", default=["off", "all"], choices=list(COMMAND_BUFFERS))
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--only-act", action="store_true",
-                   help="the act and act_packed_args only (no GEMM chain, donated act, "
-                        "trivial call)")
+                   help="the act cases only (no GEMM chain, donated act, trivial call)")
     p.add_argument("--waits", nargs="+", default=[], choices=WAITS,
                    help="also time the GEMM chain and the act with these ways of waiting for "
                         "the result (rows case=*_wait)")
@@ -146,25 +145,23 @@ def main(argv: list[str] | None = None) -> None:
         for w in args.waits:
             print(json.dumps(dict(case="act_wait", cmdbuf=cb, wait=w, **waited_ms(
                 lambda: f(params, norm, batch, key), w, args.iters))), flush=True)
+        # (case, the call, the arrays it is handed): the act with the weights passed otherwise
+        variants = []
         for case, small in (("act_packed_args", SMALL), ("act_packed_all", 1 << 62))[
                 :2 if args.pack_all else 1]:
             pp, pn = pack_leaves(params, small), pack_leaves(norm, small)
-            same = np.abs(np.asarray(f(pp, pn, batch, key))
-                          - np.asarray(f(params, norm, batch, key))).max()
-            row(case, cb, lambda pp=pp, pn=pn: f(pp, pn, batch, key), args,
-                args=len(jax.tree.leaves((pp, pn, batch, key))),
-                max_abs_diff_vs_act=float(same), step_inputs=args.step_inputs,
-                gemm_search=args.gemm_search)
-            del pp, pn
+            variants.append((case, lambda pp=pp, pn=pn: f(pp, pn, batch, key),
+                             (pp, pn, batch, key)))
         if args.const_params:
             # closed over, as SFCrPAgent's default does: jax embeds them in the program
             fc = jax.jit(lambda b, k: act(params, norm, b, k), compiler_options=opts)
-            same = np.abs(np.asarray(fc(batch, key))
-                          - np.asarray(f(params, norm, batch, key))).max()
-            row("act_const_params", cb, lambda: fc(batch, key), args,
-                args=len(jax.tree.leaves((batch, key))), max_abs_diff_vs_act=float(same),
-                step_inputs=args.step_inputs, gemm_search=args.gemm_search)
-            del fc
+            variants.append(("act_const_params", lambda: fc(batch, key), (batch, key)))
+        for case, call, handed in variants:
+            same = np.abs(np.asarray(call()) - np.asarray(f(params, norm, batch, key))).max()
+            row(case, cb, call, args, args=len(jax.tree.leaves(handed)),
+                max_abs_diff_vs_act=float(same), step_inputs=args.step_inputs,
+                gemm_search=args.gemm_search)
+        del variants
         if args.only_act:
             continue
         fd = jax.jit(lambda p, n, b, k, out: act(p, n, b, k), donate_argnums=4,

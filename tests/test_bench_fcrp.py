@@ -11,9 +11,6 @@ import re
 import shlex
 import sys
 
-import jax
-import jax.numpy as jnp
-import numpy as np
 import pytest
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -214,8 +211,6 @@ def test_call_overhead_small_rows(capsys):
     assert rows[7]["args"] == rows[3]["args"] + 1 > rows[8]["args"]
     # the small leaves in one array per dtype: far fewer arguments, the same actions
     assert rows[6]["args"] < rows[3]["args"] // 4 and rows[6]["max_abs_diff_vs_act"] == 0.0
-
-
 
 
 def test_act_rows_with_params_as_constants(capsys):
