@@ -48,6 +48,7 @@ import functools
 import itertools
 import json
 import os
+import re
 import statistics
 import time
 
@@ -247,7 +248,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
             act_params = prepared_params(params, cfg) if args.precast else params
             p_dtype = "bf16" if cfg.bf16 and args.precast else "fp32"
 
-            def act_row(b, batch, act, act_params, unroll, si, cb, gs, pa) -> dict:
+            def act_row(b, batch, act, act_params, unroll, si, cb, gs, pa, sv) -> dict:
                 key = jax.random.PRNGKey(1)
                 t0 = time.perf_counter()
                 out = jax.block_until_ready(act(act_params, norm, batch, key))
@@ -255,18 +256,20 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                 call = functools.partial(act, act_params, norm, batch, key)
                 res = timed(call, args.iters, args.warmup)
                 row = dict(base, case="act", batch=b, unroll=unroll, step_inputs=si,
-                           cmdbuf=cb, gemm_search=gs, params_as=pa, params_dtype=p_dtype,
-                           compile_s=round(compile_s, 1), **res,
+                           cmdbuf=cb, gemm_search=gs, params_as=pa, **solver_fields(sv),
+                           params_dtype=p_dtype, compile_s=round(compile_s, 1), **res,
                            chunks_per_s=b / res["ms"] * 1e3)
-                # same params, batch and key: every variant must give the same actions
-                variant = f"{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}_{si}_{cb}_{gs}_{pa}"
+                # same params, batch and key: every variant must give the same actions (a
+                # picard solver with fewer sweeps than steps: close to them)
+                variant = (f"{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}_{si}_{cb}_{gs}_{pa}"
+                           f"_{sv}")
                 ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
                 if ref[0] != variant:
                     row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
                         np.abs(np.asarray(out) - ref[1]).max())
                 if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
                     tag = (f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}"
-                           f"_{si}_{cb}_{gs}_{pa}_u{unroll}_b{b}")
+                           f"_{si}_{cb}_{gs}_{pa}_{sv.replace('@', 't')}_u{unroll}_b{b}")
                     traced.append(tag)
                     try:  # a profiler failure (no CUPTI, ...) must not lose the row
                         os.makedirs(args.trace, exist_ok=True)
@@ -285,11 +288,14 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                         row["trace_error"] = f"{type(e).__name__}: {e}"[:300]
                 return row
 
-            for unroll, si, cb, gs, pa in itertools.product(
+            for unroll, si, cb, gs, pa, sv in itertools.product(
                     args.unroll, args.step_inputs, args.cmdbuf, args.gemm_search,
-                    args.params_as):
+                    args.params_as, args.solvers):
+                f = solver_fields(sv)
                 dcfg = DiffusionConfig(num_inference_steps=args.ddim_steps, scan_unroll=unroll,
-                                       step_inputs=si)
+                                       step_inputs=si, solver=f["solver"],
+                                       picard_iters=f["picard_iters"],
+                                       picard_tol=f["picard_tol"])
                 opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb,
                                                                 gemm_search=gs))
                 act_fn = make_act_fn(model, dcfg)
@@ -302,14 +308,14 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                             raise ValueError("--l2-pin-mb needs the params as arguments")
                         p, pin_row = (act_params, {}) if pin_mb is None else l2_pin.pin(
                             act_params, pin_mb)
-                        row = dict(act_row(b, batch, act, p, unroll, si, cb, gs, pa),
+                        row = dict(act_row(b, batch, act, p, unroll, si, cb, gs, pa, sv),
                                    **pin_row)
                         if pin_mb is not None:
                             row["l2_stream_after"] = l2_pin.stream()
                         del p
                     except Exception as e:  # noqa: BLE001
                         row = dict(base, case="act", batch=b, unroll=unroll, step_inputs=si,
-                                   cmdbuf=cb, gemm_search=gs, params_as=pa,
+                                   cmdbuf=cb, gemm_search=gs, params_as=pa, **f,
                                    error=f"{type(e).__name__}: {e}"[:500])
                     emit(row, args)
             del act_params
@@ -345,6 +351,19 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                 except Exception as e:  # noqa: BLE001
                     row["error"] = f"{type(e).__name__}: {e}"[:500]
                 emit(row, args)
+
+
+def solver_fields(spec: str) -> dict:
+    """A ``--solvers`` spec -> the DiffusionConfig solver fields: "sequential", "picard<K>"
+    (K Picard sweeps) or "picard<K>@<tol>" (at most K, stopping once no step moves > tol)."""
+    m = re.fullmatch(r"picard(\d+)(?:@([0-9.eE+-]+))?", spec)
+    if spec == "sequential":
+        return dict(solver="sequential", picard_iters=0, picard_tol=0.0)
+    if m is None or int(m.group(1)) < 1:
+        raise ValueError(f"--solvers: expected sequential, picard<K> or picard<K>@<tol>, "
+                         f"got {spec!r}")
+    return dict(solver="picard", picard_iters=int(m.group(1)),
+                picard_tol=float(m.group(2) or 0.0))
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -402,6 +421,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--params-as", nargs="+", default=["arguments"], choices=list(PARAMS_AS),
                    help="act rows with the params as call arguments, or compiled into the "
                         "function as constants (closed over, as SFCrPAgent's default)")
+    p.add_argument("--solvers", nargs="+", default=["sequential"],
+                   help="act rows per sampler solver (DiffusionConfig.solver): sequential, "
+                        "picard<K> (K Picard sweeps of all steps at once) or picard<K>@<tol>")
     p.add_argument("--l2-pin-mb", type=float, nargs="+",
                    help="GPU experiment (benchmarks/l2_pin.py): act rows with the packed "
                         "UNet's smallest conv weights, up to this many MB, persisting in L2 "
@@ -418,6 +440,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--small", action="store_true", help="tiny sizes for a CPU check")
     args = p.parse_args(argv)
+    for spec in args.solvers:
+        try:
+            solver_fields(spec)
+        except ValueError as e:
+            p.error(str(e))
     if args.small:
         args.act_batches = [min(b, 8) for b in args.act_batches][:2]
         args.train_batches = [min(b, 8) for b in args.train_batches][:1]

@@ -230,6 +230,11 @@ class DiffusionConfig:
     timestep_spacing: str = "leading"
     scan_unroll: int = 1  # lax.scan unroll of the sampler loop (num_inference_steps = no loop)
     step_inputs: str = "slice"  # "slice" | "select": how a step reads its row (diffusion.sample)
+    # "sequential" | "picard": the S steps one after another, or solved by Picard sweeps of
+    # all S steps in one batched denoiser call each (diffusion.picard_sample; batch-1 latency)
+    solver: str = "sequential"
+    picard_tol: float = 0.0  # stop once no step's input moves more than this in a sweep
+    picard_iters: int = 0  # most sweeps (0 = num_inference_steps: the sequential result)
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 PREDICTION_TYPES = ("epsilon", "sample")
 SAMPLERS = ("ddim", "ddpm")
 STEP_INPUTS = ("slice", "select")
+SOLVERS = ("sequential", "picard")
 
 DenoiseFn = Callable[[jax.Array, jax.Array, Any], jax.Array]
 
@@ -210,7 +211,8 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
            prediction_type: str = "sample", clip_sample: bool = True,
            clip_sample_range: float = 1.0, eta: float = 0.0, set_alpha_to_one: bool = True,
            dtype=jnp.float32, unroll: int | bool = 1, step_cond: Any = None,
-           step_inputs: str = "slice") -> jax.Array:
+           step_inputs: str = "slice", solver: str = "sequential", picard_tol: float = 0.0,
+           picard_iters: int = 0) -> jax.Array:
     """Run the reverse process from pure noise: one ``lax.scan`` over ``timesteps``.
 
     denoise_fn(x (shape), t () int32, cond) -> model_output (shape); cond: any pytree passed
@@ -223,13 +225,17 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
     (True = fully unrolled, no device loop); step_inputs: how step i gets its timestep, key
     and ``step_cond`` row: "slice" scans over them (XLA slices each row), "select" carries
     the step index and picks every row with ``select_row`` (same values, a loop body of
-    fusions only). Returns the clean sample (shape).
+    fusions only). solver: "sequential" runs the steps one after another; "picard" solves the
+    same S-step recurrence by fixed-point sweeps over all S steps at once (``picard_sample``;
+    picard_tol, picard_iters are its stopping rule). Returns the clean sample (shape).
     Vmap over (cond, key) for a batch, or over key alone for several samples per condition.
     """
     if sampler not in SAMPLERS:
         raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
     if step_inputs not in STEP_INPUTS:
         raise ValueError(f"step_inputs must be one of {STEP_INPUTS}, got {step_inputs!r}")
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
     timesteps = np.asarray(timesteps, np.int32)
     step_ratio = schedule.num_train_timesteps // len(timesteps)
     prev_timesteps = timesteps - step_ratio
@@ -237,18 +243,25 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
     x = jax.random.normal(key_init, shape, dtype)
     step_keys = jax.random.split(key_steps, len(timesteps))
 
+    def evaluate(x, t, sc):
+        return denoise_fn(x, t, cond if step_cond is None else (cond, sc)).astype(dtype)
+
+    def update(out, t, prev_t, x, noise, pred=prediction_type):
+        if sampler == "ddim":
+            return ddim_step(schedule, out, t, prev_t, x, noise, eta=eta, prediction_type=pred,
+                             clip_sample=clip_sample, clip_sample_range=clip_sample_range,
+                             set_alpha_to_one=set_alpha_to_one)
+        return ddpm_step(schedule, out, t, prev_t, x, noise, prediction_type=pred,
+                         clip_sample=clip_sample, clip_sample_range=clip_sample_range)
+
+    if solver == "picard":
+        return picard_sample(evaluate, update, schedule, x, timesteps, prev_timesteps,
+                             step_keys, step_cond, prediction_type, tol=picard_tol,
+                             iters=picard_iters)
+
     def step(x, inputs):
         t, prev_t, k, sc = inputs
-        out = denoise_fn(x, t, cond if step_cond is None else (cond, sc)).astype(dtype)
-        noise = jax.random.normal(k, shape, dtype)
-        if sampler == "ddim":
-            x = ddim_step(schedule, out, t, prev_t, x, noise, eta=eta,
-                          prediction_type=prediction_type, clip_sample=clip_sample,
-                          clip_sample_range=clip_sample_range, set_alpha_to_one=set_alpha_to_one)
-        else:
-            x = ddpm_step(schedule, out, t, prev_t, x, noise, prediction_type=prediction_type,
-                          clip_sample=clip_sample, clip_sample_range=clip_sample_range)
-        return x
+        return update(evaluate(x, t, sc), t, prev_t, x, jax.random.normal(k, shape, dtype))
 
     xs = (jnp.asarray(timesteps), jnp.asarray(prev_timesteps), step_keys, step_cond)
     if step_inputs == "slice":
@@ -262,6 +275,60 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
     (x, _), _ = jax.lax.scan(select_step, (x, jnp.int32(0)), None, length=len(timesteps),
                              unroll=unroll)
     return x
+
+
+def picard_sample(evaluate, update, schedule: Schedule, x_init: jax.Array, timesteps,
+                  prev_timesteps, step_keys, step_cond, prediction_type: str, *,
+                  tol: float = 0.0, iters: int = 0) -> jax.Array:
+    """The S-step reverse recurrence x_{k+1} = update(D_k(x_k), x_k) solved by Picard sweeps
+    (parallel sampling, Shih et al. 2023, "ParaDiGMS"), for ``sample(solver="picard")``.
+
+    The state is every step's input x_0..x_{S-1} (all x_init at first). One sweep evaluates
+    the denoiser at all S inputs in ONE vmapped call (at batch 1 the UNet's weight reads cost
+    the same for S rows as for one), turns each output into the clean-sample prediction at
+    its own input, and then runs the cheap scheduler updates in order with those predictions
+    held fixed (so eps is recomputed from the new x_k: the update is a contraction in x_k).
+    Its fixed point is the sequential sampler's trajectory, and after sweep i the inputs of
+    steps 0..i are exact: ``iters`` = S sweeps (the default, 0) give the sequential result up
+    to float rounding; fewer cost fewer UNet passes (a trained policy converges in ~4-5, see
+    tests/test_diffusion.py). With tol > 0 the loop stops early once no step's input moved by
+    more than ``tol`` (max |change|, the sample's units) in a sweep; tol = 0 runs ``iters``
+    sweeps, a loop of known length. evaluate(x, t, step_cond_row) -> model output; update(out, t, prev_t, x,
+    noise, pred) -> the next x (``sample``'s closures)."""
+    if tol < 0 or iters < 0:
+        raise ValueError(f"picard_tol and picard_iters must be >= 0, got {tol}, {iters}")
+    n = len(timesteps)
+    iters = n if iters == 0 else min(int(iters), n)
+    ts, prevs = jnp.asarray(timesteps), jnp.asarray(prev_timesteps)
+    noises = jax.vmap(lambda k: jax.random.normal(k, x_init.shape, x_init.dtype))(step_keys)
+    a_t = schedule.alphas_cumprod[ts].reshape((n,) + (1,) * x_init.ndim).astype(x_init.dtype)
+
+    def sweep(inputs):
+        outs = jax.vmap(evaluate)(inputs, ts, step_cond)
+        x0, _ = _x0_and_eps(outs, inputs, a_t, prediction_type)
+
+        def body(x, row):
+            x0_k, t, prev_t, noise = row
+            return update(x0_k, t, prev_t, x, noise, "sample"), x
+
+        # unrolled: S elementwise updates of an (H, A) array, one fusion instead of a loop
+        final, new_inputs = jax.lax.scan(body, x_init, (x0, ts, prevs, noises), unroll=True)
+        return new_inputs, final
+
+    def go_on(carry):
+        i, _, _, moved = carry
+        return (i < iters) & (moved > tol)
+
+    def one_sweep(carry):
+        i, inputs, _, _ = carry
+        new_inputs, final = sweep(inputs)
+        return i + 1, new_inputs, final, jnp.max(jnp.abs(new_inputs - inputs))
+
+    inputs = jnp.broadcast_to(x_init, (n,) + x_init.shape)
+    if tol == 0:  # a fixed number of sweeps: a loop of known trip count, no predicate to read
+        return jax.lax.fori_loop(0, iters, lambda _, c: sweep(c[0]), (inputs, x_init))[1]
+    start = (jnp.int32(0), inputs, x_init, jnp.asarray(jnp.inf, x_init.dtype))
+    return jax.lax.while_loop(go_on, one_sweep, start)[2]
 
 
 def timesteps_from_config(cfg) -> np.ndarray:
@@ -279,4 +346,5 @@ def sample_from_config(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: 
                   prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample,
                   clip_sample_range=cfg.clip_sample_range, eta=cfg.eta,
                   set_alpha_to_one=cfg.set_alpha_to_one, unroll=cfg.scan_unroll,
-                  step_cond=step_cond, step_inputs=cfg.step_inputs)
+                  step_cond=step_cond, step_inputs=cfg.step_inputs, solver=cfg.solver,
+                  picard_tol=cfg.picard_tol, picard_iters=cfg.picard_iters)
