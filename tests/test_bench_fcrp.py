@@ -223,3 +223,21 @@ def test_act_rows_with_params_as_constants(capsys):
     assert all("error" not in r and r["ms"] > 0 for r in rows), rows
     diff = [v for k, v in rows[1].items() if k.startswith("max_abs_diff_vs_")]
     assert len(diff) == 1 and diff[0] < 1e-4, rows[1]  # metres
+
+
+def test_act_rows_per_solver(capsys):
+    # the Picard solver with one sweep per step is the sequential sampler; the spec names it
+    assert bench.solver_fields("picard4@1e-3") == dict(solver="picard", picard_iters=4,
+                                                       picard_tol=1e-3)
+    for bad in ("picard0", "picard", "jacobi4", "picard4@x"):
+        with pytest.raises(SystemExit):
+            bench.parse_args(["--solvers", bad])
+    bench.main(["--small", "--modes", "dp3", "--dtypes", "fp32", "--cases", "act",
+                "--act-batches", "1", "--unet", "module", "--solvers", "sequential",
+                "picard10", "--iters", "1"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line]
+    assert [(r["solver"], r["picard_iters"]) for r in rows] == [("sequential", 0),
+                                                                 ("picard", 10)]
+    assert all("error" not in r and r["ms"] > 0 for r in rows), rows
+    diff = [v for k, v in rows[1].items() if k.startswith("max_abs_diff_vs_")]
+    assert len(diff) == 1 and diff[0] < 1e-4, rows[1]  # metres

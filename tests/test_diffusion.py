@@ -203,3 +203,64 @@ def test_step_inputs_select_matches_slice(sampler, eta, typed):
     assert int(picked[1]) == int(ts[3])
     with pytest.raises(ValueError, match="step_inputs"):
         D.sample(fn, conds[0], keys[0], (4, 3), s, ts, step_cond=rows, step_inputs="gather")
+
+
+def _picard_case():
+    s = D.make_schedule(100, "squaredcos_cap_v2")
+    ts = D.ddim_timesteps(100, 6)
+    rows = jnp.linspace(-0.5, 0.5, 6 * 3, dtype=jnp.float32).reshape(6, 3)
+    w = jax.random.normal(jax.random.key(5), (3, 3)) * 0.4
+
+    def fn(x, t, cond):  # depends on x, t, the condition and the step's own row
+        c, row = cond
+        return jnp.tanh(x @ w) * c + row / (1.0 + 0.01 * t)
+    return s, ts, rows, fn
+
+
+@pytest.mark.parametrize("sampler,eta,pred", [("ddim", 0.0, "sample"), ("ddim", 0.5, "epsilon"),
+                                              ("ddpm", 0.0, "sample")])
+def test_picard_with_a_sweep_per_step_is_the_sequential_sampler(sampler, eta, pred):
+    """S sweeps solve the S-step recurrence exactly (the inputs of steps 0..i are exact after
+    sweep i), with the same noise, under vmap over conditions and keys; fewer sweeps move
+    towards it (the error shrinks with each sweep) and a tolerance stops it early."""
+    s, ts, rows, fn = _picard_case()
+    conds = jnp.array([0.7, -0.3])
+    keys = jax.random.split(jax.random.key(9), 2)
+
+    def run(solver, iters=0, tol=0.0):
+        f = lambda c, k: D.sample(fn, c, k, (5, 3), s, ts, sampler=sampler, eta=eta,  # noqa
+                                  prediction_type=pred, step_cond=rows, solver=solver,
+                                  picard_iters=iters, picard_tol=tol)
+        return np.asarray(jax.jit(jax.vmap(f))(conds, keys))
+
+    seq = run("sequential")
+    np.testing.assert_allclose(run("picard"), seq, atol=2e-5)
+    errs = [np.abs(run("picard", k) - seq).max() for k in (1, 3, 5)]
+    assert errs[0] > errs[1] > errs[2] and errs[0] > 1e-2, errs
+    stopped = run("picard", 6, tol=1e-3)
+    assert np.abs(stopped - seq).max() < 1e-2
+    np.testing.assert_array_equal(run("picard", 6, tol=1e9), run("picard", 1))
+
+
+def test_picard_converges_in_one_sweep_when_the_prediction_ignores_x():
+    """A clean-sample prediction that does not depend on x_t makes every sweep's predictions
+    the sequential ones: one sweep is exact (the updates themselves run in order)."""
+    s, ts, rows, _ = _picard_case()
+
+    def fn(x, t, cond):
+        return jnp.broadcast_to(jnp.sin(cond[1] + 0.01 * t), x.shape)
+
+    args = dict(sampler="ddim", step_cond=rows, prediction_type="sample")
+    seq = D.sample(fn, 0.0, jax.random.key(1), (5, 3), s, ts, **args)
+    one = D.sample(fn, 0.0, jax.random.key(1), (5, 3), s, ts, solver="picard", picard_iters=1,
+                   **args)
+    np.testing.assert_allclose(one, seq, atol=1e-6)
+
+
+def test_bad_solver_settings_raise():
+    s, ts, rows, fn = _picard_case()
+    k = jax.random.key(0)
+    with pytest.raises(ValueError, match="solver"):
+        D.sample(fn, 0.5, k, (5, 3), s, ts, step_cond=rows, solver="jacobi")
+    with pytest.raises(ValueError, match="picard_tol"):
+        D.sample(fn, 0.5, k, (5, 3), s, ts, step_cond=rows, solver="picard", picard_tol=-1.0)

@@ -1,4 +1,6 @@
 """End to end on CPU: `sfcrp train-policy` overfits a tiny dataset; the agent runs the result."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -71,6 +73,22 @@ def test_sampled_actions_land_within_a_centimetre_on_training_observations(train
                  proprio=batch["proprio"].at[1:].add(0.05))
     np.testing.assert_allclose(act(params, norm, other, jax.random.PRNGKey(0))[0], pred[0],
                                atol=1e-5)
+
+
+def test_picard_solver_gives_the_trained_policys_actions_in_four_sweeps(trained):
+    """The trained policy's clean-sample prediction barely depends on the noisy input, so the
+    Picard solver (all 10 steps per sweep) reaches the sequential sampler's actions in 4
+    sweeps (measured: 0.02 mm in position, 1.4e-4 overall; a random-init UNet needs ~8)."""
+    cfg, store, workdir = trained
+    _, params, norm = load_policy(workdir)
+    batch = next(iter(policy_loader(store, cfg.data, cfg.fcrp, cfg.query, flow_key="",
+                                    batch_size=4, seed=3, shard=(0, 1))))
+    batch = {k: jnp.asarray(v) for k, v in batch.items()}
+    key = jax.random.PRNGKey(5)
+    seq = jitted_act_fn(cfg.fcrp, cfg.diffusion)(params, norm, batch, key)
+    picard = dataclasses.replace(cfg.diffusion, solver="picard", picard_iters=4)
+    out = jitted_act_fn(cfg.fcrp, picard)(params, norm, batch, key)
+    np.testing.assert_allclose(out, seq, atol=1e-3)
 
 
 def test_policy_config_errors_name_the_key():
