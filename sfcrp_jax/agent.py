@@ -230,6 +230,10 @@ def _jitted_step(models: Callable, cfg: FCrPConfig) -> Callable:
 
 
 PARAMS_AS = ("constants", "arguments")  # SFCrPAgent.from_params: how the step gets weights
+# the DiffusionConfig fields a deployed policy may change (SFCrPAgent.from_runs(sampler=)):
+# how the trained denoiser is sampled, never the schedule or prediction it was trained for
+SAMPLER_FIELDS = ("num_inference_steps", "sampler", "eta", "timestep_spacing", "scan_unroll",
+                  "step_inputs", "solver", "picard_tol", "picard_iters")
 
 
 def _trained_models(p, config: Config) -> tuple[Optional[FlowFn], PlanFn]:
@@ -302,18 +306,26 @@ class SFCrPAgent:
 
     @classmethod
     def from_runs(cls, flow_run, policy_run, seed: int = 0, flow_step: Optional[int] = None,
-                  policy_step: Optional[int] = None,
-                  params_as: str = "constants") -> "SFCrPAgent":
+                  policy_step: Optional[int] = None, params_as: str = "constants",
+                  sampler: Optional[dict] = None) -> "SFCrPAgent":
         """Load a ``sfcrp train-flow`` and a ``sfcrp train-policy`` run directory (EMA params
         where kept); the flow model's ``sfcr``/``query`` sections join the policy's config.
-        params_as: as ``from_params``."""
+        params_as: as ``from_params``. sampler: ``DiffusionConfig`` fields to change for
+        deployment (``SAMPLER_FIELDS``), e.g. ``dict(solver="picard", picard_iters=4)`` for
+        the batch-1 latency of the Picard solver (benchmarks/README.md, "Thirty-seventh
+        session"); the schedule the policy was trained with stays."""
         from sfcrp_jax.config import replace
         from sfcrp_jax.policy_train import load_policy
         from sfcrp_jax.predict_flows import load_flow_model
 
+        bad = sorted(set(sampler or ()) - set(SAMPLER_FIELDS))
+        if bad:
+            raise ValueError(f"SFCrPAgent.from_runs: sampler may set {SAMPLER_FIELDS}, not "
+                             f"{bad} (the trained schedule and prediction type stay)")
         flow_cfg, sfcr_params, _ = load_flow_model(flow_run, flow_step)
         policy_cfg, policy_params, norm = load_policy(policy_run, policy_step)
-        config = replace(policy_cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query)
+        config = replace(policy_cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query,
+                         **{f"diffusion.{k}": v for k, v in (sampler or {}).items()})
         return cls.from_params(sfcr_params, policy_params, norm, config, seed, params_as)
 
     def reset(self, obs: AgentObs, task_id: int = 0) -> None:

@@ -160,3 +160,13 @@ def test_flow_chunk_gives_the_same_flows_in_chunks(cfg):
     with pytest.raises(ValueError, match="flow_chunk=-1"):
         make_batched_agent_step(flow, make_fake_plan(jnp.inf), dataclasses.replace(
             cfg, flow_chunk=-1))
+
+
+def test_from_runs_sampler_may_only_change_how_the_policy_is_sampled(tmp_path):
+    from sfcrp_jax.agent import SAMPLER_FIELDS, SFCrPAgent
+    from sfcrp_jax.config import DiffusionConfig
+
+    assert set(SAMPLER_FIELDS) < set(DiffusionConfig.__dataclass_fields__)
+    with pytest.raises(ValueError, match="prediction_type"):  # checked before any loading
+        SFCrPAgent.from_runs(tmp_path, tmp_path, sampler=dict(solver="picard",
+                                                              prediction_type="epsilon"))
