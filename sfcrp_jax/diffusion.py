@@ -290,11 +290,12 @@ def picard_sample(evaluate, update, schedule: Schedule, x_init: jax.Array, times
     held fixed (so eps is recomputed from the new x_k: the update is a contraction in x_k).
     Its fixed point is the sequential sampler's trajectory, and after sweep i the inputs of
     steps 0..i are exact: ``iters`` = S sweeps (the default, 0) give the sequential result up
-    to float rounding; fewer cost fewer UNet passes (a trained policy converges in ~4-5, see
-    tests/test_diffusion.py). With tol > 0 the loop stops early once no step's input moved by
-    more than ``tol`` (max |change|, the sample's units) in a sweep; tol = 0 runs ``iters``
-    sweeps, a loop of known length. evaluate(x, t, step_cond_row) -> model output; update(out, t, prev_t, x,
-    noise, pred) -> the next x (``sample``'s closures)."""
+    to float rounding; fewer cost fewer UNet passes (a trained policy's actions are within
+    0.02 mm after 4, tests/test_policy_train.py). With tol > 0 the loop stops early once no
+    step's input moved by more than ``tol`` (max |change|, the sample's units) in a sweep;
+    tol = 0 runs ``iters`` sweeps, a loop of known length. evaluate(x, t, step_cond_row) ->
+    model output; update(out, t, prev_t, x, noise, pred) -> the next x (``sample``'s
+    closures)."""
     if tol < 0 or iters < 0:
         raise ValueError(f"picard_tol and picard_iters must be >= 0, got {tol}, {iters}")
     n = len(timesteps)
