@@ -316,6 +316,10 @@ def picard_sample(evaluate, update, schedule: Schedule, x_init: jax.Array, times
         final, new_inputs = jax.lax.scan(body, x_init, (x0, ts, prevs, noises), unroll=True)
         return new_inputs, final
 
+    inputs = jnp.broadcast_to(x_init, (n,) + x_init.shape)
+    if tol == 0:  # a fixed number of sweeps: a loop of known trip count, no predicate to read
+        return jax.lax.fori_loop(0, iters, lambda _, c: sweep(c[0]), (inputs, x_init))[1]
+
     def go_on(carry):
         i, _, _, moved = carry
         return (i < iters) & (moved > tol)
@@ -325,9 +329,6 @@ def picard_sample(evaluate, update, schedule: Schedule, x_init: jax.Array, times
         new_inputs, final = sweep(inputs)
         return i + 1, new_inputs, final, jnp.max(jnp.abs(new_inputs - inputs))
 
-    inputs = jnp.broadcast_to(x_init, (n,) + x_init.shape)
-    if tol == 0:  # a fixed number of sweeps: a loop of known trip count, no predicate to read
-        return jax.lax.fori_loop(0, iters, lambda _, c: sweep(c[0]), (inputs, x_init))[1]
     start = (jnp.int32(0), inputs, x_init, jnp.asarray(jnp.inf, x_init.dtype))
     return jax.lax.while_loop(go_on, one_sweep, start)[2]
 
