@@ -227,7 +227,8 @@ def sample(denoise_fn: DenoiseFn, cond: Any, key: jax.Array, shape: tuple[int, .
     the step index and picks every row with ``select_row`` (same values, a loop body of
     fusions only). solver: "sequential" runs the steps one after another; "picard" solves the
     same S-step recurrence by fixed-point sweeps over all S steps at once (``picard_sample``;
-    picard_tol, picard_iters are its stopping rule). Returns the clean sample (shape).
+    picard_tol, picard_iters are its stopping rule; unroll and step_inputs shape only the
+    sequential loop). Returns the clean sample (shape).
     Vmap over (cond, key) for a batch, or over key alone for several samples per condition.
     """
     if sampler not in SAMPLERS:
