@@ -23,6 +23,7 @@ COMMAND_MODULES: list[tuple[str, str]] = [
     ("gen-demos", "sfcrp_jax.sim.demos"),
     ("main", "sfcrp_jax.main_job"),
     ("eval-policy", "sfcrp_jax.eval_cli"),
+    ("check-solver", "sfcrp_jax.solver_check"),
 ]
 
 

@@ -1,5 +1,5 @@
 """End to end on CPU: `sfcrp train-policy` overfits a tiny dataset; the agent runs the result."""
-import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +15,7 @@ from sfcrp_jax.data.synthetic import synthetic_episode
 from sfcrp_jax.nn.sfcr import init_sfcr
 from sfcrp_jax.policy import jitted_act_fn, normalized_actions
 from sfcrp_jax.policy_train import action_errors, check_policy_config, flow_key, load_policy
+from sfcrp_jax.solver_check import recommended_sweeps
 from sfcrp_jax.train.metrics import read_metrics
 
 STEPS = 400
@@ -75,20 +76,32 @@ def test_sampled_actions_land_within_a_centimetre_on_training_observations(train
                                atol=1e-5)
 
 
-def test_picard_solver_gives_the_trained_policys_actions_in_four_sweeps(trained):
+def test_check_solver_finds_the_sweeps_the_trained_policy_needs(trained, tmp_path, capsys):
     """The trained policy's clean-sample prediction barely depends on the noisy input, so the
     Picard solver (all 10 steps per sweep) reaches the sequential sampler's actions in 4
-    sweeps (measured: 0.02 mm in position, 1.4e-4 overall; a random-init UNet needs ~8)."""
-    cfg, store, workdir = trained
-    _, params, norm = load_policy(workdir)
-    batch = next(iter(policy_loader(store, cfg.data, cfg.fcrp, cfg.query, flow_key="",
-                                    batch_size=4, seed=3, shard=(0, 1))))
-    batch = {k: jnp.asarray(v) for k, v in batch.items()}
-    key = jax.random.PRNGKey(5)
-    seq = jitted_act_fn(cfg.fcrp, cfg.diffusion)(params, norm, batch, key)
-    picard = dataclasses.replace(cfg.diffusion, solver="picard", picard_iters=4)
-    out = jitted_act_fn(cfg.fcrp, picard)(params, norm, batch, key)
-    np.testing.assert_allclose(out, seq, atol=1e-3)
+    sweeps (measured: 0.01 mm in position, 4e-5 in the gripper command; one sweep is off by
+    cm); `sfcrp check-solver` measures that on the run and recommends the count."""
+    _, _, workdir = trained
+    out = tmp_path / "solver.json"
+    assert main(["check-solver", str(workdir), "--samples", "4", "--sweeps", "1", "4",
+                 "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    one, four = report["rows"]
+    assert (one["sweeps"], four["sweeps"]) == (1, 4) and report["source"] == "held-out"
+    assert four["max_pos_gap_mm"] < 0.5 and four["max_grip_gap"] < 1e-3, four
+    assert one["max_pos_gap_mm"] > 2.0, one
+    assert four["mean_pos_gap_mm"] <= four["max_pos_gap_mm"]
+    # the yardstick: two sequential samples from different noise differ, by the same for all K
+    assert one["reseed_max_pos_gap_mm"] == four["reseed_max_pos_gap_mm"] > 0
+    assert abs(four["pos_err_cm"] - four["sequential_pos_err_cm"]) < 0.01
+    assert report["recommended_sweeps"] == 4
+    assert "recommended: diffusion.picard_iters=4" in capsys.readouterr().out
+    # bad input is named before anything loads
+    assert main(["check-solver", str(workdir), "--sweeps", "0", "4"]) == 2
+    assert "--sweeps [0, 4]: each must be 1..10" in capsys.readouterr().err
+    assert main(["check-solver", str(tmp_path / "nope")]) == 2
+    assert "not a policy run directory" in capsys.readouterr().err
+    assert recommended_sweeps([{"sweeps": 3, "max_pos_gap_mm": 2.0}], 1.0) is None
 
 
 def test_policy_config_errors_name_the_key():
