@@ -110,12 +110,10 @@ def load_agent(policy_run: str | Path, flow_run: Optional[str | Path], cfg: Conf
     """(config with the flow model's sfcr/query sections, agent params) of a ``train-policy``
     run (+ the ``train-flow`` run when the policy uses flow); ``cfg``: ``run_config(...)``."""
     from sfcrp_jax.evaluate import agent_params
-    from sfcrp_jax.policy_train import load_policy
+    from sfcrp_jax.policy_train import load_policy, require_checkpoint
 
     policy_run = Path(policy_run)
-    ckpts = policy_run / "checkpoints"
-    if not ckpts.is_dir() or not any(ckpts.iterdir()):
-        raise FileNotFoundError(f"{ckpts}: no checkpoint (train the policy first)")
+    require_checkpoint(policy_run)
     sfcr_params = flow_cfg = None
     if cfg.fcrp.use_flow:
         if flow_run is None:

@@ -187,6 +187,14 @@ def train_policy(cfg: Config, batches: Iterator, norm: nz.Normalizer, example_ba
                         desc="train-policy")
 
 
+def require_checkpoint(workdir: str | Path) -> None:
+    """Raise FileNotFoundError unless the policy run ``workdir`` holds a checkpoint (checked
+    before anything else loads, so a missing one is named first)."""
+    ckpts = Path(workdir) / "checkpoints"
+    if not ckpts.is_dir() or not any(ckpts.iterdir()):
+        raise FileNotFoundError(f"{ckpts}: no checkpoint (train the policy first)")
+
+
 def load_policy(workdir: str | Path, step: Optional[int] = None):
     """(config, evaluation params, normaliser) of a policy run directory (for the agent)."""
     from sfcrp_jax.config import load_config

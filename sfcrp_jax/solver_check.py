@@ -116,15 +116,13 @@ def _check(args) -> int:
 
     from sfcrp_jax.data.store import StoreError
     from sfcrp_jax.eval_cli import run_config
-    from sfcrp_jax.policy_train import load_policy
+    from sfcrp_jax.policy_train import load_policy, require_checkpoint
 
     if args.samples < 1:
         raise ConfigError(f"--samples {args.samples}: must be at least 1")
     try:
         cfg = run_config(args.policy_run, args.overrides)
-        ckpts = Path(args.policy_run) / "checkpoints"
-        if not ckpts.is_dir() or not any(ckpts.iterdir()):
-            raise FileNotFoundError(f"{ckpts}: no checkpoint (train the policy first)")
+        require_checkpoint(args.policy_run)
         n = cfg.diffusion.num_inference_steps
         sweeps = args.sweeps or list(range(1, n + 1))
         check_sweeps(sweeps, cfg)

@@ -101,6 +101,11 @@ def test_check_solver_finds_the_sweeps_the_trained_policy_needs(trained, tmp_pat
     assert "--sweeps [0, 4]: each must be 1..10" in capsys.readouterr().err
     assert main(["check-solver", str(tmp_path / "nope")]) == 2
     assert "not a policy run directory" in capsys.readouterr().err
+    untrained = tmp_path / "untrained"
+    untrained.mkdir()
+    (untrained / "config.yaml").write_text((workdir / "config.yaml").read_text())
+    assert main(["check-solver", str(untrained)]) == 2
+    assert "no checkpoint (train the policy first)" in capsys.readouterr().err
     assert recommended_sweeps([{"sweeps": 3, "max_pos_gap_mm": 2.0}], 1.0) is None
 
 
