@@ -135,11 +135,11 @@ def _check(args) -> int:
     best = recommended_sweeps(rows, args.tol_mm)
     print(f"{args.samples} observations of {source} robot episodes, {n} DDIM steps; gap of "
           "picard K sweeps to the sequential sampler (same key):")
+    base = rows[0]  # the sequential and reseed columns are the same in every row
     print(" sweeps  max mm   mean mm  max grip  pos err cm (sequential "
-          f"{rows[0]['sequential_pos_err_cm']:.3f})")
-    r = rows[0]
-    print(f"reseed {r['reseed_max_pos_gap_mm']:8.4f} {r['reseed_mean_pos_gap_mm']:9.4f} "
-          f"{r['reseed_max_grip_gap']:9.2e}  (the sequential sampler from other noise)")
+          f"{base['sequential_pos_err_cm']:.3f})")
+    print(f"reseed {base['reseed_max_pos_gap_mm']:8.4f} {base['reseed_mean_pos_gap_mm']:9.4f} "
+          f"{base['reseed_max_grip_gap']:9.2e}  (the sequential sampler from other noise)")
     for r in rows:
         print(f"{r['sweeps']:7d} {r['max_pos_gap_mm']:8.4f} {r['mean_pos_gap_mm']:9.4f} "
               f"{r['max_grip_gap']:9.2e}  {r['pos_err_cm']:.3f}")
