@@ -18,6 +18,8 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
@@ -26,6 +28,24 @@ from sfcrp_jax.config import Config, load_config, save_config
 
 def _log(msg: str) -> None:
     print(f"[sfcrp main] {msg}", file=sys.stderr, flush=True)
+
+
+@contextmanager
+def _timed(run_dir: Path, stage: str):
+    """Adds the wall seconds of the block to ``RUN_DIR/stage_seconds.json`` under ``stage``
+    (summed over the calls of an interrupted and continued run) and logs them."""
+    path = run_dir / "stage_seconds.json"
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:  # an interrupted stage (SIGINT, a failure) still counts the time it ran
+        dt = time.perf_counter() - t0
+        times = json.loads(path.read_text()) if path.exists() else {}
+        times[stage] = round(times.get(stage, 0.0) + dt, 1)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(times, indent=1))
+        os.replace(tmp, path)
+        _log(f"{stage}: {dt:.1f} s this call, {times[stage]:.1f} s in all")
 
 
 def _last(records: list[dict], split: str) -> dict:
@@ -135,21 +155,27 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
     config_path = save_config(cfg, run_dir)
     _log(f"run directory {run_dir}")
     _log("stage 1/5: demonstrations")
-    demos = _stage_demos(cfg, run_dir)
+    with _timed(run_dir, "demos"):
+        demos = _stage_demos(cfg, run_dir)
     _log("stage 2/5: SFCr flow model")
-    flow_run = _stage_train("train-flow", "flow_train", cfg, config_path, run_dir / "flow",
-                            [f"data.path={demos}"])
+    with _timed(run_dir, "flow"):
+        flow_run = _stage_train("train-flow", "flow_train", cfg, config_path, run_dir / "flow",
+                                [f"data.path={demos}"])
     flow_id = ""
     if cfg.fcrp.use_flow and cfg.fcrp.use_predicted_flow:
         _log("stage 3/5: predicted flows")
-        flow_id = _stage_predict(cfg, flow_run, demos)
+        with _timed(run_dir, "predict_flows"):
+            flow_id = _stage_predict(cfg, flow_run, demos)
     else:
         _log("stage 3/5: skipped (policy trains on ground-truth flow)")
     _log("stage 4/5: FCrP policy")
-    policy_run = _stage_train("train-policy", "policy_train", cfg, config_path, run_dir / "policy",
-                              [f"data.path={demos}", f"fcrp.flow_id={flow_id}"])
+    with _timed(run_dir, "policy"):
+        policy_run = _stage_train("train-policy", "policy_train", cfg, config_path,
+                                  run_dir / "policy",
+                                  [f"data.path={demos}", f"fcrp.flow_id={flow_id}"])
     _log("stage 5/5: closed-loop evaluation")
-    eval_table = _stage_eval(cfg, run_dir, flow_run, policy_run)
+    with _timed(run_dir, "eval"):
+        eval_table = _stage_eval(cfg, run_dir, flow_run, policy_run)
 
     demo_stats = json.loads((run_dir / "demos.done.json").read_text())
     flow_m, pol_m = read_metrics(flow_run), read_metrics(policy_run)
@@ -160,6 +186,7 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
         "flow_id": flow_id,
         "policy": {"train": _last(pol_m, "train"), "eval": _last(pol_m, "eval")},
         "closed_loop": eval_table,
+        "stage_seconds": json.loads((run_dir / "stage_seconds.json").read_text()),
     }
     tmp = run_dir / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1))

@@ -44,6 +44,8 @@ def test_every_stage_writes_its_outputs(run):
     assert summary["flow"]["eval"]["step"] == 10 and summary["flow"]["eval"]["random_ade_cm"] > 0
     assert summary["policy"]["train"]["step"] == 10 and summary["policy"]["eval"]["pos_err_cm"] > 0
     assert summary["flow_id"] == "flow.step10"
+    assert set(summary["stage_seconds"]) == {"demos", "flow", "predict_flows", "policy", "eval"}
+    assert all(v > 0 for v in summary["stage_seconds"].values())
     rows = summary["closed_loop"]["rows"]  # 1 trial of a seen and an unseen setting, 6 steps
     assert [(r["setting"], r["seen"], r["trials"]) for r in rows] == [(0, True, 1), (4, False, 1)]
     result = json.loads((run_dir / "eval" / "eval.json").read_text())
