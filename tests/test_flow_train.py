@@ -60,6 +60,48 @@ def test_overfits_below_1cm_and_zero_motion_baseline(overfit):
     assert train[-1]["loss"] < 0.2 * train[0]["loss"]
 
 
+def test_eval_splits_moving_static_effector_and_settings(overfit):
+    scenes, workdir = overfit
+    ev = [r for r in read_metrics(workdir) if r["split"] == "eval"][-1]
+    # every in-box query of these scenes moves: a subset with no query has no number
+    assert "box_static_ade_cm" not in ev
+    for kind, subs in (("random", ("moving", "static", "effector", "still")),
+                       ("box", ("moving", "effector", "still"))):
+        for sub in subs:
+            assert f"{kind}_{sub}_ade_cm" in ev and f"{kind}_{sub}_fde_cm" in ev, (kind, sub)
+    # the overfit model predicts motion: far better than standing still on the moving points
+    assert ev["box_moving_ade_cm"] < 0.5 * ev["box_still_ade_cm"]
+    # "all" is the count-weighted mean of its moving and static parts
+    lo, hi = sorted([ev["random_static_ade_cm"], ev["random_moving_ade_cm"]])
+    assert lo - 1e-5 <= ev["random_ade_cm"] <= hi + 1e-5
+    settings = sorted({k.split("/")[0] for k in ev if "/" in k})
+    assert settings == [f"{t}#{t}" for t in sorted(set(scenes["task_id"].tolist()))]
+    assert all(f"{s}/box_moving_ade_cm" in ev for s in settings)
+
+
+def test_subset_sums_match_numpy_reference():
+    rng = np.random.default_rng(0)
+    s, q, t = 2, 5, 3
+    target = rng.normal(size=(s, q, t, 3))
+    out = {"query": rng.normal(size=(s, q, 3)), "pred": rng.normal(size=(s, q, t, 3)),
+           "target": target, "valid": rng.random((s, q, t)) > 0.2,
+           "moving": rng.random((s, q)) > 0.5, "effector": rng.random((s, q)) > 0.5}
+    sums = ft._subset_sums(out)
+    err = np.linalg.norm(out["pred"] - target, axis=-1)
+    for sub, sel in (("moving", out["moving"]), ("static", ~out["moving"]),
+                     ("effector", out["effector"])):
+        ref = [err[i, j, k] for i in range(s) for j in range(q) for k in range(t)
+               if sel[i, j] and out["valid"][i, j, k]]
+        np.testing.assert_allclose(sums[sub]["ade_sum"], np.sum(ref))
+        assert sums[sub]["ade_count"] == len(ref)
+        last = [err[i, j, -1] for i in range(s) for j in range(q)
+                if sel[i, j] and out["valid"][i, j, -1]]
+        np.testing.assert_allclose(sums[sub]["fde_sum"], np.sum(last))
+    still = [np.linalg.norm(out["query"][i, j] - target[i, j, k]) for i in range(s)
+             for j in range(q) for k in range(t) if out["moving"][i, j] and out["valid"][i, j, k]]
+    np.testing.assert_allclose(sums["still"]["ade_sum"], np.sum(still))
+
+
 def test_run_directory_has_plot_config_tensorboard(overfit):
     _, workdir = overfit
     png = workdir / "plots" / "flow_step0000500.png"

@@ -207,7 +207,8 @@ def window_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
 
     points (N,7), points_mask (N,), tracks (n_tracks, T+1, 3) positions at f + i*s (world, m;
     past the episode end the last frame), track_visible (n_tracks, T+1) (False for padding and
-    past the end), track_mask (n_tracks,) = visible at f; plus task_id, embodiment, gripper,
+    past the end), track_mask (n_tracks,) = visible at f, track_effector (n_tracks,) the track
+    starts on the robot / hand (``effector_tracks``), setting (); plus task_id, embodiment, gripper,
     has_gripper, episode, frame as in ``flow_sample``. Tracks visible at f come first; with more
     than ``n_tracks`` of them a random subset is kept.
     """
@@ -222,14 +223,31 @@ def window_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
     rows = np.pad(keep, (0, n_tracks - keep.size))
     vis = _rows(tab.visible, rows, mask, frames) & in_range
     robot = info.embodiment == "robot" and tab.proprio is not None
+    trk = _rows(tab.tracks, rows, mask, frames)
     return {
         "points": pts, "points_mask": pmask,
-        "tracks": _rows(tab.tracks, rows, mask, frames), "track_visible": vis,
+        "tracks": trk, "track_visible": vis,
         "track_mask": vis[:, 0],
+        "track_effector": effector_tracks(trk[:, 0], vis[:, 0], pts, pmask),
+        "setting": np.int32(info.setting),
         "task_id": np.int32(info.task_id), "embodiment": np.int32(EMBODIMENT_IDS[info.embodiment]),
         "gripper": tab.proprio[f, 0] if robot else np.zeros(3, np.float32),
         "has_gripper": np.bool_(robot), "episode": np.int32(info.index), "frame": np.int32(f),
     }
+
+
+def effector_tracks(starts: np.ndarray, usable: np.ndarray, points: np.ndarray,
+                    points_mask: np.ndarray, radius: float = 0.01) -> np.ndarray:
+    """(M,) bool: tracks that start on the robot / hand: the nearest valid cloud point to the
+    start (M, 3) is flagged (seg channel 6 of points (N, 7)) and lies within ``radius`` m."""
+    out = np.zeros(len(starts), bool)
+    if not usable.any() or not points_mask.any():
+        return out
+    cloud = points[points_mask]
+    d2 = np.sum((starts[usable, None, :] - cloud[None, :, :3]) ** 2, -1)
+    near = np.argmin(d2, 1)
+    out[usable] = (cloud[near, 6] > 0.5) & (d2[np.arange(len(near)), near] <= radius ** 2)
+    return out
 
 
 def window_samples(reader: DatasetReader, episodes: list[EpisodeInfo], cfg: DataConfig,
