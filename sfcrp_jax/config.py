@@ -92,6 +92,17 @@ class SFCrConfig:
     seg_recolour: bool = True  # recolour robot/hand points (1,0,1); off for "w/o SG"
     group_drop_p: float = 0.5  # drop mostly-robot/hand group tokens in training; 0 for "w/o SG"
     robot_group_fraction: float = 0.5  # a group is "mostly robot/hand" above this fraction
+    # Spatial encoder of group centres and query starts: 0 = the paper's MLP of xyz; F > 0 =
+    # MLP of xyz and its sin/cos at F octave wavelengths pos_max_wavelength / 2**k (m)
+    pos_freqs: int = 0
+    pos_max_wavelength: float = 2.0
+    # metres per unit of the head's output (target normalisation): the freshly initialised
+    # head outputs O(1) units, so at 1.0 it starts with offsets of tens of centimetres, far
+    # above the few centimetres the scene moves
+    offset_scale: float = 1.0
+    # training loss of the offsets: "l1" (the paper's) | "l2" (squared error in offset_scale
+    # units). Most queries are static, and L1's median pulls every prediction to no motion
+    loss: str = "l1"
     bf16: bool = False  # bfloat16 matmuls
     # kNN grouping algorithm: "auto" (the backend's fastest, geometry.default_knn_method) or a
     # geometry.KNN_METHODS name; all give identical groups

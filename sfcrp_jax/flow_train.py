@@ -61,13 +61,18 @@ def frame_groups(frames: DeviceFrames, config: SFCrConfig, chunk: int = 256) -> 
     return fn(frames.points, frames.points_mask)
 
 
+LOSSES = ("l1", "l2")
+
+
 def flow_loss(params, batch, key, *, config: SFCrConfig):
-    """Mean L1 over xyz of offsets ``F_i - F_0`` at valid (query, step); metrics in cm."""
+    """Mean error over xyz of offsets ``F_i - F_0`` at valid (query, step): L1 (the paper's)
+    or squared error in units of ``sfcr.offset_scale`` (``sfcr.loss``); metrics in cm."""
     pred = batched_offsets(params, batch, config, train=True, key=key)
     target = batch["targets"]
     valid = batch["target_mask"] & batch["query_mask"][:, :, None]
-    l1 = jnp.sum(jnp.where(valid[..., None], jnp.abs(pred - target), 0.0))
-    loss = l1 / jnp.maximum(3 * jnp.sum(valid), 1)
+    diff = (pred - target) / config.offset_scale
+    err = jnp.abs(diff) if config.loss == "l1" else jnp.square(diff)
+    loss = jnp.sum(jnp.where(valid[..., None], err, 0.0)) / jnp.maximum(3 * jnp.sum(valid), 1)
     sums = flow.displacement_sums(pred, target, valid)
     return loss, {"ade_cm": flow.ade_fde(sums)["ade_cm"]}
 
@@ -87,6 +92,8 @@ def build_flow_training(cfg: Config, mesh, frames: Optional[DeviceFrames] = None
 
 
 def check_flow_config(cfg: Config) -> None:
+    if cfg.sfcr.loss not in LOSSES:
+        raise ConfigError(f"sfcr.loss={cfg.sfcr.loss!r}: expected one of {LOSSES}")
     if cfg.sfcr.horizon != cfg.data.horizon:
         raise ConfigError(f"sfcr.horizon={cfg.sfcr.horizon} must equal data.horizon="
                           f"{cfg.data.horizon} (the flow target length T)")

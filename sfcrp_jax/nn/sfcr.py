@@ -139,6 +139,32 @@ def drop_robot_groups(key: jax.Array, valid: jnp.ndarray, robot_frac: jnp.ndarra
     return valid & ~drop
 
 
+def fourier_features(xyz: jnp.ndarray, n_freqs: int, max_wavelength: float) -> jnp.ndarray:
+    """(..., 3) m -> (..., 3 + 6 n_freqs): xyz with sin / cos of each coordinate at wavelengths
+    ``max_wavelength / 2**k`` m, k < n_freqs (NeRF's octave encoding); xyz alone for 0."""
+    if n_freqs == 0:
+        return xyz
+    freqs = 2.0 * jnp.pi * (2.0 ** jnp.arange(n_freqs)) / max_wavelength
+    ang = (xyz[..., :, None] * freqs).reshape(*xyz.shape[:-1], -1)
+    return jnp.concatenate([xyz, jnp.sin(ang), jnp.cos(ang)], -1)
+
+
+class SpatialEncoder(nn.Module):
+    """Shared encoder of group centres and query starts: an MLP of xyz (the paper's) or, with
+    ``pos_freqs > 0``, of xyz's ``fourier_features`` (a plain MLP of three coordinates in
+    metres resolves centimetre differences poorly: docs/design.md, "SFCr")."""
+
+    d_model: int
+    pos_freqs: int
+    max_wavelength: float
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, xyz):
+        x = fourier_features(xyz.astype(jnp.float32), self.pos_freqs, self.max_wavelength)
+        return Mlp(self.d_model, self.d_model, self.dtype, name="mlp")(x)
+
+
 class Mlp(nn.Module):
     hidden: int
     out: int
@@ -199,7 +225,11 @@ class SFCr(nn.Module):
         if train and cfg.group_drop_p > 0:
             keep = drop_robot_groups(self.make_rng("group_drop"), valid, robot_frac, cfg)
 
-        spatial = Mlp(d, d, dtype, name="spatial_encoder")
+        if cfg.pos_freqs:
+            spatial = SpatialEncoder(d, cfg.pos_freqs, cfg.pos_max_wavelength, dtype,
+                                     name="spatial_encoder")
+        else:  # the paper's encoder; params named as before the Fourier option existed
+            spatial = Mlp(d, d, dtype, name="spatial_encoder")
         feats = PointNet(cfg.pointnet_dims, dtype, name="pointnet")(groups, nbr_valid)
         group_tokens = nn.Dense(d, dtype=dtype, name="group_proj")(feats) + spatial(centres)
         task_token = nn.Embed(cfg.n_tasks, d, name="task_embed")(task_id)
@@ -217,6 +247,7 @@ class SFCr(nn.Module):
                 x, memory, self_mask, cross_mask)
         x = nn.LayerNorm(name="final_norm")(x)
         out = Mlp(d, cfg.horizon * 3, dtype, name="head")(x).astype(jnp.float32)
+        out = out * cfg.offset_scale  # head units -> metres
         return out.reshape(n_q, cfg.horizon, 3) * qmask[:, None, None]
 
 
