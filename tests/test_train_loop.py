@@ -145,3 +145,71 @@ def test_ema_decay_and_update_match_reference():
     np.testing.assert_allclose(ema_decay(steps, 0.75, 0.9999), ref, rtol=1e-6)
     out = ema_update({"w": np.ones(3)}, {"w": np.zeros(3)}, 0.9)
     np.testing.assert_allclose(out["w"], 0.9)
+
+
+class EvalInterrupted(Exception):
+    pass
+
+
+def test_torn_metrics_line_and_fresh_rerun_keep_each_step_once(setup, tmp_path):
+    samples = setup[0]
+    with pytest.raises(KeyboardInterrupt):
+        run(setup, tmp_path, StopAfter(grain_batches(samples, 4, seed=3), 4))
+    with open(tmp_path / "metrics.jsonl", "a") as fh:
+        fh.write('{"step": 4, "split": "tr')  # killed mid-write
+    run(setup, tmp_path, grain_batches(samples, 4, seed=3), resume=True)
+    assert [r["step"] for r in read_metrics(tmp_path) if r["split"] == "train"] == [1, 2, 3, 4,
+                                                                                   5, 6]
+    # a fresh run over a directory with metrics but no checkpoints starts the file again
+    other = tmp_path / "other"
+    with pytest.raises(KeyboardInterrupt):
+        run(setup, other, StopAfter(grain_batches(samples, 4, seed=3), 2))
+    assert not Checkpointer(other / "checkpoints", 5).all_steps()
+    run(setup, other, grain_batches(samples, 4, seed=3))
+    assert [r["step"] for r in read_metrics(other) if r["split"] == "train"] == [1, 2, 3, 4, 5,
+                                                                                6]
+
+
+def test_eval_of_a_checkpoint_step_survives_a_kill_after_the_checkpoint(setup, tmp_path):
+    _, mesh, state, step = setup
+    samples = setup[0]
+    cfg = TrainConfig(**{**TRAIN.__dict__, "eval_every": 3})
+
+    def eval_fn(st, s):
+        if s == 3 and not (tmp_path / "killed").exists():
+            (tmp_path / "killed").touch()
+            raise EvalInterrupted  # the process dies around the checkpoint of step 3
+        return {"m": float(s)}
+
+    kw = dict(cfg=cfg, workdir=tmp_path, state=state, step_fn=step, mesh=mesh, eval_fn=eval_fn)
+    with pytest.raises(EvalInterrupted):
+        run_training(batches=grain_batches(samples, 4, seed=3), **kw)
+    run_training(batches=grain_batches(samples, 4, seed=3), resume=True, **kw)
+    assert [r["step"] for r in read_metrics(tmp_path) if r["split"] == "eval"] == [3, 6]
+
+
+def _corrupt(step_dir):
+    """Overwrite every array data file of an orbax checkpoint with garbage."""
+    files = [p for p in (step_dir / "state").rglob("*") if p.is_file() and "d" in p.parts]
+    assert files
+    for p in files:
+        p.write_bytes(b"\0garbage" * 8)
+
+
+def test_corrupt_latest_checkpoint_falls_back_to_the_previous_step(setup, tmp_path, capfd):
+    samples = setup[0]
+    straight = run(setup, tmp_path / "b", grain_batches(samples, 4, seed=3))
+    # checkpoints 3 and 6 exist; 6 gets damaged
+    _corrupt(tmp_path / "b" / "checkpoints" / "6")
+    resumed = run(setup, tmp_path / "b", grain_batches(samples, 4, seed=3), resume=True)
+    assert "checkpoint of step 6 is unreadable" in capfd.readouterr().err
+    for a, b in zip(leaves(straight), leaves(resumed)):
+        np.testing.assert_array_equal(a, b)
+    assert [p.name.split(".")[0] for p in (tmp_path / "b" / "checkpoints.corrupt").iterdir()] \
+        == ["6"]
+    # every checkpoint damaged: one clear error, no raw tensorstore traceback
+    for s in (3, 6):
+        _corrupt(tmp_path / "b" / "checkpoints" / str(s))
+    from sfcrp_jax.train.checkpoint import CheckpointError
+    with pytest.raises(CheckpointError, match="no readable checkpoint"):
+        run(setup, tmp_path / "b", grain_batches(samples, 4, seed=3), resume=True)

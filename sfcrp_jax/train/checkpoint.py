@@ -3,10 +3,17 @@
 Saves are asynchronous and atomic (orbax writes a temporary directory and renames it when
 complete), the last ``keep`` are kept. The data-iterator state (grain's ``get_state()``) is
 stored next to the arrays with ``JsonSave`` so ``--resume`` continues the exact data order.
+
+A checkpoint that cannot be read back (damaged files) is moved aside to
+``checkpoints.corrupt/STEP`` and the previous step is restored instead, with a one-line notice
+on stderr; ``CheckpointError`` when no step can be read.
 """
 from __future__ import annotations
 
 import json
+import shutil
+import sys
+import uuid
 from pathlib import Path
 from typing import Any, Optional
 
@@ -29,6 +36,15 @@ def _decode_data_state(blob: dict) -> Any:
     if "json_bytes" in blob:
         return blob["json_bytes"].encode("utf-8")
     return blob["state"]
+
+
+class CheckpointError(RuntimeError):
+    """No readable checkpoint (all damaged), or a requested step that cannot be read."""
+
+
+def _reason(e: BaseException) -> str:
+    line = (str(e).strip().splitlines() or [""])[0]
+    return f"{type(e).__name__}: {line[:300]}"
 
 
 class Checkpointer:
@@ -55,13 +71,43 @@ class Checkpointer:
         return list(self._mngr.all_steps())
 
     def restore(self, template, step: Optional[int] = None):
-        """(state, data_state) of ``step`` (default latest), arrays placed like ``template``."""
-        step = self.latest_step() if step is None else step
-        if step is None:
+        """(state, data_state) of ``step`` (default: the latest readable one), arrays placed
+        like ``template``. Without ``step``, unreadable checkpoints are moved aside and the
+        next older one is tried; raises CheckpointError when none is left."""
+        if step is not None:
+            if step not in self.all_steps():
+                raise CheckpointError(f"{self.directory}: no checkpoint of step {step} (steps: "
+                                      f"{', '.join(map(str, self.all_steps())) or 'none'})")
+            try:
+                return self._restore(template, step)
+            except Exception as e:  # orbax / tensorstore raise many types for damaged files
+                raise CheckpointError(f"{self.directory}: checkpoint of step {step} is "
+                                      f"unreadable ({_reason(e)})") from None
+        steps = sorted(self.all_steps(), reverse=True)
+        if not steps:
             raise FileNotFoundError(f"no checkpoint in {self.directory}")
+        for s in steps:
+            try:
+                return self._restore(template, s)
+            except Exception as e:  # orbax / tensorstore raise many types for damaged files
+                aside = self._move_aside(s)
+                print(f"sfcrp: checkpoint of step {s} is unreadable ({_reason(e)}); moved to "
+                      f"{aside}, trying the previous one", file=sys.stderr, flush=True)
+        raise CheckpointError(f"{self.directory}: no readable checkpoint (every step was "
+                              f"damaged; moved to {self.directory.parent / 'checkpoints.corrupt'})")
+
+    def _restore(self, template, step: int):
         out = self._mngr.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(_abstract(template)), data=ocp.args.JsonRestore()))
         return out.state, _decode_data_state(out.data)
+
+    def _move_aside(self, step: int) -> Path:
+        """Move checkpoint ``step`` out of the manager's directory (kept for inspection)."""
+        aside = self.directory.parent / "checkpoints.corrupt" / f"{step}.{uuid.uuid4().hex[:8]}"
+        aside.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(self.directory / str(step)), str(aside))
+        self._mngr.reload()
+        return aside
 
     def check_fresh(self, resume: bool) -> None:
         """Refuse to start a new run over existing checkpoints unless resuming."""

@@ -18,6 +18,7 @@ from tqdm import tqdm
 from sfcrp_jax.config import TrainConfig, save_config
 from sfcrp_jax.train.checkpoint import Checkpointer
 from sfcrp_jax.train.metrics import MetricsWriter, mean_metrics, to_scalars
+from sfcrp_jax.train.run_dir import check_run_dir
 from sfcrp_jax.train.sharding import replicate, shard_batch
 from sfcrp_jax.train.state import TrainState
 
@@ -42,7 +43,8 @@ def _check_finite(history: list[dict], first_step: int, ckpt: Checkpointer) -> N
 def run_training(*, cfg: TrainConfig, workdir: str | Path, state: TrainState, step_fn: Callable,
                  batches: Iterator, mesh: Mesh, resume: bool = False,
                  eval_fn: Optional[EvalFn] = None, config: Any = None,
-                 desc: str = "train") -> TrainState:
+                 desc: str = "train", section: Optional[str] = None,
+                 allow_config_change: bool = False) -> TrainState:
     """Train to ``cfg.steps`` optimiser steps; returns the final state.
 
     Args:
@@ -53,24 +55,35 @@ def run_training(*, cfg: TrainConfig, workdir: str | Path, state: TrainState, st
       batches: yields host-local numpy batches; needs ``get_state``/``set_state`` (grain).
       resume: continue from the latest checkpoint in ``workdir`` if there is one.
       eval_fn: ``(state, step) -> scalar metrics`` run every ``eval_every`` steps and at the end.
+      config: the full config, written to ``workdir/config.yaml``; section: its training
+        section (``flow_train``/``policy_train``) whose changes a resume checks
+        (``run_dir.check_run_dir``; ``allow_config_change`` accepts those that break exactness).
     Raises:
       NonFiniteLossError on a NaN/inf loss (no checkpoint is written after it).
+      FileExistsError (a fresh run over checkpoints) or ConfigError (a refused config change
+      on resume) before anything is written.
     """
     workdir = Path(workdir)
-    if config is not None and jax.process_index() == 0:
-        save_config(config, workdir)
+    # nothing is written before the directory is known to be fresh or resumable
+    check_run_dir(workdir, config, section, resume, allow_config_change)
     ckpt = Checkpointer(workdir / "checkpoints", cfg.keep_checkpoints, cfg.async_checkpoint)
-    state = replicate(state, mesh)
     try:
         ckpt.check_fresh(resume)
     except FileExistsError:
         ckpt.close()
         raise
+    if config is not None and jax.process_index() == 0:
+        save_config(config, workdir)
+    state = replicate(state, mesh)
     if resume and ckpt.latest_step() is not None:
-        state, data_state = ckpt.restore(state)
+        try:
+            state, data_state = ckpt.restore(state)
+        except BaseException:
+            ckpt.close()
+            raise
         batches.set_state(data_state)
     start = int(jax.device_get(state.step))
-    writer = MetricsWriter(workdir, resume_step=start if resume else None)
+    writer = MetricsWriter(workdir, resume_step=start)
     pending: list[dict] = []
     pending_from = start
     t_log = time.perf_counter()
@@ -99,11 +112,15 @@ def run_training(*, cfg: TrainConfig, workdir: str | Path, state: TrainState, st
             last = step == cfg.steps
             if step % cfg.log_every == 0 or last:
                 flush(step)
-            if step % cfg.ckpt_every == 0 or last:
+            save = step % cfg.ckpt_every == 0 or last
+            if save:
                 flush(step)  # never checkpoint past an unchecked step
-                ckpt.save(step, state, batches.get_state())
+            # evaluate before checkpointing: a kill after the checkpoint then cannot lose the
+            # evaluation of its step (a resume redoes everything after the checkpoint)
             if eval_fn is not None and (step % cfg.eval_every == 0 or last):
                 writer.write(step, to_scalars(eval_fn(state, step)), "eval")
+            if save:
+                ckpt.save(step, state, batches.get_state())
         return state
     finally:
         bar.close()

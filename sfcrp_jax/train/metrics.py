@@ -29,7 +29,8 @@ class MetricsWriter:
     def __init__(self, workdir: str | Path, enabled: bool | None = None,
                  resume_step: int | None = None):
         """``resume_step``: drop earlier records past this step (work lost since the restored
-        checkpoint), so a resumed run's JSONL has each step once."""
+        checkpoint; 0 for a fresh run: all of them), so the JSONL has each step once. A line
+        torn by a kill mid-write is dropped too."""
         self.enabled = jax.process_index() == 0 if enabled is None else enabled
         self.path = Path(workdir) / "metrics.jsonl"
         self._tb = None
@@ -43,8 +44,7 @@ class MetricsWriter:
             self._tb = SummaryWriter(logdir=str(Path(workdir) / "tb"))
 
     def _truncate(self, step: int) -> None:
-        keep = [line for line in self.path.read_text().splitlines()
-                if line.strip() and json.loads(line)["step"] <= step]
+        keep = [line for line, rec in _records(self.path) if rec["step"] <= step]
         tmp = self.path.with_suffix(".jsonl.tmp")
         tmp.write_text("".join(line + "\n" for line in keep))
         os.replace(tmp, self.path)
@@ -71,7 +71,20 @@ class MetricsWriter:
         self.close()
 
 
+def _records(path: Path) -> list[tuple[str, dict]]:
+    """(line, record) of every whole record of a metrics file; a torn line (a kill mid-write)
+    or other unparsable text is skipped."""
+    out = []
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("step"), int):
+            out.append((line, rec))
+    return out
+
+
 def read_metrics(workdir: str | Path) -> list[dict]:
-    """All records of ``workdir/metrics.jsonl`` (for tests and analysis)."""
-    path = Path(workdir) / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    """All whole records of ``workdir/metrics.jsonl`` (for tests and analysis)."""
+    return [rec for _, rec in _records(Path(workdir) / "metrics.jsonl")]
