@@ -25,10 +25,10 @@ from sfcrp_jax import flow
 from sfcrp_jax.config import Config, ConfigError, SFCrConfig
 from sfcrp_jax.nn.sfcr import GroupIndices, group_indices, init_sfcr, sfcr_offsets
 from sfcrp_jax.train import sharding
-from sfcrp_jax.train.checkpoint import Checkpointer
 from sfcrp_jax.train.device_frames import DeviceFrames, jit_train_step, put_frames
-from sfcrp_jax.train.loop import NonFiniteLossError, run_training
+from sfcrp_jax.train.loop import run_training
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
+from sfcrp_jax.train.run_dir import check_run_dir
 from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
 
 TRAIN_KEYS = ("points", "points_mask", "query_points", "query_mask", "targets", "target_mask",
@@ -253,7 +253,7 @@ def grain_batches(samples: list[dict], batch_size: int, seed: int) -> Iterator:
 # ----------------------------------------------------------------------------- run + CLI
 def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = None,
                workdir: Optional[str] = None, resume: bool = False, mesh=None,
-               frame_table=None) -> TrainState:
+               frame_table=None, allow_config_change: bool = False) -> TrainState:
     """Train SFCr on ``batches`` (host-local numpy batches of ``data.batch_size / processes``);
     ``frame_table``: the ``data.frame_table.FrameTable`` of a loader built with its layout."""
     sharding.maybe_initialize_distributed()
@@ -261,11 +261,7 @@ def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = No
     sharding.check_batch_size(cfg.data.batch_size, mesh)
     workdir = Path(workdir or cfg.flow_train.workdir)
     # fail before compiling anything when the run directory is taken
-    ckpt = Checkpointer(workdir / "checkpoints", cfg.flow_train.keep_checkpoints)
-    try:
-        ckpt.check_fresh(resume)
-    finally:
-        ckpt.close()
+    check_run_dir(workdir, cfg, "flow_train", resume, allow_config_change, "sfcrp train-flow")
     frames = put_frames(frame_table, mesh) if frame_table is not None else None
     if frames is not None and cfg.sfcr.precompute_groups:
         frames = frames._replace(groups=frame_groups(frames, cfg.sfcr))
@@ -273,7 +269,8 @@ def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = No
     eval_fn = make_flow_eval(cfg, eval_samples, workdir) if eval_samples is not None else None
     return run_training(cfg=cfg.flow_train, workdir=workdir, state=state, step_fn=step,
                         batches=batches, mesh=mesh, resume=resume, eval_fn=eval_fn, config=cfg,
-                        desc="train-flow")
+                        desc="train-flow", section="flow_train",
+                        allow_config_change=allow_config_change)
 
 
 def dataset_inputs(cfg: Config):
@@ -310,6 +307,9 @@ def _run(args) -> int:
     cfg = load_config(args.preset, args.overrides)
     if args.workdir:
         cfg = replace(cfg, **{"flow_train.workdir": args.workdir})
+    # before reading any data: refuse a taken run directory or a breaking config change
+    check_run_dir(cfg.flow_train.workdir, cfg, "flow_train", args.resume,
+                  args.allow_config_change, "sfcrp train-flow")
     local_batch = cfg.data.batch_size // jax.process_count()
     if args.synthetic:
         scenes = synthetic_flow_scenes(args.synthetic, cfg.data.n_points, cfg.data.horizon,
@@ -322,14 +322,9 @@ def _run(args) -> int:
         table = None
     else:
         batches, held, table = dataset_inputs(cfg)
-    try:
-        train_flow(cfg, batches, held, resume=args.resume, frame_table=table)
-    except NonFiniteLossError as e:
-        print(f"sfcrp train-flow: {e}", file=sys.stderr)
-        return 3
-    except FileExistsError as e:
-        print(f"sfcrp train-flow: {e}", file=sys.stderr)
-        return 1
+    # NonFiniteLossError (exit 3), FileExistsError, StoreError, ... : one line from sfcrp_jax.cli
+    train_flow(cfg, batches, held, resume=args.resume, frame_table=table,
+               allow_config_change=args.allow_config_change)
     return 0
 
 

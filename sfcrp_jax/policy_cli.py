@@ -46,12 +46,16 @@ def _train(args) -> int:
     from sfcrp_jax import normalizer as nz
     from sfcrp_jax.config import ConfigError, load_config, replace
     from sfcrp_jax.policy_train import NORMALIZER_FILE, fit_normalizer, train_policy
-    from sfcrp_jax.train.loop import NonFiniteLossError
+    from sfcrp_jax.train.run_dir import check_run_dir, checkpoint_steps
 
     cfg = load_config(args.preset, args.overrides)
     if args.workdir:
         cfg = replace(cfg, **{"policy_train.workdir": args.workdir})
     workdir = Path(cfg.policy_train.workdir)
+    # before reading any data or writing anything: a taken run directory or a breaking config
+    # change on --resume is refused here (errors: one line from sfcrp_jax.cli)
+    check_run_dir(workdir, cfg, "policy_train", args.resume, args.allow_config_change,
+                  "sfcrp train-policy")
     train, fit, held, reader, episodes, table = policy_data(cfg)
     example = next(fit)
     fixed = cfg.fcrp.fixed_offset
@@ -60,17 +64,14 @@ def _train(args) -> int:
                           f"{sorted(set(np.asarray(example['offset']).tolist()))}: the data "
                           "samples must draw t = f + fcrp.fixed_offset for this preset")
     saved = workdir / NORMALIZER_FILE
-    if args.resume and saved.exists():
-        norm = nz.load(saved)
+    if args.resume and checkpoint_steps(workdir):
+        norm = nz.load(saved)  # the checkpoints' own normaliser (missing: FileNotFoundError)
     else:
         n = cfg.fcrp.normalizer_samples if cfg.fcrp.normalizer_samples > 0 else sys.maxsize
         norm = fit_normalizer(iter([example]) if n <= len(example["offset"]) else
                               _chain(example, fit), n, cfg, reader, episodes)
-    try:
-        train_policy(cfg, train, norm, example, held, resume=args.resume, frame_table=table)
-    except NonFiniteLossError as e:
-        print(f"sfcrp train-policy: {e}", file=sys.stderr)
-        return 3
+    train_policy(cfg, train, norm, example, held, resume=args.resume, frame_table=table,
+                 allow_config_change=args.allow_config_change)
     return 0
 
 

@@ -24,6 +24,7 @@ from sfcrp_jax.train import sharding
 from sfcrp_jax.train.device_frames import DeviceFrames, jit_train_step, put_frames
 from sfcrp_jax.train.loop import run_training
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
+from sfcrp_jax.train.run_dir import check_run_dir, checkpoint_steps
 from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
 
 NORMALIZER_FILE = "normalizer.npz"
@@ -167,24 +168,34 @@ def make_policy_eval(cfg: Config, model: FCrPNet, samples: dict, norm: nz.Normal
 
 def train_policy(cfg: Config, batches: Iterator, norm: nz.Normalizer, example_batch: dict,
                  eval_samples: Optional[dict] = None, workdir: Optional[str] = None,
-                 resume: bool = False, mesh=None, frame_table=None) -> TrainState:
+                 resume: bool = False, mesh=None, frame_table=None,
+                 allow_config_change: bool = False) -> TrainState:
     """Train FCrP on ``batches`` (host-local numpy policy batches); writes the normaliser
-    next to the checkpoints in ``workdir`` (default ``policy_train.workdir``).
+    next to the checkpoints in ``workdir`` (default ``policy_train.workdir``) once the run
+    directory is known to be fresh or resumable (``train.run_dir.check_run_dir``).
     ``frame_table``: the ``data.frame_table.FrameTable`` of a loader built with its layout
     (batches of frame rows); it is put on the mesh once."""
     sharding.maybe_initialize_distributed()
     mesh = mesh if mesh is not None else sharding.make_mesh()
     sharding.check_batch_size(cfg.data.batch_size, mesh)
     workdir = Path(workdir or cfg.policy_train.workdir)
-    if jax.process_index() == 0:
-        nz.save(norm, workdir / NORMALIZER_FILE)
+    check_run_dir(workdir, cfg, "policy_train", resume, allow_config_change,
+                  "sfcrp train-policy")
+    saved = workdir / NORMALIZER_FILE
+    resuming = resume and bool(checkpoint_steps(workdir))
+    if resuming and not saved.exists():
+        raise FileNotFoundError(f"{saved}: missing, the checkpoints of {workdir} cannot be "
+                                "resumed without the normaliser they were trained with")
+    if jax.process_index() == 0 and not resuming:
+        nz.save(norm, saved)
     frames = put_frames(frame_table, mesh) if frame_table is not None else None
     model, state, step = build_policy_training(cfg, mesh, example_batch, norm, frames)
     eval_fn = (make_policy_eval(cfg, model, eval_samples, norm)
                if eval_samples is not None else None)
     return run_training(cfg=cfg.policy_train, workdir=workdir, state=state, step_fn=step,
                         batches=batches, mesh=mesh, resume=resume, eval_fn=eval_fn, config=cfg,
-                        desc="train-policy")
+                        desc="train-policy", section="policy_train",
+                        allow_config_change=allow_config_change)
 
 
 def require_checkpoint(workdir: str | Path) -> None:
