@@ -24,7 +24,8 @@ from omegaconf.errors import OmegaConfBaseException
 
 
 class ConfigError(ValueError):
-    """A preset or override that does not fit the schema (unknown key, wrong type, bad file)."""
+    """A preset or override that does not fit the schema (unknown key, wrong type, bad file,
+    value out of range)."""
 
 
 # ----------------------------------------------------------------------------- sections
@@ -508,6 +509,9 @@ def _merge(schema: Any, layers: Sequence[Any], where: Sequence[str]) -> Config:
     return OmegaConf.to_object(conf)
 
 
+_YAML_BOOL_WORDS = {"on", "off", "yes", "no"}
+
+
 def load_config(preset: Optional[str] = None, overrides: Sequence[str] = ()) -> Config:
     """Resolve ``preset`` (a name in ``configs/`` or a YAML path) plus ``key.sub=value`` overrides.
 
@@ -526,12 +530,120 @@ def load_config(preset: Optional[str] = None, overrides: Sequence[str] = ()) -> 
         key = ov.split("=", 1)[0]
         if not key or key.startswith(".") or key.endswith("."):
             raise ConfigError(f"override {ov!r}: bad key {key!r}")
+        value = ov.split("=", 1)[1]
+        if value.strip().lower() in _YAML_BOOL_WORDS:
+            # YAML 1.1 reads on/off/yes/no as booleans; keep the word (a str field such as
+            # data.device_frames=off needs it, a bool field still parses it)
+            ov = f'{key}="{value.strip()}"'
         try:
             layers.append(OmegaConf.from_dotlist([ov]))
         except OmegaConfBaseException as e:
             raise ConfigError(f"override {ov!r}: {str(e).splitlines()[0]}") from None
         where.append(f"override {ov!r}")
-    return _merge(Config, layers, where)
+    cfg = _merge(Config, layers, where)
+    validate_config(cfg)
+    return cfg
+
+
+# ----------------------------------------------------------------------------- value ranges
+# Per section class, field -> rule: ">=N" / ">N" (numbers; every entry of a tuple), "[0,1]"
+# (a probability), "[0,1)", or "a|b|c" (one of these strings). Checked after merging, before any
+# command starts, so a bad value is named up front instead of failing after a compile.
+_RANGES: dict[str, dict[str, str]] = {
+    "DataConfig": {
+        "n_points": ">=1", "horizon": ">=1", "frame_stride": ">=1", "n_queries": ">=1",
+        "static_threshold": ">=0", "max_robot_episodes": ">=-1", "max_human_episodes": ">=-1",
+        "robot_settings": ">=0", "human_settings": ">=0", "heldout_robot_episodes": ">=0",
+        "heldout_settings": ">=0", "batch_size": ">=1", "num_workers": ">=0",
+        "chunk_block_frames": ">=1", "compressor": "zstd|lz4|lz4hc|blosclz|zlib",
+        "compression_level": ">=0", "dp3_fps": ">0", "read_threads": ">=1", "cache_mib": ">=0",
+        "prefetch_batches": ">=1", "device_frames": "auto|on|off",
+        "device_frames_max_mib": ">=0", "device_frames_read_frames": ">=1",
+        "device_frames_read_threads": ">=1"},
+    "SFCrConfig": {
+        "n_groups": ">=1", "group_size": ">=1", "pointnet_dims": ">=1", "in_channels": ">=1",
+        "d_model": ">=1", "n_heads": ">=1", "n_layers": ">=1", "mlp_ratio": ">=1",
+        "horizon": ">=1", "n_tasks": ">=1", "group_drop_p": "[0,1]",
+        "robot_group_fraction": "[0,1]", "attention_impl": "flax|xla|cudnn"},
+    "QueryConfig": {"box_half_extent": ">0", "grid_voxel": ">0", "max_queries": ">=1"},
+    "FCrPConfig": {
+        "crop_half_extent": ">0", "n_crop_points": ">=1", "horizon": ">=1", "n_action": ">=1",
+        "max_offset": ">=1", "action_dim": ">=1", "down_dims": ">=1", "kernel_size": ">=1",
+        "n_groups": ">=1", "step_embed_dim": ">=1", "point_dims": ">=1", "point_out_dim": ">=1",
+        "proprio_dim": ">=1", "flow_dim": ">=1", "mask_point_cloud_p": "[0,1]",
+        "fixed_offset": ">=-1", "flow_every": ">=1", "skip_window": ">=0", "flow_chunk": ">=0",
+        "normalizer_range_eps": ">0", "normalizer_samples": ">=-1",
+        "crop_method": "random|fps|first"},
+    "DiffusionConfig": {
+        "num_train_timesteps": ">=1", "beta_start": ">0", "beta_end": ">0",
+        "prediction_type": "sample|epsilon", "clip_sample_range": ">0",
+        "num_inference_steps": ">=1", "sampler": "ddim|ddpm", "eta": ">=0", "scan_unroll": ">=1",
+        "solver": "sequential|picard", "picard_tol": ">=0", "picard_iters": ">=0"},
+    "OptimConfig": {
+        "lr": ">0", "weight_decay": ">=0", "b1": "[0,1)", "b2": "[0,1)", "warmup_steps": ">=0",
+        "grad_clip": ">0", "ema_power": ">0", "ema_max_decay": "[0,1]"},
+    "TrainConfig": {
+        "steps": ">=1", "log_every": ">=1", "eval_every": ">=1", "ckpt_every": ">=1",
+        "keep_checkpoints": ">=1", "eval_samples": ">=0", "eval_tracks": ">=1",
+        "plot_samples": ">=0"},
+    "CameraConfig": {"width": ">=1", "height": ">=1", "fovy": ">0", "depth_noise": ">=0",
+                     "max_depth": ">0", "voxel_size": ">0", "visibility_tol": ">=0",
+                     "n_query_frames": ">=1", "render_chunk": ">=0"},
+    "ExpertConfig": {"speed": ">0", "speed_jitter": "[0,1)", "approach_noise": ">=0",
+                     "hover_noise": ">=0", "pause_max": ">=0", "close_time": ">=0",
+                     "min_segment": ">=0", "profile": "cosine|minjerk"},
+    "SimConfig": {
+        "settings": ">=0", "embodiment": "robot|human", "episodes": ">=1", "max_attempts": ">=1",
+        "episode_steps": ">=0", "end_margin": ">=0", "length_bucket": ">=1", "substeps": ">=1",
+        "timestep": ">0", "solver_iterations": ">=1", "ls_iterations": ">=1", "friction": ">=0",
+        "randomisation": ">=0", "max_speed": ">0", "home_noise": ">=0", "n_tracks": ">=1",
+        "batch_size": ">=1"},
+    "PipelineConfig": {"min_depth": ">=0", "max_depth": ">0", "voxel_size": ">0",
+                       "n_points": ">=1", "track_grid_stride": ">=1", "query_frames": ">=0",
+                       "lk_window": ">=1", "lk_levels": ">=1", "fb_threshold": ">0",
+                       "max_gap": ">=0", "workers": ">=1"},
+    "MainConfig": {"predict_batch_size": ">=1"},
+    "EvalConfig": {"trials": ">=1", "batch_size": ">=1", "episode_steps": ">=-1",
+                   "settings": ">=0"},
+}
+
+
+def _range_problem(value: Any, rule: str) -> Optional[str]:
+    """What is wrong with ``value`` under ``rule``, or None."""
+    if "|" in rule:
+        choices = rule.split("|")
+        return None if value in choices else f"must be one of {', '.join(choices)}"
+    values = value if isinstance(value, tuple) else (value,)
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue  # types are OmegaConf's to check
+        if rule.startswith("["):
+            lo, hi = (float(x) for x in rule[1:-1].split(","))
+            if not (lo <= v <= hi) or (rule.endswith(")") and v >= hi):
+                return f"must lie in {rule}"
+        elif rule.startswith(">="):
+            if not v >= float(rule[2:]):
+                return f"must be >= {rule[2:]}"
+        elif rule.startswith(">") and not v > float(rule[1:]):
+            return f"must be > {rule[1:]}"
+    return None
+
+
+def validate_config(cfg: Any, prefix: str = "") -> None:
+    """Raise ConfigError naming the first field of ``cfg`` (a section or the root Config) out
+    of its range, e.g. ``flow_train.log_every=0: must be >= 1``."""
+    rules = _RANGES.get(type(cfg).__name__, {})
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        key = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            validate_config(value, key + ".")
+            continue
+        rule = rules.get(f.name)
+        problem = _range_problem(value, rule) if rule else None
+        if problem:
+            shown = list(value) if isinstance(value, tuple) else value
+            raise ConfigError(f"{key}={shown}: {problem}")
 
 
 def to_dict(cfg: Any) -> dict:

@@ -71,3 +71,26 @@ def test_cli_config_show():
     bad = subprocess.run([sys.executable, "-m", "sfcrp_jax.cli", "config", "show", "default", "fcrp.x=1"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "fcrp.x" in bad.stderr
+
+
+@pytest.mark.parametrize("override, message", [
+    ("flow_train.log_every=0", "flow_train.log_every=0: must be >= 1"),
+    ("data.batch_size=0", "data.batch_size=0: must be >= 1"),
+    ("policy_train.steps=-5", "policy_train.steps=-5: must be >= 1"),
+    ("fcrp.mask_point_cloud_p=1.5", "fcrp.mask_point_cloud_p=1.5: must lie in [0,1]"),
+    ("policy_train.optim.lr=0", "policy_train.optim.lr=0.0: must be > 0"),
+    ("sim.settings=[0,-1]", "sim.settings=[0, -1]: must be >= 0"),
+    ("data.device_frames=sometimes", "data.device_frames=sometimes: must be one of auto, on, off"),
+])
+def test_out_of_range_values_name_the_key(override, message):
+    with pytest.raises(C.ConfigError) as e:
+        C.load_config("default", [override])
+    assert str(e.value) == message
+
+
+def test_range_rules_name_real_fields_and_words_stay_words():
+    classes = {c.__name__: c for c in vars(C).values() if dataclasses.is_dataclass(c)}
+    for name, rules in C._RANGES.items():
+        assert set(rules) <= {f.name for f in dataclasses.fields(classes[name])}, name
+    cfg = C.load_config("default", ["data.device_frames=off", "policy_train.ema=off"])
+    assert cfg.data.device_frames == "off" and cfg.policy_train.ema is False
