@@ -94,14 +94,14 @@ def predict_flows(flow_run: str | Path, dataset: str | Path, batch_size: int = 2
     """Write predicted flows of every policy-usable robot episode of ``dataset``; returns the id
     (pass it as ``fcrp.flow_id``)."""
     from sfcrp_jax.data.samples import policy_frames
-    from sfcrp_jax.data.store import DatasetReader
+    from sfcrp_jax.data.store import DatasetReader, StoreError
 
-    cfg, params, step = load_flow_model(flow_run, step)
-    key = flow_model_id(flow_run, step)
-    reader = DatasetReader(dataset)
+    reader = DatasetReader(dataset)  # a missing or foreign store is named before any compile
     episodes = [e for e in reader.episodes if len(policy_frames(reader, e))]
     if not episodes:
-        raise ValueError(f"{dataset}: no robot episodes with actions and proprio to predict for")
+        raise StoreError(f"{dataset}: no robot episodes with actions and proprio to predict for")
+    cfg, params, step = load_flow_model(flow_run, step)
+    key = flow_model_id(flow_run, step)
     predict = make_batched_flow_fn(params, cfg)
     rng = np.random.default_rng(cfg.data.seed)
     for info in tqdm(episodes, desc=f"predict-flows {key}", disable=not progress):
