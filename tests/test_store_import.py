@@ -83,3 +83,42 @@ def test_data_info_and_import_commands(tmp_path, capsys):
     assert rows[("total", "8")][1:3] == ["8", "90"]
     assert main(["data", "info", str(tmp_path / "dp3.zarr")]) == 1
     assert "not an sfcrp dataset store (for a DP3" in capsys.readouterr().err
+
+
+def _damaged_store(path):
+    """Four good episodes (one with derived arrays), then three of them damaged: a deleted
+    episode directory, a chunk overwritten with garbage, a chunk of valid blosc holding NaN."""
+    import shutil
+
+    import numcodecs
+
+    rng = np.random.default_rng(2)
+    with DatasetWriter(path) as w:
+        for _ in range(4):
+            w.append(synthetic_episode(rng, 6, 16, 8))
+    DatasetReader(path).write_derived(3, "m", {"flow": np.zeros((2, 3), np.float32)})
+    shutil.rmtree(path / "episodes" / "ep_000001")
+    (path / "episodes/ep_000002/action/c/0/0").write_bytes(b"garbage")
+    nan = numcodecs.Blosc(cname="zstd").encode(np.full((1, 16, 7), np.nan, np.float32))
+    (path / "episodes/ep_000003/points/c/2/0/0").write_bytes(nan)
+
+
+def test_data_info_notices_missing_episodes_and_verify_names_each_bad_one(tmp_path, capsys):
+    good = tmp_path / "good"
+    with DatasetWriter(good) as w:
+        w.append(synthetic_episode(np.random.default_rng(0), 6, 16, 8))
+    assert main(["data", "verify", str(good), "--quiet"]) == 0
+    assert "all 1 episodes read back whole" in capsys.readouterr().out
+    bad = tmp_path / "bad"
+    _damaged_store(bad)
+    assert main(["data", "info", str(bad)]) == 1
+    err = capsys.readouterr().err
+    assert "1 of 4 episodes listed in the index are missing on disk (ep_000001)" in err
+    assert main(["data", "verify", str(bad), "--quiet"]) == 1
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1].endswith("3 of 4 episodes damaged")
+    found = {line.split(":")[0]: line for line in out[:-1]}
+    assert sorted(found) == ["ep_000001", "ep_000002", "ep_000003"]
+    assert "directory is missing" in found["ep_000001"]
+    assert "'action'" in found["ep_000002"] and "corrupt" in found["ep_000002"]
+    assert "'points'" in found["ep_000003"] and "non-finite" in found["ep_000003"]

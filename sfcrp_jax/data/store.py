@@ -444,6 +444,11 @@ class DatasetReader:
             out.append(e)
         return out
 
+    def missing_episodes(self) -> list[str]:
+        """Names of listed episodes whose directory is gone (deleted by hand, a bad copy)."""
+        return [e.name for e in self.episodes
+                if not (self._files.episodes / e.name / "zarr.json").is_file()]
+
     def disk_bytes(self) -> int:
         """Bytes of every file of the store on disk."""
         return sum(f.stat().st_size for f in self.root.rglob("*") if f.is_file())
