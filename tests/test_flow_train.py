@@ -90,6 +90,13 @@ def test_cli_train_flow_on_a_store(tmp_path):
     assert ev["split"] == "eval" and ev["box_ade_cm"] > 0 and ev["random_fde_cm"] > 0
     assert (run / "checkpoints" / "2").is_dir()
     assert main(args) == 1  # an existing run is not overwritten without --resume
+    saved = (run / "config.yaml").read_text()
+    # overrides after options; a resume that changes the schedule is refused, nothing written
+    assert main(args + ["--resume", "flow_train.steps=3"]) == 2
+    assert (run / "config.yaml").read_text() == saved
+    assert main(args + ["--resume", "flow_train.steps=3", "--allow-config-change"]) == 0
+    assert [r["step"] for r in read_metrics(run) if r["split"] == "train"] == [2, 3]
+    assert "steps: 3" in (run / "config.yaml").read_text()
 
 
 def test_horizon_mismatch_is_a_config_error():

@@ -109,6 +109,17 @@ def test_check_solver_finds_the_sweeps_the_trained_policy_needs(trained, tmp_pat
     assert recommended_sweeps([{"sweeps": 3, "max_pos_gap_mm": 2.0}], 1.0) is None
 
 
+def test_refused_rerun_leaves_the_run_untouched(trained, capsys):
+    _, store, workdir = trained
+    files = [workdir / "normalizer.npz", workdir / "config.yaml", workdir / "metrics.jsonl"]
+    before = [(f.read_bytes(), f.stat().st_mtime_ns) for f in files]
+    argv = ["train-policy", "policy_tiny", f"data.path={store}", "--workdir", str(workdir),
+            "policy_train.log_every=7", "fcrp.normalizer_samples=8"]
+    assert main(argv) == 1  # an existing run without --resume
+    assert "already holds checkpoints" in capsys.readouterr().err
+    assert [(f.read_bytes(), f.stat().st_mtime_ns) for f in files] == before
+
+
 def test_policy_config_errors_name_the_key():
     with pytest.raises(ConfigError, match="fcrp.flow_id"):
         flow_key(load_config("policy_full"))
