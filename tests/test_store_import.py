@@ -122,3 +122,43 @@ def test_data_info_notices_missing_episodes_and_verify_names_each_bad_one(tmp_pa
     assert "directory is missing" in found["ep_000001"]
     assert "'action'" in found["ep_000002"] and "corrupt" in found["ep_000002"]
     assert "'points'" in found["ep_000003"] and "non-finite" in found["ep_000003"]
+
+
+def test_import_dp3_is_all_or_nothing(tmp_path, capsys, monkeypatch):
+    from sfcrp_jax.data import store as store_mod
+
+    _dp3(tmp_path / "dp3.zarr", 6, np.random.default_rng(0))
+    g = zarr.open_group(str(tmp_path / "dp3.zarr"), mode="r+")
+    good_action = g["data/action"][:]
+    bad = good_action.copy()
+    bad[25, 1] = np.nan  # in the last episode
+    g["data/action"][:] = bad
+    argv = ["data", "import-dp3", str(tmp_path / "dp3.zarr"), str(tmp_path / "new"),
+            "--task", "stack"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]  # after the progress bar
+    assert err.startswith("sfcrp data import-dp3: episode ep_000002") and "'action'" in err
+    assert not (tmp_path / "new").exists()  # the store it would have created is not left
+    with DatasetWriter(tmp_path / "old") as w:
+        w.append(synthetic_episode(np.random.default_rng(1), 6, 16, 8))
+    assert main(argv[:3] + [str(tmp_path / "old"), "--task", "stack"]) == 1
+    assert len(DatasetReader(tmp_path / "old")) == 1
+    # killed while staging the third episode: nothing committed, the next import is whole
+    g["data/action"][:] = good_action
+    real, calls = store_mod.DatasetWriter._write_episode, []
+
+    def dies(self, work, ep):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        real(self, work, ep)
+
+    monkeypatch.setattr(store_mod.DatasetWriter, "_write_episode", dies)
+    with pytest.raises(KeyboardInterrupt):
+        import_dp3(tmp_path / "dp3.zarr", tmp_path / "old", "stack")
+    monkeypatch.undo()
+    assert len(DatasetReader(tmp_path / "old")) == 1
+    assert import_dp3(tmp_path / "dp3.zarr", tmp_path / "old", "stack") == [
+        "ep_000001", "ep_000002", "ep_000003"]
+    assert [e.task_name for e in DatasetReader(tmp_path / "old").episodes] == ["pick_bowl"] + \
+        ["stack"] * 3

@@ -22,6 +22,7 @@ Each episode becomes a robot Episode without tracks (M = 0). Choices, since DP3 
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 from typing import Callable, Iterable, Optional, Sequence
 
@@ -123,11 +124,26 @@ def import_dp3(src: str | os.PathLike, out: str | os.PathLike, task_name: str,
                progress: Optional[Callable[[Iterable, int], Iterable]] = None) -> list[str]:
     """Append every episode of DP3 zarr ``src`` to store ``out``; returns the new names.
 
-    ``progress(iterable, total)`` wraps the episode loop (e.g. a tqdm bar).
+    All or nothing: every episode is validated and staged before one commit lists them all, so
+    a bad episode (e.g. a NaN action), an error or a kill leaves ``out`` as it was (a store
+    this call created is removed again). ``progress(iterable, total)`` wraps the episode loop.
     """
     n, eps = dp3_episodes(src, task_name, task_id, setting, fps, gripper_columns)
-    names = []
-    with DatasetWriter(out) as writer:
-        for ep in (progress(eps, n) if progress else eps):
-            names.append(writer.append(ep))
-    return names
+    out = Path(out)
+    created = not out.exists()
+    try:
+        with DatasetWriter(out) as writer:
+            return writer.append_all(progress(eps, n) if progress else eps)
+    except BaseException:
+        if created and out.is_dir() and _empty_store(out):
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def _empty_store(path: Path) -> bool:
+    from sfcrp_jax.data.store import DatasetReader
+
+    try:
+        return len(DatasetReader(path)) == 0
+    except StoreError:
+        return False

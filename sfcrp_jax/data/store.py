@@ -317,20 +317,31 @@ class DatasetWriter:
 
     def append(self, episode: Episode) -> str:
         """Validate, write and commit ``episode``; returns its name (``ep_000123``)."""
+        return self.append_all([episode])[0]
+
+    def append_all(self, episodes: Iterable[Episode]) -> list[str]:
+        """Validate and write every episode of ``episodes`` (consumed one at a time) into
+        staging, then commit them together with one index update; returns their names. A bad
+        episode, an error or a kill at any point before that update commits none of them."""
         if self._staging is None:
             raise StoreError(f"{self.root}: writer is closed")
-        if not isinstance(episode, Episode):
-            raise StoreError(f"{self.root}: append expects an Episode, got "
-                             f"{type(episode).__name__}")
-        guess = len(self._files.read_index())
-        label = f"ep_{guess:06d} (task {getattr(episode, 'task_name', '?')!r})"
-        check_episode(episode, label)
-        work = self._staging.dir / uuid.uuid4().hex
+        staged: list[tuple[Path, Episode]] = []
         try:
-            self._write_episode(work, episode)
-            return self._commit(work, episode)
+            guess = len(self._files.read_index())
+            for episode in episodes:
+                if not isinstance(episode, Episode):
+                    raise StoreError(f"{self.root}: append expects an Episode, got "
+                                     f"{type(episode).__name__}")
+                label = (f"ep_{guess + len(staged):06d} "
+                         f"(task {getattr(episode, 'task_name', '?')!r})")
+                check_episode(episode, label)
+                work = self._staging.dir / uuid.uuid4().hex
+                staged.append((work, episode))
+                self._write_episode(work, episode)
+            return self._commit(staged)
         finally:
-            shutil.rmtree(work, ignore_errors=True)
+            for work, _ in staged:
+                shutil.rmtree(work, ignore_errors=True)
 
     def _write_episode(self, work: Path, ep: Episode) -> None:
         codec = {"cname": self.compressor, "clevel": self.compression_level}
@@ -356,27 +367,31 @@ class DatasetWriter:
                         **codec)
         g.create_group("derived")
 
-    def _commit(self, work: Path, ep: Episode) -> str:
+    def _commit(self, staged: list[tuple[Path, Episode]]) -> list[str]:
+        names = []
         with self._files.locked():
             entries = self._files.read_index()
-            index = len(entries)
-            name = f"ep_{index:06d}"
-            dest = self._files.episodes / name
-            if dest.exists():  # left by a writer killed between rename and index update
-                shutil.rmtree(dest)
-            os.rename(work, dest)
-            entries.append({
-                "name": name, "index": index, "embodiment": ep.embodiment,
-                "task_id": int(ep.task_id), "task_name": ep.task_name,
-                "setting": int(ep.setting), "n_frames": int(ep.points.shape[0]),
-                "n_points": int(ep.points.shape[1]), "n_tracks": int(ep.tracks.shape[0]),
-                "split": ep.split, "fps": float(ep.fps), "success": bool(ep.success),
-                "action_dim": 0 if ep.action is None else int(ep.action.shape[1]),
-                "has_proprio": ep.proprio is not None, "extras": sorted(ep.extras),
-                "derived": {},
-            })
-            self._files.write_index(entries)
-        return name
+            for work, ep in staged:
+                index = len(entries)
+                name = f"ep_{index:06d}"
+                dest = self._files.episodes / name
+                if dest.exists():  # left by a writer killed between rename and index update
+                    shutil.rmtree(dest)
+                os.rename(work, dest)
+                entries.append({
+                    "name": name, "index": index, "embodiment": ep.embodiment,
+                    "task_id": int(ep.task_id), "task_name": ep.task_name,
+                    "setting": int(ep.setting), "n_frames": int(ep.points.shape[0]),
+                    "n_points": int(ep.points.shape[1]), "n_tracks": int(ep.tracks.shape[0]),
+                    "split": ep.split, "fps": float(ep.fps), "success": bool(ep.success),
+                    "action_dim": 0 if ep.action is None else int(ep.action.shape[1]),
+                    "has_proprio": ep.proprio is not None, "extras": sorted(ep.extras),
+                    "derived": {},
+                })
+                names.append(name)
+            if names:
+                self._files.write_index(entries)
+        return names
 
 
 # ----------------------------------------------------------------------------- reader
