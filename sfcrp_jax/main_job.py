@@ -73,20 +73,25 @@ def _stage_demos(cfg: Config, run_dir: Path) -> Path:
     if done.exists():
         _log(f"demos: {out} complete, skipping")
         return out
+    from sfcrp_jax.sim.demos import generate, job_fingerprint, jobs_from_config
+
+    jobs = jobs_from_config(cfg)
     if out.exists():
         try:
-            DatasetReader(out)
+            reader = DatasetReader(out)
         except StoreError:
             raise SystemExit(f"sfcrp main: {out} exists but is not a dataset store; remove it")
-        # An interrupted generation leaves only complete episodes (atomic appends); start the
-        # stage again in a fresh store rather than guessing which jobs finished.
-        _log(f"demos: {out} is incomplete, regenerating")
-        import shutil
-
-        shutil.rmtree(out)
-    from sfcrp_jax.sim.demos import generate, jobs_from_config
-
-    stats = generate(cfg, jobs_from_config(cfg), str(out), progress=cfg.main.progress)
+        # an interrupted generation left complete episodes only (atomic appends); each job
+        # writes just the ones it is missing (sim.demos: jobs continue where they stopped)
+        tags = {int(job_fingerprint(cfg, j)[0]) for j in jobs}
+        other = [e.name for e in reader.episodes if "demo_job" not in e.extras
+                 or int(reader.read(e, "extras/demo_job")[0]) not in tags]
+        if other:
+            raise SystemExit(f"sfcrp main: {out} holds {len(other)} episodes of other "
+                             "demonstration jobs (a changed sim config?); remove it or use "
+                             "another run directory")
+        _log(f"demos: {out} is incomplete, continuing")
+    stats = generate(cfg, jobs, str(out), progress=cfg.main.progress)
     if not all(s["complete"] for s in stats):
         raise SystemExit(f"sfcrp main: demonstration generation incomplete: {stats}")
     tmp = done.with_suffix(".tmp")

@@ -8,12 +8,20 @@ rendered by the ray camera frame by frame, turned into fixed-size clouds, given 
 tracks, and appended to the store. Failed rollouts are retried with new keys, at most
 ``episodes * max_attempts`` rollouts per setting.
 
+A job is deterministic (its keys derive from ``sim.seed``), and every episode it writes carries
+``extras["demo_job"]``, the job's fingerprint (``job_fingerprint``). Run again over the same
+store, as after an interruption, a job counts the episodes it already wrote and writes only the
+missing ones: it replays its rollouts (no rendering) and skips the successes already stored, so
+the store ends as an uninterrupted run would have left it, with no duplicates; a finished job
+does nothing.
+
     sfcrp gen-demos OUT --task pick_bowl --settings 0-3 --embodiment robot --episodes 10
     sfcrp gen-demos OUT --preset gen_r10h30          # the paper's R10+H30 set, every task
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import sys
@@ -24,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from sfcrp_jax.config import Config, ConfigError, load_config
+from sfcrp_jax.config import Config, ConfigError, load_config, to_dict
 from sfcrp_jax.sim import camera, cloud, tracks
 from sfcrp_jax.sim.embodiments import EMBODIMENTS
 from sfcrp_jax.sim.env import Env, Frame
@@ -226,10 +234,38 @@ class JobProgress:
         }
 
 
+def job_fingerprint(cfg: Config, job: DemoJob) -> np.ndarray:
+    """(1,) int64 id of what ``job`` writes under ``cfg``: the job, the simulation section and
+    the cloud size (everything its episodes depend on); stored as ``extras["demo_job"]``."""
+    text = json.dumps({"job": dataclasses.asdict(job), "sim": to_dict(cfg.sim),
+                       "n_points": cfg.data.n_points}, sort_keys=True)
+    digest = hashlib.blake2b(text.encode(), digest_size=8).digest()
+    return np.frombuffer(digest, np.int64).copy()
+
+
+def stored_counts(path, job: DemoJob, tag: np.ndarray) -> Dict[int, int]:
+    """Episodes per setting that earlier runs of the job ``tag`` identifies wrote to the store
+    at ``path``."""
+    from sfcrp_jax.data.store import DatasetReader
+
+    reader = DatasetReader(path)
+    counts: Dict[int, int] = {}
+    for e in reader.episodes:
+        if (e.task_name, e.embodiment) != (job.task, job.embodiment) or \
+                "demo_job" not in e.extras or e.setting not in job.settings:
+            continue
+        if np.array_equal(reader.read(e, "extras/demo_job"), tag):
+            counts[e.setting] = counts.get(e.setting, 0) + 1
+    return counts
+
+
 def keep_successes(gen: DemoGenerator, writer, progress: JobProgress, keys: jax.Array,
-                   settings: Sequence[int], frames: Frame, plans, bar=None) -> int:
+                   settings: Sequence[int], frames: Frame, plans, bar=None,
+                   skip: Dict[int, int] | None = None, tag: np.ndarray | None = None) -> int:
     """Count a batch of rollouts into ``progress`` and append the successful episodes a setting
-    still needs to ``writer`` (cut to their demo length). Returns the number written."""
+    still needs to ``writer`` (cut to their demo length). ``skip``: per setting, successes
+    already stored by an earlier run of the job (counted, not written; decremented); ``tag``:
+    the job's ``extras["demo_job"]``. Returns the number written."""
     lengths = gen.demo_length(jax.device_get(plans.duration))
     ok = np.asarray(frames.success)[np.arange(len(settings)), lengths - 1]
     written = 0
@@ -237,12 +273,18 @@ def keep_successes(gen: DemoGenerator, writer, progress: JobProgress, keys: jax.
         progress.tries[s] += 1
         progress.wins[s] += int(ok[i])
         if ok[i] and progress.need[s] > 0:
-            ep = jax.tree.map(lambda x: x[i, : lengths[i]], frames)
-            writer.append(gen.episode(jax.random.fold_in(keys[i], 1), ep, s))
             progress.need[s] -= 1
-            written += 1
             if bar is not None:
                 bar.update(1)
+            if skip and skip.get(s, 0) > 0:
+                skip[s] -= 1
+                continue
+            ep = gen.episode(jax.random.fold_in(keys[i], 1),
+                             jax.tree.map(lambda x: x[i, : lengths[i]], frames), s)
+            if tag is not None:
+                ep.extras = {**ep.extras, "demo_job": tag}
+            writer.append(ep)
+            written += 1
     return written
 
 
@@ -250,20 +292,31 @@ def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True,
             env: Env | None = None) -> Dict:
     """Generate ``job`` into ``writer`` (a ``DatasetWriter``); returns per-setting statistics.
 
-    env: reuse this Env (and its compiled rollouts) instead of building one.
+    Episodes an earlier run of the same job wrote to the store are not written again (module
+    doc). env: reuse this Env (and its compiled rollouts) instead of building one.
     """
-    gen = DemoGenerator(cfg, job.task, job.embodiment, env=env)
+    tag = job_fingerprint(cfg, job)
+    stored = stored_counts(writer.root, job, tag)
     state = JobProgress.start(job, cfg.sim.max_attempts)
+    name = f"gen-demos {job.task}/{job.embodiment}"
+    if stored:
+        n = sum(stored.values())
+        print(f"{name}: {n} of {job.episodes} episodes already in {writer.root} (an earlier "
+              f"run of this job); {'nothing to do' if n >= job.episodes else 'continuing'}",
+              file=sys.stderr, flush=True)
+    if all(stored.get(s, 0) >= c for s, c in zip(job.settings, job.counts)):
+        state.need = {s: 0 for s in state.need}
+        return dict(state.summary(job), already_stored=True)
+    gen = DemoGenerator(cfg, job.task, job.embodiment, env=env)
     batch = max(1, min(cfg.sim.batch_size, job.episodes))
     base, counter = _job_key(cfg, job), 0
-    bar = tqdm(total=job.episodes, desc=f"gen-demos {job.task}/{job.embodiment}",
-               disable=not progress, file=sys.stderr)
+    bar = tqdm(total=job.episodes, desc=name, disable=not progress, file=sys.stderr)
     while rounds := state.next_round(batch):
         for chunk in rounds:
             keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(counter, counter + batch))
             counter += batch
             _, frames, plans = gen.rollouts(keys, jnp.asarray(chunk, jnp.int32))
-            keep_successes(gen, writer, state, keys, chunk, frames, plans, bar)
+            keep_successes(gen, writer, state, keys, chunk, frames, plans, bar, stored, tag)
     bar.close()
     return state.summary(job)
 

@@ -1,0 +1,110 @@
+"""gen-demos continues an interrupted job: only the missing episodes, no duplicates. A fake
+generator (deterministic successes and episodes from the rollout keys) stands in for MJX, so
+only the job bookkeeping runs."""
+from typing import NamedTuple
+from types import SimpleNamespace
+
+import jax
+import numpy as np
+import pytest
+
+from sfcrp_jax.config import load_config
+from sfcrp_jax.data import store as store_mod
+from sfcrp_jax.data.store import DatasetReader
+from sfcrp_jax.data.synthetic import synthetic_episode
+from sfcrp_jax.sim import demos
+
+
+class Frames(NamedTuple):
+    success: np.ndarray  # (B, T)
+    seed: np.ndarray  # (B, T)
+
+
+class FakeGenerator:
+    def __init__(self, cfg, task, embodiment, env=None):
+        self.embodiment = embodiment
+
+    def rollouts(self, keys, settings):
+        bits = np.asarray(jax.random.key_data(keys) if jax.dtypes.issubdtype(
+            keys.dtype, jax.dtypes.prng_key) else keys)[:, -1].astype(np.int64)
+        ok = bits % 3 != 0  # about a third fail
+        return None, Frames(np.repeat(ok[:, None], 4, 1), np.repeat(bits[:, None], 4, 1)), \
+            SimpleNamespace(duration=np.zeros(len(bits)))
+
+    def demo_length(self, duration):
+        return np.full(np.shape(duration), 4)
+
+    def episode(self, key, frames, setting):
+        rng = np.random.default_rng(int(frames.seed[0]))
+        return synthetic_episode(rng, 4, 8, 4, self.embodiment, setting=int(setting))
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    monkeypatch.setattr(demos, "DemoGenerator", FakeGenerator)
+
+
+CFG = load_config(None, ["sim.batch_size=3"])
+JOBS = [demos.make_job("pick_bowl", "robot", "0-1", 4), demos.make_job("pick_bowl", "human",
+                                                                     "0", 3)]
+
+
+def _points(path):
+    r = DatasetReader(path)
+    return [(e.embodiment, e.setting, r.read(e, "points").tobytes()) for e in r.episodes]
+
+
+def test_rerun_after_interruption_writes_only_the_missing_episodes(fake, tmp_path, monkeypatch):
+    straight = demos.generate(CFG, JOBS, str(tmp_path / "a"), progress=False)
+    assert all(s["complete"] for s in straight)
+    want = _points(tmp_path / "a")
+    assert len(want) == 11 and len(set(w[2] for w in want)) == 11
+
+    real, seen = store_mod.DatasetWriter.append, []
+
+    def killed_after_5(self, ep):
+        if len(seen) == 5:
+            raise KeyboardInterrupt
+        seen.append(1)
+        return real(self, ep)
+
+    monkeypatch.setattr(store_mod.DatasetWriter, "append", killed_after_5)
+    with pytest.raises(KeyboardInterrupt):
+        demos.generate(CFG, JOBS, str(tmp_path / "b"), progress=False)
+    monkeypatch.setattr(store_mod.DatasetWriter, "append", real)
+    assert len(DatasetReader(tmp_path / "b")) == 5
+    again = demos.generate(CFG, JOBS, str(tmp_path / "b"), progress=False)
+    assert _points(tmp_path / "b") == want  # as if never interrupted: no duplicates
+    assert [s["settings"] for s in again] == [s["settings"] for s in straight]
+    done = demos.generate(CFG, JOBS, str(tmp_path / "b"), progress=False)  # nothing left to do
+    assert all(s["complete"] and s["already_stored"] for s in done)
+    assert _points(tmp_path / "b") == want
+    # another job (here: another seed) is not mistaken for this one
+    other = load_config(None, ["sim.batch_size=3", "sim.seed=1"])
+    demos.generate(other, JOBS[:1], str(tmp_path / "b"), progress=False)
+    assert len(DatasetReader(tmp_path / "b")) == 11 + 8
+
+
+def test_main_demos_stage_continues_and_refuses_other_jobs(fake, tmp_path, monkeypatch):
+    from sfcrp_jax.main_job import _stage_demos
+
+    cfg = load_config(None, ["sim.batch_size=3", "sim.demo_jobs=[pick_bowl:robot:0-1:4]"])
+    demos.generate(cfg, demos.jobs_from_config(cfg)[:1], str(tmp_path / "a"), progress=False)
+    real, seen = store_mod.DatasetWriter.append, []
+
+    def killed_after_3(self, ep):
+        if len(seen) == 3:
+            raise KeyboardInterrupt
+        seen.append(1)
+        return real(self, ep)
+
+    monkeypatch.setattr(store_mod.DatasetWriter, "append", killed_after_3)
+    with pytest.raises(KeyboardInterrupt):
+        _stage_demos(cfg, tmp_path / "run")
+    monkeypatch.setattr(store_mod.DatasetWriter, "append", real)
+    assert _points(_stage_demos(cfg, tmp_path / "run")) == _points(tmp_path / "a")
+    assert (tmp_path / "run" / "demos.done.json").exists()
+    with store_mod.DatasetWriter(tmp_path / "run2" / "demos") as w:
+        w.append(synthetic_episode(np.random.default_rng(0), 4, 8, 4))
+    with pytest.raises(SystemExit, match="1 episodes of other demonstration jobs"):
+        _stage_demos(cfg, tmp_path / "run2")
