@@ -105,3 +105,12 @@ def test_mjx_import_notice_stays_off_stdout():
     child = _cli("gen-demos", "--help", env={**os.environ, "PYTHONPATH": os.getcwd()})
     out, _ = child.communicate()
     assert child.returncode == 0 and out.startswith("usage: sfcrp gen-demos"), out[:200]
+
+
+def test_train_policy_on_a_store_without_robot_episodes_fails_in_one_line(tmp_path, capsys):
+    with DatasetWriter(tmp_path / "human") as w:
+        w.append(synthetic_episode(np.random.default_rng(0), 12, 64, 32, embodiment="human"))
+    argv = ["train-policy", "policy_tiny", f"data.path={tmp_path / 'human'}",
+            "fcrp.use_predicted_flow=false", "--workdir", str(tmp_path / "run")]
+    assert main(argv) == 2
+    _one_line(capsys, "sfcrp train-policy: config error: ", "give no samples")

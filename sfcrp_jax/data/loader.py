@@ -30,7 +30,7 @@ from typing import Optional, Sequence
 import grain
 import numpy as np
 
-from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
+from sfcrp_jax.config import ConfigError, DataConfig, FCrPConfig, QueryConfig
 from sfcrp_jax.data.episode_cache import EpisodeTables
 from sfcrp_jax.data.frame_table import (FrameLayout, FrameTable, plan_frame_table,
                                         read_frame_table)
@@ -143,13 +143,13 @@ def _pipeline(rows: np.ndarray, transform, cfg: DataConfig, *, what: str, frame_
               shard: Optional[tuple[int, int]], shuffle: bool,
               num_epochs: Optional[int]) -> grain.IterDataset:
     if len(rows) == 0:
-        raise ValueError(f"{what}: the selected episodes give no samples (check data.tasks, "
-                         "data.embodiments and the episode limits)")
+        raise ConfigError(f"{what}: the selected episodes give no samples (check data.path, "
+                          "data.tasks, data.embodiments and the episode limits)")
     index, count = shard if shard is not None else process_shard()
     batch = cfg.batch_size if batch_size is None else batch_size
     if batch % count:
-        raise ValueError(f"{what}: global batch size {batch} is not divisible by the "
-                         f"{count} processes")
+        raise ConfigError(f"{what}: global batch size {batch} is not divisible by the "
+                          f"{count} processes")
     seed = cfg.seed if seed is None else seed
     workers = cfg.num_workers if num_workers is None else num_workers
     ds = grain.MapDataset.source(rows)

@@ -41,7 +41,7 @@ from typing import Optional
 
 import numpy as np
 
-from sfcrp_jax.config import DataConfig, FCrPConfig, QueryConfig
+from sfcrp_jax.config import ConfigError, DataConfig, FCrPConfig, QueryConfig
 from sfcrp_jax.data.episode_cache import EpisodeTable, EpisodeTables
 from sfcrp_jax.data.errors import StoreError
 from sfcrp_jax.data.frame_table import FrameLayout
@@ -246,7 +246,7 @@ def window_samples(reader: DatasetReader, episodes: list[EpisodeInfo], cfg: Data
         pick = frames[np.linspace(0, len(frames) - 1, per_episode).round().astype(int)]
         out += [window_sample(reader, e, int(f), rng, cfg, n_tracks, tables) for f in pick]
     if not out:
-        raise ValueError("window_samples: the episodes give no flow-state frames")
+        raise ConfigError("window_samples: the episodes give no flow-state frames")
     return {k: np.stack([o[k] for o in out]) for k in out[0]}
 
 
