@@ -202,7 +202,8 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_previous_step(setup, tmp_pa
     # checkpoints 3 and 6 exist; 6 gets damaged
     _corrupt(tmp_path / "b" / "checkpoints" / "6")
     resumed = run(setup, tmp_path / "b", grain_batches(samples, 4, seed=3), resume=True)
-    assert "checkpoint of step 6 is unreadable" in capfd.readouterr().err
+    err = capfd.readouterr().err
+    assert "checkpoint of step 6 in" in err and "is unreadable" in err and "moved to" in err
     for a, b in zip(leaves(straight), leaves(resumed)):
         np.testing.assert_array_equal(a, b)
     assert [p.name.split(".")[0] for p in (tmp_path / "b" / "checkpoints.corrupt").iterdir()] \

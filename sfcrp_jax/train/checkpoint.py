@@ -4,9 +4,10 @@ Saves are asynchronous and atomic (orbax writes a temporary directory and rename
 complete), the last ``keep`` are kept. The data-iterator state (grain's ``get_state()``) is
 stored next to the arrays with ``JsonSave`` so ``--resume`` continues the exact data order.
 
-A checkpoint that cannot be read back (damaged files) is moved aside to
-``checkpoints.corrupt/STEP`` and the previous step is restored instead, with a one-line notice
-on stderr; ``CheckpointError`` when no step can be read.
+A latest checkpoint that cannot be read back (damaged files) is skipped for the previous step,
+with a one-line notice on stderr (a resumed training run also moves it aside, to
+``checkpoints.corrupt/``, so the step can be saved again); ``CheckpointError`` when no step can
+be read.
 """
 from __future__ import annotations
 
@@ -70,10 +71,11 @@ class Checkpointer:
     def all_steps(self) -> list[int]:
         return list(self._mngr.all_steps())
 
-    def restore(self, template, step: Optional[int] = None):
+    def restore(self, template, step: Optional[int] = None, move_aside: bool = False):
         """(state, data_state) of ``step`` (default: the latest readable one), arrays placed
-        like ``template``. Without ``step``, unreadable checkpoints are moved aside and the
-        next older one is tried; raises CheckpointError when none is left."""
+        like ``template``. Without ``step``, an unreadable checkpoint is skipped for the next
+        older one (and moved out of the directory when ``move_aside``); raises
+        CheckpointError when none is left."""
         if step is not None:
             if step not in self.all_steps():
                 raise CheckpointError(f"{self.directory}: no checkpoint of step {step} (steps: "
@@ -90,11 +92,12 @@ class Checkpointer:
             try:
                 return self._restore(template, s)
             except Exception as e:  # orbax / tensorstore raise many types for damaged files
-                aside = self._move_aside(s)
-                print(f"sfcrp: checkpoint of step {s} is unreadable ({_reason(e)}); moved to "
-                      f"{aside}, trying the previous one", file=sys.stderr, flush=True)
-        raise CheckpointError(f"{self.directory}: no readable checkpoint (every step was "
-                              f"damaged; moved to {self.directory.parent / 'checkpoints.corrupt'})")
+                where = f"moved to {self._move_aside(s)}, " if move_aside else ""
+                print(f"sfcrp: checkpoint of step {s} in {self.directory} is unreadable "
+                      f"({_reason(e)}); {where}trying the previous one", file=sys.stderr,
+                      flush=True)
+        raise CheckpointError(f"{self.directory}: no readable checkpoint (steps "
+                              f"{', '.join(map(str, sorted(steps)))} are all damaged)")
 
     def _restore(self, template, step: int):
         out = self._mngr.restore(step, args=ocp.args.Composite(

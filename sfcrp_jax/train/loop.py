@@ -77,7 +77,7 @@ def run_training(*, cfg: TrainConfig, workdir: str | Path, state: TrainState, st
     state = replicate(state, mesh)
     if resume and ckpt.latest_step() is not None:
         try:
-            state, data_state = ckpt.restore(state)
+            state, data_state = ckpt.restore(state, move_aside=True)
         except BaseException:
             ckpt.close()
             raise
