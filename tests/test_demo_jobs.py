@@ -108,3 +108,14 @@ def test_main_demos_stage_continues_and_refuses_other_jobs(fake, tmp_path, monke
         w.append(synthetic_episode(np.random.default_rng(0), 4, 8, 4))
     with pytest.raises(SystemExit, match="1 episodes of other demonstration jobs"):
         _stage_demos(cfg, tmp_path / "run2")
+
+
+def test_fingerprint_names_what_the_episodes_depend_on():
+    job = JOBS[0]
+    fp = demos.job_fingerprint(CFG, job)
+    more_jobs = load_config(None, ["sim.batch_size=3", "sim.demo_jobs=[pick_bowl:human:0:1]"])
+    assert np.array_equal(demos.job_fingerprint(more_jobs, job), fp)  # the job list: no
+    for change in ("sim.seed=1", "sim.n_tracks=7", "data.n_points=99", "sim.camera.width=9"):
+        assert not np.array_equal(demos.job_fingerprint(
+            load_config(None, ["sim.batch_size=3", change]), job), fp), change
+    assert not np.array_equal(demos.job_fingerprint(CFG, JOBS[1]), fp)

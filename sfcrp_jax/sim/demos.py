@@ -234,10 +234,15 @@ class JobProgress:
         }
 
 
+_JOB_FIELDS = ("task", "settings", "embodiment", "episodes", "demo_jobs")
+
+
 def job_fingerprint(cfg: Config, job: DemoJob) -> np.ndarray:
-    """(1,) int64 id of what ``job`` writes under ``cfg``: the job, the simulation section and
-    the cloud size (everything its episodes depend on); stored as ``extras["demo_job"]``."""
-    text = json.dumps({"job": dataclasses.asdict(job), "sim": to_dict(cfg.sim),
+    """(1,) int64 id of what ``job`` writes under ``cfg``: the job, the simulation section (but
+    the fields that only choose jobs) and the cloud size, everything its episodes depend on;
+    stored as ``extras["demo_job"]``."""
+    sim = {k: v for k, v in to_dict(cfg.sim).items() if k not in _JOB_FIELDS}
+    text = json.dumps({"job": dataclasses.asdict(job), "sim": sim,
                        "n_points": cfg.data.n_points}, sort_keys=True)
     digest = hashlib.blake2b(text.encode(), digest_size=8).digest()
     return np.frombuffer(digest, np.int64).copy()
