@@ -459,9 +459,10 @@ class DatasetReader:
             out.append(e)
         return out
 
-    def missing_episodes(self) -> list[str]:
-        """Names of listed episodes whose directory is gone (deleted by hand, a bad copy)."""
-        return [e.name for e in self.episodes
+    def missing_episodes(self, episodes: Optional[Iterable[EpisodeInfo]] = None) -> list[str]:
+        """Names of listed episodes (default all) whose directory is gone (deleted by hand, a
+        bad copy)."""
+        return [e.name for e in (self.episodes if episodes is None else episodes)
                 if not (self._files.episodes / e.name / "zarr.json").is_file()]
 
     def disk_bytes(self) -> int:

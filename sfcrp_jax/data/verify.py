@@ -30,7 +30,7 @@ def _reason(e: BaseException) -> str:
 
 def verify_episode(reader: DatasetReader, info: EpisodeInfo) -> list[str]:
     """Problems of one stored episode (empty when it reads back whole and valid)."""
-    if info.name in reader.missing_episodes():
+    if reader.missing_episodes([info]):
         return ["episode directory is missing"]
     problems = []
     try:
