@@ -18,8 +18,7 @@ OVERRIDES = [
 
 
 def _summary(stdout: str) -> dict:
-    # mujoco.mjx prints "Failed to import warp" to stdout when imported; the summary follows
-    return json.loads(stdout[stdout.index("{\n"):])
+    return json.loads(stdout)  # stdout is the summary alone (mjx's import notices: stderr)
 
 
 def _main(run_dir):
