@@ -25,10 +25,10 @@ from sfcrp_jax import flow
 from sfcrp_jax.config import Config, ConfigError, SFCrConfig
 from sfcrp_jax.nn.sfcr import GroupIndices, group_indices, init_sfcr, sfcr_offsets
 from sfcrp_jax.train import sharding
-from sfcrp_jax.train.checkpoint import Checkpointer
 from sfcrp_jax.train.device_frames import DeviceFrames, jit_train_step, put_frames
-from sfcrp_jax.train.loop import NonFiniteLossError, run_training
+from sfcrp_jax.train.loop import run_training
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
+from sfcrp_jax.train.run_dir import check_run_dir
 from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
 
 TRAIN_KEYS = ("points", "points_mask", "query_points", "query_mask", "targets", "target_mask",
@@ -324,7 +324,8 @@ def grain_batches(samples: list[dict], batch_size: int, seed: int) -> Iterator:
 # ----------------------------------------------------------------------------- run + CLI
 def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = None,
                workdir: Optional[str] = None, resume: bool = False, mesh=None,
-               frame_table=None, task_names: Optional[dict] = None) -> TrainState:
+               frame_table=None, task_names: Optional[dict] = None,
+               allow_config_change: bool = False) -> TrainState:
     """Train SFCr on ``batches`` (host-local numpy batches of ``data.batch_size / processes``);
     ``frame_table``: the ``data.frame_table.FrameTable`` of a loader built with its layout;
     ``task_names``: task id -> name, for the per-setting evaluation metrics."""
@@ -333,11 +334,7 @@ def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = No
     sharding.check_batch_size(cfg.data.batch_size, mesh)
     workdir = Path(workdir or cfg.flow_train.workdir)
     # fail before compiling anything when the run directory is taken
-    ckpt = Checkpointer(workdir / "checkpoints", cfg.flow_train.keep_checkpoints)
-    try:
-        ckpt.check_fresh(resume)
-    finally:
-        ckpt.close()
+    check_run_dir(workdir, cfg, "flow_train", resume, allow_config_change, "sfcrp train-flow")
     frames = put_frames(frame_table, mesh) if frame_table is not None else None
     if frames is not None and cfg.sfcr.precompute_groups:
         frames = frames._replace(groups=frame_groups(frames, cfg.sfcr))
@@ -346,7 +343,8 @@ def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = No
                if eval_samples is not None else None)
     return run_training(cfg=cfg.flow_train, workdir=workdir, state=state, step_fn=step,
                         batches=batches, mesh=mesh, resume=resume, eval_fn=eval_fn, config=cfg,
-                        desc="train-flow")
+                        desc="train-flow", section="flow_train",
+                        allow_config_change=allow_config_change)
 
 
 def dataset_inputs(cfg: Config):
@@ -383,6 +381,9 @@ def _run(args) -> int:
     cfg = load_config(args.preset, args.overrides)
     if args.workdir:
         cfg = replace(cfg, **{"flow_train.workdir": args.workdir})
+    # before reading any data: refuse a taken run directory or a breaking config change
+    check_run_dir(cfg.flow_train.workdir, cfg, "flow_train", args.resume,
+                  args.allow_config_change, "sfcrp train-flow")
     local_batch = cfg.data.batch_size // jax.process_count()
     if args.synthetic:
         scenes = synthetic_flow_scenes(args.synthetic, cfg.data.n_points, cfg.data.horizon,
@@ -398,14 +399,9 @@ def _run(args) -> int:
 
         batches, held, table = dataset_inputs(cfg)
         names = {e.task_id: e.task_name for e in DatasetReader(cfg.data.path).episodes}
-    try:
-        train_flow(cfg, batches, held, resume=args.resume, frame_table=table, task_names=names)
-    except NonFiniteLossError as e:
-        print(f"sfcrp train-flow: {e}", file=sys.stderr)
-        return 3
-    except FileExistsError as e:
-        print(f"sfcrp train-flow: {e}", file=sys.stderr)
-        return 1
+    # NonFiniteLossError (exit 3), FileExistsError, StoreError, ... : one line from sfcrp_jax.cli
+    train_flow(cfg, batches, held, resume=args.resume, frame_table=table, task_names=names,
+               allow_config_change=args.allow_config_change)
     return 0
 
 
