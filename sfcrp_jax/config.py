@@ -575,7 +575,8 @@ _RANGES: dict[str, dict[str, str]] = {
         "n_groups": ">=1", "group_size": ">=1", "pointnet_dims": ">=1", "in_channels": ">=1",
         "d_model": ">=1", "n_heads": ">=1", "n_layers": ">=1", "mlp_ratio": ">=1",
         "horizon": ">=1", "n_tasks": ">=1", "group_drop_p": "[0,1]",
-        "robot_group_fraction": "[0,1]", "attention_impl": "flax|xla|cudnn"},
+        "robot_group_fraction": "[0,1]", "attention_impl": "flax|xla|cudnn",
+        "pos_freqs": ">=0", "pos_max_wavelength": ">0", "offset_scale": ">0", "loss": "l1|l2"},
     "QueryConfig": {"box_half_extent": ">0", "grid_voxel": ">0", "max_queries": ">=1"},
     "FCrPConfig": {
         "crop_half_extent": ">0", "n_crop_points": ">=1", "horizon": ">=1", "n_action": ">=1",
