@@ -28,8 +28,8 @@ print("missing on this machine (add wheels to .whl/):", " ".join(missing) if mis
 PY
 # Compiled executables persist across the runs of one call: "pre NAME SECONDS CMD..." starts
 # CMD in the background (no GPU memory preallocated) to fill the cache, "wait" waits for every
-# pre, and a later "run" of the same configs then skips their compiles (the persistent UNet's
-# Triton kernel takes ~2 min to compile): several configs compile at once on the 16 cores.
+# pre, and a later "run" of the same configs then skips their compiles (an exhaustive GEMM
+# search takes minutes to compile): several configs compile at once on the 16 cores.
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 pre() { name=$1; lim=$2; shift 2; echo "== pre $name"; XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $lim "$@" > $OUT/$name.pre.jsonl 2> $OUT/$name.pre.err & }
 run() { name=$1; lim=$2; shift 2; echo "== $name"; timeout $lim "$@" > $OUT/$name.jsonl 2> $OUT/$name.err; echo "rc=$?"; cat $OUT/$name.jsonl; tail -3 $OUT/$name.err; }

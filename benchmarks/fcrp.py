@@ -19,16 +19,13 @@ UNet's convolutions: lax conv, im2col + matmul or shifted per-tap products,
 FCrPConfig.conv_impl), --film pre inline (FiLM projections of all DDIM steps before the loop
 or inside each step, FCrPConfig.film_precompute),
 --norm xla pallas (GroupNorm-Mish-FiLM/residual by XLA or one Pallas kernel, .norm_impl),
---unet module packed stream (the sampler's UNet: the flax module, the packed inference path
-with one GEMM + one fused epilogue per conv block, or the weight-streaming path with one
-kernel per conv, nn/unet1d_stream.py; .unet_infer; act only: packed/stream rows run no train),
+--unet module packed (the sampler's UNet: the flax module or the packed inference path
+with one GEMM + one fused epilogue per conv block; .unet_infer; act only: packed rows run no
+train),
 --split-k 1 2 and --epilogue-warps 4 8 (the packed UNet's K split of its widest batch-1
 convs, partials added by the epilogues, and the epilogues' Triton warps; .packed_split_k,
-.epilogue_warps: packed rows repeat per combination),
---stream-programs 256 1024, --stream-cols 32 64, --stream-stages 2 3 (the stream UNet's
-tiling, FCrPConfig.stream_programs / stream_cols / stream_stages: its rows repeat per
-combination), --unroll 1 10 (lax.scan unroll of the sampler) and --cmdbuf xla off
-all (XLA command buffers, i.e. CUDA graphs, as jit compiler_options: XLA's default set,
+.epilogue_warps: packed rows repeat per combination), --unroll 1 10 (lax.scan unroll of the
+sampler) and --cmdbuf xla off all (XLA command buffers, i.e. CUDA graphs, as jit compiler_options: XLA's default set,
 none, or everything including the DDIM while loop); unroll and cmdbuf are act-only (train
 rows carry null). bf16 act rows use params cast to bf16 once before timing (params_dtype
 "bf16"; --no-precast: cast inside every call).
@@ -65,7 +62,7 @@ from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
 from sfcrp_jax.nn.fcrp import UNET_INFERS, FCrPNet
 from sfcrp_jax.nn.fused_norm import NORM_IMPLS
-from sfcrp_jax.policy import (COMMAND_BUFFERS, GEMM_SEARCHES, STREAMED, act_compiler_options,
+from sfcrp_jax.policy import (COMMAND_BUFFERS, GEMM_SEARCHES, act_compiler_options,
                               init_params, make_act_fn, make_loss_fn, prepared_params)
 from sfcrp_jax.train.optim import make_optimizer
 from sfcrp_jax.train.state import create_train_state, make_train_step
@@ -199,16 +196,11 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
     act_batches = {b: raw_batch(b, cfg0, sizes, seed=b) for b in args.act_batches
                    if "act" in args.cases}
     first_out: dict = {}  # (dtype, unroll, batch) -> (variant, actions) of the first variant
-    # the stream UNet once per tiling (--stream-programs x -cols x -stages), others once
-    tilings = list(itertools.product(args.stream_programs, args.stream_cols, args.stream_stages,
-                                     [None], [None]))
-    per_sm = [t[:3] + pw for t in tilings
-              for pw in itertools.product(args.persist_per_sm, args.persist_warps)]
-    unets = [(ui, st, pg) for ui in args.unet for st in
-             (per_sm if ui == "persist" else tilings if ui in STREAMED else [None])
+    # the packed UNet once per (--split-k, --epilogue-warps), the module once
+    unets = [(ui, pg) for ui in args.unet
              for pg in (itertools.product(args.split_k, args.epilogue_warps)
                         if ui == "packed" else [None])]
-    for dt, conv, film, nimpl, (ui, st, pg) in itertools.product(
+    for dt, conv, film, nimpl, (ui, pg) in itertools.product(
             args.dtypes, args.conv, args.film, args.norm, unets):
         cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
                                   film_precompute=film == "pre", norm_impl=nimpl,
@@ -219,23 +211,10 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
         sp_packed = "" if pg is None else "".join(
             f"_{k}{v}" for k, v, d in zip("kw", pg, (cfg0.packed_split_k, cfg0.epilogue_warps))
             if v != d)
-        if st is not None:
-            cfg = dataclasses.replace(cfg, stream_programs=st[0], stream_cols=st[1],
-                                      stream_stages=st[2],
-                                      persist_per_sm=st[3] or cfg0.persist_per_sm,
-                                      persist_warps=st[4] or cfg0.persist_warps)
-        # variant tag: stream<programs>, + c<cols> s<stages> p<per SM> w<warps> where not the
-        # defaults
-        sp = None if st is None else f"{st[0]}" + "".join(
-            f"{k}{v}" for k, v, d in zip("cspw", st[1:], (
-                cfg0.stream_cols, cfg0.stream_stages, cfg0.persist_per_sm, cfg0.persist_warps))
-            if v is not None and v != d)
         model = FCrPNet(cfg)
         base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
                     norm=nimpl, unet=ui, **dict(zip(("packed_split_k", "epilogue_warps"),
-                                                      pg or (None, None))), **dict(zip(
-                        ("stream_programs", "stream_cols", "stream_stages", "persist_per_sm",
-                         "persist_warps"), st or (None,) * 5)),
+                                                      pg or (None, None))),
                     horizon=cfg.horizon,
                     obs_states=cfg.n_obs_states,
                     n_points=sizes["n_points"],
@@ -261,14 +240,14 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                            chunks_per_s=b / res["ms"] * 1e3)
                 # same params, batch and key: every variant must give the same actions (a
                 # picard solver with fewer sweeps than steps: close to them)
-                variant = (f"{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}_{si}_{cb}_{gs}_{pa}"
+                variant = (f"{conv}_{film}_{nimpl}_{ui}{sp_packed}_{si}_{cb}_{gs}_{pa}"
                            f"_{sv}")
                 ref = first_out.setdefault((dt, unroll, b), (variant, np.asarray(out)))
                 if ref[0] != variant:
                     row[f"max_abs_diff_vs_{ref[0]}_m"] = float(
                         np.abs(np.asarray(out) - ref[1]).max())
                 if args.trace and len(traced) < args.trace_configs and b == min(act_batches):
-                    tag = (f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}{sp or ''}{sp_packed}"
+                    tag = (f"{mode}_{dims}_{dt}_{conv}_{film}_{nimpl}_{ui}{sp_packed}"
                            f"_{si}_{cb}_{gs}_{pa}_{sv.replace('@', 't')}_u{unroll}_b{b}")
                     traced.append(tag)
                     try:  # a profiler failure (no CUPTI, ...) must not lose the row
@@ -390,7 +369,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--norm", nargs="+", default=[FCrPConfig().norm_impl], choices=NORM_IMPLS,
                    help="UNet GroupNorm-Mish epilogues (FCrPConfig.norm_impl)")
     p.add_argument("--unet", nargs="+", default=[FCrPConfig().unet_infer], choices=UNET_INFERS,
-                   help="the sampler's UNet: flax module, packed or streaming path (act only)")
+                   help="the sampler's UNet: flax module or packed path (act only)")
     p.add_argument("--split-k", type=int, nargs="+", default=[FCrPConfig().packed_split_k],
                    help="--unet packed: K split of the widest batch-1 convs "
                         "(FCrPConfig.packed_split_k)")
@@ -398,20 +377,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    default=[FCrPConfig().epilogue_warps],
                    help="--unet packed: Triton warps of the conv epilogues "
                         "(FCrPConfig.epilogue_warps)")
-    p.add_argument("--stream-programs", type=int, nargs="+",
-                   default=[FCrPConfig().stream_programs],
-                   help="--unet stream: ~programs per conv kernel (FCrPConfig.stream_programs)")
-    p.add_argument("--stream-cols", type=int, nargs="+", default=[FCrPConfig().stream_cols],
-                   help="--unet stream: output channels per program (FCrPConfig.stream_cols)")
-    p.add_argument("--stream-stages", type=int, nargs="+",
-                   default=[FCrPConfig().stream_stages],
-                   help="--unet stream: pipeline depth of the weight reads "
-                        "(FCrPConfig.stream_stages)")
-    p.add_argument("--persist-per-sm", type=int, nargs="+",
-                   default=[FCrPConfig().persist_per_sm],
-                   help="--unet persist: resident programs per SM (FCrPConfig.persist_per_sm)")
-    p.add_argument("--persist-warps", type=int, nargs="+", default=[FCrPConfig().persist_warps],
-                   help="--unet persist: warps per program (FCrPConfig.persist_warps)")
     p.add_argument("--gemm-search", nargs="+", default=[FCrPConfig().gemm_search],
                    choices=list(GEMM_SEARCHES),
                    help="XLA's Triton GEMM tiling search for the act function (FCrPConfig"

@@ -24,7 +24,7 @@ weight's rows, ``wg=M``; 128 with them splitting x's columns, ``wg=N``). W^T is 
 re-layout; x^T and the transpose back are two small XLA fusions that the UNet would fold into
 its epilogues (``top_kernel_us`` is the GEMM alone).
 
-Variants, one JSON row each per conv shape (``stream_conv.DP3_SHAPES``):
+Variants, one JSON row each per conv shape (``conv_shapes.DP3_SHAPES``):
   xla          the packed path's GEMM (XLA's autotuned Triton/cuBLAS GEMM, its own split-K);
   xla_split    XLA's GEMM on the split layout (s > 1) and the diagonal sum;
   mgpu         the Hopper matmul on the split layout (s >= 1) and, for s > 1, the sum, at
@@ -33,7 +33,7 @@ Variants, one JSON row each per conv shape (``stream_conv.DP3_SHAPES``):
   mgpu_t       the Hopper matmul on W^T x^T at each (wg, tile_k) and its deepest ring.
 ``us`` is per conv: the kernels' busy time in a ``jax.profiler`` trace of --iters calls over
 ``copies`` weight copies (> 4x the L2 cache, so each call reads HBM) / (iters x copies), as in
-``stream_conv.py``; ``top_kernel_us`` the same for its longest kernel alone (the GEMM without
+the other GEMM benchmarks; ``top_kernel_us`` the same for its longest kernel alone (the GEMM without
 the split's sum, which the UNet would fold into its epilogue); ``rel_err``: max error of copy
 0 against float32 numpy, relative to its largest value. On a machine without a GPU the trace
 has only host events and ``us`` means nothing; there only the XLA rows run.
@@ -58,7 +58,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import emit, traced  # noqa: E402
-from stream_conv import K, copies, select_shapes  # noqa: E402
+from conv_shapes import K, copies, select_shapes  # noqa: E402
 
 from sfcrp_jax.nn.fused_norm import sm_count  # noqa: E402
 from sfcrp_jax.nn.unet1d_packed import _gemm  # noqa: E402

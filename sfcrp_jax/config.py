@@ -175,16 +175,8 @@ class FCrPConfig:
     gemm_search: str = "default"
     # the UNet inside the sampler: "module" (the flax module, conv_impl / norm_impl) | "packed"
     # (nn/unet1d_packed.py: weights repacked once by policy.inference_params, one GEMM + one
-    # fused epilogue per conv block; norm_impl picks the epilogue) | "stream" (nn/unet1d_stream
-    # .py: weights tiled once, one weight-streaming Pallas kernel per conv, epilogue included
-    # with norm_impl=pallas; for small batches) | "persist" (nn/unet1d_persist.py: the stream
-    # convs in ONE persistent kernel per evaluation, a grid barrier between convs; batch 1;
-    # needs norm_impl=pallas; ~2 min to compile; slower than packed: H200, DP3 dims, bf16
-    # 4.80 vs 4.22 ms, fp32 7.15 vs 5.37). Training always uses the module; same params and
-    # actions either way. H100, DP3 dims, bf16: packed 3.9-4.6 vs
-    # 6.2 ms at batch 1, 20.7 vs 17.3 ms at 256; stream no faster than packed at batch 1
-    # (H200: 4.8 vs 3.9 ms; H100: 4.64 vs 4.56 at stream_cols=64, stream_stages=3)
-    # (benchmarks/README.md, "FCrP")
+    # fused epilogue per conv block; norm_impl picks the epilogue). Training always uses the
+    # module; same params and actions either way.
     unet_infer: str = "module"
     # unet_infer=packed: the K split of the widest convs' GEMMs (Cin >= 2048) at batch-1 sizes
     # (<= 64 rows), their partials added by the epilogue instead of XLA's own split-K
@@ -196,20 +188,6 @@ class FCrPConfig:
     # With split 2: 3.58-3.63 vs 3.87-3.91 ms per bf16 chunk, 5.39 vs 5.61 fp32 (one quiet
     # H100, DP3 dims; benchmarks/README.md, "Thirty-third session")
     epilogue_warps: int = 8
-    # unet_infer=stream/persist: ~programs per conv (nn/stream_conv.default_tiles: the Cin
-    # split; more programs keep more weight bytes in flight, more partials to add); tiling only
-    stream_programs: int = 256
-    # unet_infer=stream/persist: output channels per unit (a power of two >= 16; weights are
-    # tiled so when prepared) and the software-pipeline depth of its weight reads
-    stream_cols: int = 32
-    stream_stages: int = 2
-    # unet_infer=persist: resident programs per SM (the kernel's grid is this x the SM count;
-    # more than fit at once and every barrier times out: NaN actions, not a hang). H200 bf16:
-    # 2 per SM 4.80 ms, 1 per SM 6.83 (twice the weight reads in flight)
-    persist_per_sm: int = 2
-    # unet_infer=persist: warps per program (Triton's num_warps: 1, 2, 4, 8 or 16; 8 at one
-    # program per SM is no faster than 4: 6.90 vs 6.83 ms)
-    persist_warps: int = 4
 
 
 @dataclass(frozen=True)

@@ -21,8 +21,6 @@ from sfcrp_jax import diffusion, normalizer as nz
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig
 from sfcrp_jax.nn.fcrp import FCrPNet, denoiser_input, unet_from_config
 from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_films, pack_unet, packed_films
-from sfcrp_jax.nn.unet1d_persist import apply_persist
-from sfcrp_jax.nn.unet1d_stream import apply_stream, pack_stream
 from sfcrp_jax.packed_leaves import unpacked
 from sfcrp_jax.policy_obs import PolicyObs, absolute_actions, build_batch, relative_actions
 
@@ -67,25 +65,14 @@ def denoising_loss(params, model: FCrPNet, obs: PolicyObs, actions: jax.Array,
 
 # the inference UNets on repacked weights: FCrPConfig.unet_infer -> (pack, apply); the packed
 # weights live under "unet_<unet_infer>"
-REPACKED = {"packed": (pack_unet, apply_packed), "stream": (pack_stream, apply_stream),
-            "persist": (pack_stream, apply_persist)}
-STREAMED = ("stream", "persist")  # the weight-streaming UNets (FCrPConfig.stream_* tiling)
+REPACKED = {"packed": (pack_unet, apply_packed)}
 
 
 def repacked(cfg: FCrPConfig) -> tuple:
-    """(pack, apply) of ``cfg.unet_infer`` (a key of REPACKED) with the config's tiling
-    knobs bound: ``pack(unet_params, unet)``, ``apply(packed, unet, x, films, **kw)``."""
+    """(pack, apply) of ``cfg.unet_infer`` (a key of REPACKED) with the config's knobs
+    bound: ``pack(unet_params, unet)``, ``apply(packed, unet, x, films)``."""
     pack, apply = REPACKED[cfg.unet_infer]
-    if cfg.unet_infer in STREAMED:
-        pack = functools.partial(pack, cols=cfg.stream_cols)
-        apply = functools.partial(apply, programs=cfg.stream_programs,
-                                  stages=cfg.stream_stages)
-    if cfg.unet_infer == "persist":
-        apply = functools.partial(apply, per_sm=cfg.persist_per_sm, warps=cfg.persist_warps)
-    if cfg.unet_infer == "packed":
-        apply = functools.partial(apply, split_k=cfg.packed_split_k,
-                                  warps=cfg.epilogue_warps)
-    return pack, apply
+    return pack, functools.partial(apply, split_k=cfg.packed_split_k, warps=cfg.epilogue_warps)
 
 
 def inference_params(params, cfg: FCrPConfig):
@@ -94,9 +81,8 @@ def inference_params(params, cfg: FCrPConfig):
 
     - with ``cfg.bf16`` every floating leaf as bfloat16 (bfloat16 leaves pass through), so
       the act function reads 2-byte weights;
-    - with ``cfg.unet_infer = "packed"`` / ``"stream"`` / ``"persist"`` the UNet's conv
-      weights repacked for ``nn.unet1d_packed`` / ``nn.unet1d_stream`` (both streaming UNets)
-      under ``"unet_<unet_infer>"``, and the FiLM projections' Dense layers, every block's
+    - with ``cfg.unet_infer = "packed"`` the UNet's conv weights repacked for
+      ``nn.unet1d_packed`` under ``"unet_packed"``, and the FiLM projections' Dense layers, every block's
       side by side, under ``"unet_film"`` (``nn.unet1d_packed.pack_films``) in place of
       ``"unet"``. Params already repacked pass through.
     Without either, ``params`` unchanged. Params packed for calls (``packed_leaves``) are
@@ -136,8 +122,7 @@ def sample_actions(params, model: FCrPNet, obs: PolicyObs, key: jax.Array,
     before the sampling loop and scanned with it. With ``cfg.bf16`` float32 params are cast to
     bfloat16 once per call, not inside every denoising step (inference only; training keeps
     float32 master weights); params already cast by ``inference_params`` pass through. With
-    ``cfg.unet_infer = "packed"`` / ``"stream"`` / ``"persist"`` the UNet runs on repacked
-    weights (``nn.unet1d_packed`` / ``nn.unet1d_stream`` / ``nn.unet1d_persist``)."""
+    ``cfg.unet_infer = "packed"`` the UNet runs on repacked weights (``nn.unet1d_packed``)."""
     cfg = model.cfg
     params = inference_params(params, cfg)
     variables = {"params": params}

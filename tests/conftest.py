@@ -33,7 +33,6 @@ SLOW_FIRST = [
     "test_sim_cloth.py",
     "test_closed_loop_presets.py",
     "test_unet_packed.py",
-    "test_stream_conv.py",
     "test_sim_drawer.py",
     "test_policy_train.py",
     "test_closed_loop.py",

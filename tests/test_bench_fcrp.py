@@ -1,7 +1,7 @@
 """benchmarks/fcrp.py: the GPU commands written in benchmarks/README.md parse, as do those of
-benchmarks/persist_timeline.py and pdl_chain.py (a wrong flag there wastes a scarce GPU call),
-and a --small run gives error-free rows in which the packed sampler agrees with the flax module
-on the same params, batch and key; pdl_chain's chains match numpy and its Mosaic GPU kernels
+benchmarks/pdl_chain.py, skinny_gemm.py and call_overhead.py (a wrong flag there wastes a scarce
+GPU call), and a --small run gives error-free rows in which the packed sampler agrees with the
+flax module on the same params, batch and key; pdl_chain's chains match numpy and its Mosaic GPU kernels
 lower for CUDA, the PDL one with the grid-dependency instructions; skinny_gemm's split-K
 layout gives x @ W and its Hopper matmul lowers for CUDA."""
 import importlib.util
@@ -60,8 +60,7 @@ def _readme_commands(script: str = "fcrp") -> list[list[str]]:
 def test_readme_commands_parse():
     # (script, its parser, a flag its README commands must include: the device_run.sh specs
     # are read too)
-    for script, module, flag in (("fcrp", bench, "--persist-per-sm"),
-                                 ("persist_timeline", _load("persist_timeline"), "--prefetch"),
+    for script, module, flag in (("fcrp", bench, "--solvers"),
                                  ("pdl_chain", chain, "--channels"),
                                  ("skinny_gemm", skinny, "--shapes"),
                                  ("call_overhead", overhead, "--waits")):

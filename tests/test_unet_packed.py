@@ -191,20 +191,16 @@ def test_bf16_packed_is_as_accurate_as_the_bf16_module(norm_impl, split_k, monke
 
 
 def test_repacked_samplers_give_the_module_actions_and_pack_once():
-    """packed (FiLMs precomputed or not), stream (``nn/unet1d_stream``: the sampler vmaps its
-    fused kernels over the observations) and persist (``nn/unet1d_persist``: one kernel per
-    observation in turn) against the module."""
+    """packed (FiLMs precomputed or not) against the module."""
     model = FCrPNet(TINY)
     x, t = jnp.zeros((2, TINY.horizon, 4)), jnp.array([3, 70])
     params = random_params(model, x, t, _obs())
     dcfg = DiffusionConfig(num_inference_steps=3)
     sched, key = diffusion.schedule_from_config(dcfg), jax.random.key(4)
     acts = {}
-    runs = [("module", True), ("packed", True), ("packed", False), ("stream", True),
-            ("persist", True)]
+    runs = [("module", True), ("packed", True), ("packed", False)]
     for infer, pre in runs:
-        cfg = dataclasses.replace(TINY, unet_infer=infer, film_precompute=pre,
-                                  norm_impl="pallas" if infer in ("stream", "persist") else "xla")
+        cfg = dataclasses.replace(TINY, unet_infer=infer, film_precompute=pre)
         p = inference_params(params, cfg)
         if infer != "module":
             assert f"unet_{infer}" in p and inference_params(p, cfg) is p  # packed once
@@ -280,16 +276,6 @@ def test_bad_settings_are_clear_errors():
         inference_params({}, dataclasses.replace(FCrPConfig(), epilogue_warps=5))
     with pytest.raises(ValueError, match=r"unet_infer='fast'.*'module', 'packed'"):
         inference_params({}, dataclasses.replace(FCrPConfig(), unet_infer="fast"))
-    with pytest.raises(ValueError, match=r"stream_programs=0: expected >= 1"):
-        inference_params({}, dataclasses.replace(FCrPConfig(), stream_programs=0))
-    with pytest.raises(ValueError, match=r"stream_stages=0: expected >= 1"):
-        inference_params({}, dataclasses.replace(FCrPConfig(), stream_stages=0))
-    with pytest.raises(ValueError, match=r"persist_per_sm=0: expected >= 1"):
-        inference_params({}, dataclasses.replace(FCrPConfig(), persist_per_sm=0))
-    with pytest.raises(ValueError, match=r"persist_warps=3: expected one of \(1, 2, 4, 8, 16\)"):
-        inference_params({}, dataclasses.replace(FCrPConfig(), persist_warps=3))
-    with pytest.raises(ValueError, match=r"stream_cols=24: expected a power of two >= 16"):
-        inference_params({}, dataclasses.replace(FCrPConfig(), stream_cols=24))
     u = ConditionalUnet1D(4, (16, 32), n_groups=4, step_embed_dim=8, kernel_size=4)
     with pytest.raises(ValueError, match="kernel_size must be odd"):
         apply_packed({"blocks": []}, u, jnp.zeros((1, 8, 5)), ())

@@ -16,7 +16,7 @@ from sfcrp_jax.nn.dp3 import MLP, DP3PointEncoder, FlowEncoder
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 
 
-UNET_INFERS = ("module", "packed", "stream", "persist")
+UNET_INFERS = ("module", "packed")
 WARPS = (1, 2, 4, 8, 16)  # Triton warps per program
 
 
@@ -24,16 +24,9 @@ def unet_from_config(c: FCrPConfig) -> ConditionalUnet1D:
     """The UNet of ``FCrPNet(c)`` (unbound: for ``nn.unet1d_packed``, which reads its fields)."""
     if c.unet_infer not in UNET_INFERS:
         raise ValueError(f"FCrPConfig.unet_infer={c.unet_infer!r}: expected one of {UNET_INFERS}")
-    for name, allowed in (("packed_split_k", (1, 2, 4, 8)), ("epilogue_warps", WARPS),
-                          ("persist_warps", WARPS)):
+    for name, allowed in (("packed_split_k", (1, 2, 4, 8)), ("epilogue_warps", WARPS)):
         if getattr(c, name) not in allowed:
             raise ValueError(f"FCrPConfig.{name}={getattr(c, name)}: expected one of {allowed}")
-    for name in ("stream_programs", "stream_stages", "persist_per_sm"):
-        if getattr(c, name) < 1:
-            raise ValueError(f"FCrPConfig.{name}={getattr(c, name)}: expected >= 1")
-    if c.stream_cols < 16 or c.stream_cols & (c.stream_cols - 1):
-        raise ValueError(f"FCrPConfig.stream_cols={c.stream_cols}: expected a power of two "
-                         ">= 16")
     dtype = jnp.bfloat16 if c.bf16 else jnp.float32
     return ConditionalUnet1D(c.action_dim, c.down_dims, c.kernel_size, c.n_groups,
                              c.step_embed_dim, dtype, c.conv_impl, c.norm_impl)

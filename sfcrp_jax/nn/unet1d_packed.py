@@ -44,12 +44,12 @@ def _f32(v) -> jax.Array:
     return jnp.asarray(v, jnp.float32)
 
 
-def _conv_block(p, dtype, res=None, lay=None) -> dict:
+def _conv_block(p, dtype, res=None) -> dict:
     """A Conv1dBlock's params {Conv_0, GroupNorm_0} (+ a residual 1x1 conv) packed; the
-    vectors in float32, as the epilogue computes (no cast inside the sampling loop).
-    lay(kernels, dtype): the weights' layout (default: the taps side by side)."""
+    vectors in float32, as the epilogue computes (no cast inside the sampling loop); the
+    kernels' taps side by side."""
     kernels = [p["Conv_0"]["kernel"]] + ([res["kernel"]] if res is not None else [])
-    out = dict(w=lay(kernels, dtype) if lay else _taps(*kernels, dtype=dtype),
+    out = dict(w=_taps(*kernels, dtype=dtype),
                b=_f32(p["Conv_0"]["bias"]),
                scale=_f32(p["GroupNorm_0"]["scale"]), gbias=_f32(p["GroupNorm_0"]["bias"]))
     if res is not None:
@@ -57,29 +57,26 @@ def _conv_block(p, dtype, res=None, lay=None) -> dict:
     return out
 
 
-def pack_unet(params, unet: ConditionalUnet1D, lay=None) -> dict:
+def pack_unet(params, unet: ConditionalUnet1D) -> dict:
     """The packed inference weights of ``unet``'s params (its ``{"params": ...}`` contents):
     conv kernels in the module's compute dtype, biases and norm affines in float32. Pure
-    (jittable): run it once, outside the sampler. lay(kernels, dtype): the weight layout of
-    every conv but the output projection (``nn.unet1d_stream`` tiles them); by default, and
-    for the projection, the taps side by side."""
+    (jittable): run it once, outside the sampler. Every conv's taps side by side."""
     dt = unet.dtype
     blocks = []
     for i in range(len(unet.block_features())):
         p = params[BLOCK.format(i)]
-        blocks.append(dict(c1=_conv_block(p["Conv1dBlock_0"], dt, p.get("Conv_0"), lay),
-                           c2=_conv_block(p["Conv1dBlock_1"], dt, lay=lay)))
+        blocks.append(dict(c1=_conv_block(p["Conv1dBlock_0"], dt, p.get("Conv_0")),
+                           c2=_conv_block(p["Conv1dBlock_1"], dt)))
     n = len(unet.down_dims)
-    taps = lambda ks, dt_: _taps(*ks, dtype=dt_)  # noqa: E731
 
-    def resample(q, lay_):
-        return dict(w=(lay_ or taps)([q["kernel"]], dt), b=_f32(q["bias"]))
+    def resample(q):
+        return dict(w=_taps(q["kernel"], dtype=dt), b=_f32(q["bias"]))
 
     return dict(blocks=blocks,
-                down=[resample(params[f"Conv_{i}"], lay) for i in range(n - 1)],
-                up=[resample(params[f"ConvTranspose_{i}"], lay) for i in range(n - 1)],
-                final=_conv_block(params["Conv1dBlock_0"], dt, lay=lay),
-                out=resample(params[f"Conv_{n - 1}"], None))
+                down=[resample(params[f"Conv_{i}"]) for i in range(n - 1)],
+                up=[resample(params[f"ConvTranspose_{i}"]) for i in range(n - 1)],
+                final=_conv_block(params["Conv1dBlock_0"], dt),
+                out=resample(params[f"Conv_{n - 1}"]))
 
 
 # split_k applies to GEMMs of at most this many rows (B (L + 2 pad)): batch-1 sizes, where a
