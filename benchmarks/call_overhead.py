@@ -1,5 +1,5 @@
 """Where a batch-1 act call's latency goes beyond its GPU work. One JSON line per case and
-``--cmdbuf`` (XLA command buffers, policy.COMMAND_BUFFERS), each with ``fcrp.timed``'s
+``--cmdbuf`` (XLA command buffers, infer.COMMAND_BUFFERS), each with ``fcrp.timed``'s
 fields: ``ms`` (one call, synchronised), ``dispatch_ms`` (until the call returns: the host's
 enqueue), ``pipelined_ms`` (per call of back-to-back calls: the GPU's pace when the host
 keeps ahead).
@@ -43,9 +43,10 @@ import fcrp
 from sfcrp_jax.config import DiffusionConfig
 from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.nn.fcrp import FCrPNet
-from sfcrp_jax.packed_leaves import SMALL, pack_leaves
-from sfcrp_jax.policy import (COMMAND_BUFFERS, GEMM_SEARCHES, act_compiler_options, init_params,
-                              make_act_fn, prepared_params)
+from sfcrp_jax.infer import (COMMAND_BUFFERS, GEMM_SEARCHES, MODULE, compiler_options,
+                             prepared_params)
+from sfcrp_jax.infer.packed_leaves import SMALL, pack_leaves
+from sfcrp_jax.policy import init_params, make_act_fn
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -62,7 +63,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="DiffusionConfig.step_inputs of the act (select + --cmdbuf all: the "
                         "whole act one CUDA graph)")
     p.add_argument("--gemm-search", default="default", choices=list(GEMM_SEARCHES),
-                   help="FCrPConfig.gemm_search of the act (exhaustive: ~3-5 min to compile on "
+                   help="InferConfig.gemm_search of the act (exhaustive: ~3-5 min to compile on "
                         "a GPU; the packed-argument act then reuses XLA's autotune cache)")
     p.add_argument("--pack-all", action="store_true",
                    help="also time act_packed_all (every leaf in one flat array per dtype)")
@@ -117,27 +118,28 @@ def main(argv: list[str] | None = None) -> None:
         return x
 
     for cb in [] if args.only_act else args.cmdbuf:
-        opts = act_compiler_options(dataclasses.replace(cfg0, command_buffers=cb))
+        opts = compiler_options(dataclasses.replace(MODULE, command_buffers=cb))
         f = jax.jit(chain, compiler_options=opts)
         f(x, ws).block_until_ready()
         row("gemm_chain", cb, lambda: f(x, ws), args, links=96)
         for w in args.waits:
             print(json.dumps(dict(case="gemm_chain_wait", cmdbuf=cb, wait=w,
                                   **waited_ms(lambda: f(x, ws), w, args.iters))), flush=True)
-    cfg = dataclasses.replace(cfg0, bf16=args.dtype == "bf16", norm_impl="pallas",
-                              unet_infer="packed", gemm_search=args.gemm_search)
+    cfg = dataclasses.replace(cfg0, bf16=args.dtype == "bf16")
+    icfg = dataclasses.replace(MODULE, norm_impl="pallas", unet="packed",
+                               gemm_search=args.gemm_search)
     norm = fcrp.norm_for(cfg0)
     batch = fcrp.raw_batch(1, cfg0, sizes)
     params = jax.jit(lambda b, k: init_params(FCrPNet(cfg0), b, k, norm))(
         batch, jax.random.PRNGKey(0))
-    params = prepared_params(params, cfg)
+    params = prepared_params(params, cfg, icfg)
     key = jax.random.PRNGKey(1)
     leaves = jax.tree.leaves(params)
     n_args = len(jax.tree.leaves((params, norm, batch, key)))
     act = make_act_fn(FCrPNet(cfg), DiffusionConfig(num_inference_steps=10,
-                                                     step_inputs=args.step_inputs))
+                                                     step_inputs=args.step_inputs), icfg)
     for cb in args.cmdbuf:
-        opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb))
+        opts = compiler_options(dataclasses.replace(icfg, command_buffers=cb))
         f = jax.jit(act, compiler_options=opts)
         f(params, norm, batch, key).block_until_ready()
         row("act", cb, lambda: f(params, norm, batch, key), args, args=n_args,

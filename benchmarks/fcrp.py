@@ -16,11 +16,11 @@ Anchor (H100, torch eager, DP3, horizon 16, 2 obs steps, 512 points, 10 DDIM ste
 
 Variants, looped over in one process (each row names them): --conv xla matmul shift (the
 UNet's convolutions: lax conv, im2col + matmul or shifted per-tap products,
-FCrPConfig.conv_impl), --film pre inline (FiLM projections of all DDIM steps before the loop
-or inside each step, FCrPConfig.film_precompute),
+InferConfig.conv_impl), --film pre inline (FiLM projections of all DDIM steps before the loop
+or inside each step, InferConfig.film_precompute),
 --norm xla pallas (GroupNorm-Mish-FiLM/residual by XLA or one Pallas kernel, .norm_impl),
 --unet module packed (the sampler's UNet: the flax module or the packed inference path
-with one GEMM + one fused epilogue per conv block; .unet_infer; act only: packed rows run no
+with one GEMM + one fused epilogue per conv block; .unet; act only: packed rows run no
 train),
 --split-k 1 2 and --epilogue-warps 4 8 (the packed UNet's K split of its widest batch-1
 convs, partials added by the epilogues, and the epilogues' Triton warps; .packed_split_k,
@@ -60,10 +60,12 @@ from sfcrp_jax.agent import PARAMS_AS
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.nn.conv1d import CONV_IMPLS
-from sfcrp_jax.nn.fcrp import UNET_INFERS, FCrPNet
+from sfcrp_jax.infer import (COMMAND_BUFFERS, GEMM_SEARCHES, MODULE, compiler_options,
+                             prepared_params)
+from sfcrp_jax.infer.options import UNETS
+from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.nn.fused_norm import NORM_IMPLS
-from sfcrp_jax.policy import (COMMAND_BUFFERS, GEMM_SEARCHES, act_compiler_options,
-                              init_params, make_act_fn, make_loss_fn, prepared_params)
+from sfcrp_jax.policy import init_params, make_act_fn, make_loss_fn
 from sfcrp_jax.train.optim import make_optimizer
 from sfcrp_jax.train.state import create_train_state, make_train_step
 
@@ -202,16 +204,16 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                         if ui == "packed" else [None])]
     for dt, conv, film, nimpl, (ui, pg) in itertools.product(
             args.dtypes, args.conv, args.film, args.norm, unets):
-        cfg = dataclasses.replace(cfg0, bf16=dt == "bf16", conv_impl=conv,
-                                  film_precompute=film == "pre", norm_impl=nimpl,
-                                  unet_infer=ui)
+        cfg = dataclasses.replace(cfg0, bf16=dt == "bf16")
+        icfg = dataclasses.replace(MODULE, conv_impl=conv, film_precompute=film == "pre",
+                                   norm_impl=nimpl, unet=ui)
         if pg is not None:
-            cfg = dataclasses.replace(cfg, packed_split_k=pg[0], epilogue_warps=pg[1])
+            icfg = dataclasses.replace(icfg, packed_split_k=pg[0], epilogue_warps=pg[1])
         # --unet packed: k<split> w<warps> in the tag where not the defaults
         sp_packed = "" if pg is None else "".join(
-            f"_{k}{v}" for k, v, d in zip("kw", pg, (cfg0.packed_split_k, cfg0.epilogue_warps))
+            f"_{k}{v}" for k, v, d in zip("kw", pg, (MODULE.packed_split_k, MODULE.epilogue_warps))
             if v != d)
-        model = FCrPNet(cfg)
+        model = FCrPNet(cfg, conv_impl=conv, norm_impl=nimpl)  # train rows: these impls
         base = dict(mode=mode, dims=list(cfg.down_dims), dtype=dt, conv=conv, film=film,
                     norm=nimpl, unet=ui, **dict(zip(("packed_split_k", "epilogue_warps"),
                                                       pg or (None, None))),
@@ -224,7 +226,7 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
         if "act" in args.cases:
             # bf16: cast the float32 params once here, as a deployed policy would; the act
             # function then reads 2-byte weights (with --no-precast it casts on every call)
-            act_params = prepared_params(params, cfg) if args.precast else params
+            act_params = prepared_params(params, cfg, icfg) if args.precast else params
             p_dtype = "bf16" if cfg.bf16 and args.precast else "fp32"
 
             def act_row(b, batch, act, act_params, unroll, si, cb, gs, pa, sv) -> dict:
@@ -275,9 +277,9 @@ def bench_mode(mode: str, dims: str, args, traced: list) -> None:
                                        step_inputs=si, solver=f["solver"],
                                        picard_iters=f["picard_iters"],
                                        picard_tol=f["picard_tol"])
-                opts = act_compiler_options(dataclasses.replace(cfg, command_buffers=cb,
-                                                                gemm_search=gs))
-                act_fn = make_act_fn(model, dcfg)
+                opts = compiler_options(dataclasses.replace(icfg, command_buffers=cb,
+                                                            gemm_search=gs))
+                act_fn = make_act_fn(model, dcfg, icfg)
                 act = (Embedded(act_fn, act_params, opts) if pa == "constants"
                        else jax.jit(act_fn, compiler_options=opts))
                 for (b, batch), pin_mb in itertools.product(act_batches.items(),
@@ -356,30 +358,30 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--act-batches", type=int, nargs="+", default=[1, 256, 1024])
     p.add_argument("--train-batches", type=int, nargs="+", default=[128, 256])
     p.add_argument("--ddim-steps", type=int, default=10)
-    p.add_argument("--conv", nargs="+", default=[FCrPConfig().conv_impl], choices=CONV_IMPLS,
-                   help="UNet convolution impls to compare (FCrPConfig.conv_impl)")
+    p.add_argument("--conv", nargs="+", default=[MODULE.conv_impl], choices=CONV_IMPLS,
+                   help="UNet convolution impls to compare (InferConfig.conv_impl)")
     p.add_argument("--unroll", type=int, nargs="+", default=[DiffusionConfig().scan_unroll],
                    help="lax.scan unrolls of the sampler to compare (= --ddim-steps: no loop)")
     p.add_argument("--step-inputs", nargs="+", default=[DiffusionConfig().step_inputs],
                    choices=list(STEP_INPUTS), help="how a DDIM step reads its timestep and "
                    "FiLM row (DiffusionConfig.step_inputs; select: no dynamic slice in the loop)")
     p.add_argument("--film", nargs="+", default=["pre"], choices=["pre", "inline"],
-                   help="FiLM projections before the DDIM loop (FCrPConfig.film_precompute) "
+                   help="FiLM projections before the DDIM loop (InferConfig.film_precompute) "
                         "or inside each step")
-    p.add_argument("--norm", nargs="+", default=[FCrPConfig().norm_impl], choices=NORM_IMPLS,
-                   help="UNet GroupNorm-Mish epilogues (FCrPConfig.norm_impl)")
-    p.add_argument("--unet", nargs="+", default=[FCrPConfig().unet_infer], choices=UNET_INFERS,
+    p.add_argument("--norm", nargs="+", default=[MODULE.norm_impl], choices=NORM_IMPLS,
+                   help="UNet GroupNorm-Mish epilogues (InferConfig.norm_impl)")
+    p.add_argument("--unet", nargs="+", default=[MODULE.unet], choices=UNETS,
                    help="the sampler's UNet: flax module or packed path (act only)")
-    p.add_argument("--split-k", type=int, nargs="+", default=[FCrPConfig().packed_split_k],
+    p.add_argument("--split-k", type=int, nargs="+", default=[MODULE.packed_split_k],
                    help="--unet packed: K split of the widest batch-1 convs "
-                        "(FCrPConfig.packed_split_k)")
+                        "(InferConfig.packed_split_k)")
     p.add_argument("--epilogue-warps", type=int, nargs="+",
-                   default=[FCrPConfig().epilogue_warps],
+                   default=[MODULE.epilogue_warps],
                    help="--unet packed: Triton warps of the conv epilogues "
-                        "(FCrPConfig.epilogue_warps)")
-    p.add_argument("--gemm-search", nargs="+", default=[FCrPConfig().gemm_search],
+                        "(InferConfig.epilogue_warps)")
+    p.add_argument("--gemm-search", nargs="+", default=[MODULE.gemm_search],
                    choices=list(GEMM_SEARCHES),
-                   help="XLA's Triton GEMM tiling search for the act function (FCrPConfig"
+                   help="XLA's Triton GEMM tiling search for the act function (InferConfig"
                         ".gemm_search; exhaustive: ~3 min more compile at DP3 dims)")
     p.add_argument("--cmdbuf", nargs="+", default=["xla"], choices=list(COMMAND_BUFFERS),
                    help="XLA command buffers (CUDA graphs) of the act function")

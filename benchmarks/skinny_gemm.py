@@ -1,6 +1,6 @@
 """The DP3 UNet's batch-1 conv GEMMs by XLA and by jax's Hopper Mosaic GPU matmul.
 
-Why: at batch 1 the packed UNet's conv GEMMs (``nn/unet1d_packed._gemm``) have M = L + 4 rows
+Why: at batch 1 the packed UNet's conv GEMMs (``infer/unet_packed._gemm``) have M = L + 4 rows
 (8-20), K = Cin and N = T * Cout (the taps side by side); they are the bulk of the bf16 chunk
 (~2.5 of ~3.9 ms on an H100, at 62 % of its bandwidth). XLA's reach 2.6 TB/s on the 42-50 MB
 convs but less on the 3-25 MB ones. jax ships a Hopper matmul written in Pallas' Mosaic GPU
@@ -61,7 +61,7 @@ from common import emit, traced  # noqa: E402
 from conv_shapes import K, copies, select_shapes  # noqa: E402
 
 from sfcrp_jax.nn.fused_norm import sm_count  # noqa: E402
-from sfcrp_jax.nn.unet1d_packed import _gemm  # noqa: E402
+from sfcrp_jax.infer.unet_packed import _gemm  # noqa: E402
 
 WGMMA_M = 64  # wgmma's M: the kernel's row tile
 H100_SMS = 132  # the grid when lowering for CUDA on a machine without a GPU to ask

@@ -28,7 +28,7 @@ from typing import Any, Callable, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from sfcrp_jax.config import Config, FCrPConfig
+from sfcrp_jax.config import Config, FCrPConfig, InferConfig
 
 FlowFn = Callable[..., tuple[jax.Array, jax.Array]]
 PlanFn = Callable[[dict, jax.Array], jax.Array]
@@ -204,12 +204,15 @@ def make_flow_fn(sfcr_params, config: Config, n_crop: Optional[int] = None) -> F
     return flow_fn
 
 
-def make_plan_fn(policy_params, norm, config: Config) -> PlanFn:
-    """FCrP as a ``PlanFn`` (one sample, absolute actions)."""
+def make_plan_fn(policy_params, norm, config: Config,
+                 infer: Optional[InferConfig] = None) -> PlanFn:
+    """FCrP as a ``PlanFn`` (one sample, absolute actions); ``infer``: how its UNet is computed
+    (default ``sfcrp_jax.infer.MODULE``, the flax module; policy_params prepared for it)."""
+    from sfcrp_jax.infer import MODULE
     from sfcrp_jax.nn.fcrp import FCrPNet
     from sfcrp_jax.policy import make_act_fn
 
-    act = make_act_fn(FCrPNet(config.fcrp), config.diffusion)
+    act = make_act_fn(FCrPNet(config.fcrp), config.diffusion, infer or MODULE)
 
     def plan_fn(raw, key):
         batch = jax.tree.map(lambda x: jnp.asarray(x)[None], raw)
@@ -218,15 +221,17 @@ def make_plan_fn(policy_params, norm, config: Config) -> PlanFn:
     return plan_fn
 
 
-def _jitted_step(models: Callable, cfg: FCrPConfig) -> Callable:
-    """``jit(step(params, state, obs, key))``: the agent step of ``models(params)``."""
-    from sfcrp_jax.packed_leaves import unpacked
-    from sfcrp_jax.policy import act_compiler_options
+def _jitted_step(models: Callable, cfg: FCrPConfig,
+                 infer: Optional[InferConfig] = None) -> Callable:
+    """``jit(step(params, state, obs, key))``: the agent step of ``models(params)``, compiled
+    with ``infer``'s compiler options (command buffers, GEMM search)."""
+    from sfcrp_jax.infer import MODULE, compiler_options
+    from sfcrp_jax.infer.packed_leaves import unpacked
 
     def step(params, state, obs, key):
         return make_agent_step(*models(unpacked(params)), cfg)(state, obs, key)
 
-    return jax.jit(step, compiler_options=act_compiler_options(cfg))
+    return jax.jit(step, compiler_options=compiler_options(infer or MODULE))
 
 
 PARAMS_AS = ("constants", "arguments")  # SFCrPAgent.from_params: how the step gets weights
@@ -237,9 +242,10 @@ SAMPLER_FIELDS = ("num_inference_steps", "sampler", "eta", "timestep_spacing", "
 
 
 def _trained_models(p, config: Config) -> tuple[Optional[FlowFn], PlanFn]:
-    """(flow_fn, plan_fn) of trained params p = {sfcr, policy (prepared), norm}."""
+    """(flow_fn, plan_fn) of trained params p = {sfcr, policy (prepared for
+    ``config.infer``), norm}."""
     flow = make_flow_fn(p["sfcr"], config) if config.fcrp.use_flow else None
-    return flow, make_plan_fn(p["policy"], p["norm"], config)
+    return flow, make_plan_fn(p["policy"], p["norm"], config, config.infer)
 
 
 @functools.lru_cache(maxsize=8)
@@ -247,7 +253,7 @@ def trained_step_fn(config: Config) -> Callable:
     """The jitted step of ``SFCrPAgent.from_params(..., params_as="arguments")`` agents of
     ``config``, shared by all of them: params {sfcr, policy, norm} (packed or not) are its
     first argument."""
-    return _jitted_step(lambda p: _trained_models(p, config), config.fcrp)
+    return _jitted_step(lambda p: _trained_models(p, config), config.fcrp, config.infer)
 
 
 class SFCrPAgent:
@@ -264,13 +270,14 @@ class SFCrPAgent:
 
     def __init__(self, models: Callable[[Any], tuple[Optional[FlowFn], PlanFn]], params,
                  cfg: FCrPConfig, n_queries: int, flow_horizon: int, seed: int = 0,
-                 step_fn: Optional[Callable] = None):
+                 step_fn: Optional[Callable] = None, infer: Optional[InferConfig] = None):
         """step_fn: the jitted step of these models, if one exists already (``from_params``
-        shares one per config); by default it is jitted here."""
+        shares one per config); by default it is jitted here, with ``infer``'s compiler
+        options."""
         self.cfg = cfg
         self.n_queries, self.flow_horizon = n_queries, flow_horizon
         self.params = params
-        self.step_fn = step_fn or _jitted_step(models, cfg)
+        self.step_fn = step_fn or _jitted_step(models, cfg, infer)
         self.key = jax.random.PRNGKey(seed)
         self.state: Optional[AgentState] = None
         self.last_info: dict[str, Any] = {}
@@ -279,7 +286,7 @@ class SFCrPAgent:
     def from_params(cls, sfcr_params, policy_params, norm, config: Config, seed: int = 0,
                     params_as: str = "constants"):
         """From trained params (sfcr_params may be None without flow); the policy's are
-        prepared for inference once, here. params_as:
+        prepared once, here, for the fast path of ``config.infer``. params_as:
 
         - ``"constants"``: compiled into this agent's step (jax embeds closed-over arrays in
           the program), so a call passes only the state, observation and key: the fastest
@@ -291,29 +298,32 @@ class SFCrPAgent:
           (``packed_leaves``: ~40 arrays per call instead of ~150; 3.90 ms above): swapping
           checkpoints recompiles nothing.
         """
-        from sfcrp_jax.packed_leaves import pack_leaves
-        from sfcrp_jax.policy import prepared_params
+        from sfcrp_jax.infer import prepared_params
+        from sfcrp_jax.infer.packed_leaves import pack_leaves
 
         if params_as not in PARAMS_AS:
             raise ValueError(f"SFCrPAgent.from_params: params_as must be one of {PARAMS_AS}, "
                              f"got {params_as!r}")
         params = dict(sfcr=sfcr_params, norm=norm,
-                      policy=prepared_params(policy_params, config.fcrp))
+                      policy=prepared_params(policy_params, config.fcrp, config.infer))
         dims = (config.fcrp, config.query.max_queries, config.sfcr.horizon, seed)
         if params_as == "arguments":
             return cls(None, pack_leaves(params), *dims, step_fn=trained_step_fn(config))
-        return cls(lambda _: _trained_models(params, config), None, *dims)
+        return cls(lambda _: _trained_models(params, config), None, *dims,
+                   infer=config.infer)
 
     @classmethod
     def from_runs(cls, flow_run, policy_run, seed: int = 0, flow_step: Optional[int] = None,
                   policy_step: Optional[int] = None, params_as: str = "constants",
-                  sampler: Optional[dict] = None) -> "SFCrPAgent":
+                  sampler: Optional[dict] = None,
+                  infer: Optional[dict] = None) -> "SFCrPAgent":
         """Load a ``sfcrp train-flow`` and a ``sfcrp train-policy`` run directory (EMA params
         where kept); the flow model's ``sfcr``/``query`` sections join the policy's config.
         params_as: as ``from_params``. sampler: ``DiffusionConfig`` fields to change for
         deployment (``SAMPLER_FIELDS``), e.g. ``dict(solver="picard", picard_iters=4)`` for
-        the batch-1 latency of the Picard solver (benchmarks/README.md, "Thirty-seventh
-        session"); the schedule the policy was trained with stays."""
+        the batch-1 latency of the Picard solver (docs/design.md); the schedule the policy was
+        trained with stays. infer: ``InferConfig`` fields to change (how the policy is
+        computed, e.g. ``dict(unet="module")``); by default the run's ``infer`` section."""
         from sfcrp_jax.config import replace
         from sfcrp_jax.policy_train import load_policy
         from sfcrp_jax.predict_flows import load_flow_model
@@ -325,7 +335,8 @@ class SFCrPAgent:
         flow_cfg, sfcr_params, _ = load_flow_model(flow_run, flow_step)
         policy_cfg, policy_params, norm = load_policy(policy_run, policy_step)
         config = replace(policy_cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query,
-                         **{f"diffusion.{k}": v for k, v in (sampler or {}).items()})
+                         **{f"diffusion.{k}": v for k, v in (sampler or {}).items()},
+                         **{f"infer.{k}": v for k, v in (infer or {}).items()})
         return cls.from_params(sfcr_params, policy_params, norm, config, seed, params_as)
 
     def reset(self, obs: AgentObs, task_id: int = 0) -> None:

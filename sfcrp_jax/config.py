@@ -154,40 +154,42 @@ class FCrPConfig:
     normalizer_samples: int = 4096  # training samples the limits are fitted on (-1 = one epoch)
     flow_id: str = ""  # PF: id of the stored predicted flows (the SFCr checkpoint id)
     bf16: bool = False
-    # UNet convolutions: "matmul" (im2col + one matmul per conv) | "xla" (lax conv, cuDNN on GPU)
-    # | "shift" (stride-1 convs: one GEMM batched over the taps, shifted sum; nn/conv1d.py).
-    # H100, DP3 dims: matmul 7.1 vs 16.0 ms per batch-1 chunk (fp32), 30.3 vs 39.9 ms at batch
-    # 256, train step 22.1 vs 26.7 ms (benchmarks/README.md, FCrP)
+
+
+@dataclass(frozen=True)
+class InferConfig:
+    """How a trained policy is computed when it acts (``sfcrp_jax/infer/``), never what: the
+    same params and, up to float rounding, the same actions. The defaults are the batch-1
+    choices measured on an H100 (docs/design.md, "Deploying at batch 1"). The deployed agent
+    (``SFCrPAgent``) uses this section; training always runs the flax module, and acting at
+    large batch (training evaluation, the batched closed-loop evaluator) uses
+    ``sfcrp_jax.infer.MODULE`` (the flax module, faster than packed from batch ~256 up)."""
+
+    # the UNet inside the sampler: "packed" (infer/unet_packed.py: weights repacked once at
+    # deploy time, one GEMM + one fused epilogue per conv block) | "module" (the flax module)
+    unet: str = "packed"
+    # GroupNorm -> Mish -> FiLM/residual: "pallas" (one kernel per conv block with unet=packed,
+    # per norm with unet=module; Triton on GPU, Pallas' interpreter elsewhere; power-of-two
+    # lengths / group sizes, others take the jnp path) | "xla" (jnp, XLA fuses)
+    norm_impl: str = "pallas"
+    # unet=module: the convolutions, "matmul" (im2col + one matmul per conv) | "xla" (lax conv,
+    # cuDNN on GPU) | "shift" (one GEMM batched over the taps, shifted sum; nn/conv1d.py)
     conv_impl: str = "matmul"
-    # sampling computes every block's FiLM scale/bias for all inference steps before the DDIM
-    # loop (one matmul per block, not one per step; same actions); false: inside each step
+    # every block's FiLM scale/bias for all inference steps before the DDIM loop (one matmul
+    # per block, not one per step); false: inside each step
     film_precompute: bool = True
-    # UNet GroupNorm -> Mish -> FiLM/residual: "xla" (jnp, XLA fuses) | "pallas" (one kernel
-    # per norm; Triton on GPU, Pallas' interpreter elsewhere; power-of-two lengths/group sizes)
-    norm_impl: str = "xla"
-    # XLA command buffers (CUDA graphs) of the jitted act function and the deployed agent step:
-    # "xla" (XLA's default set) | "off" | "all" (+ the DDIM while loop and conds); policy.py
-    command_buffers: str = "xla"
-    # XLA's search over Triton GEMM tilings for the jitted act function and the deployed agent
-    # step: "default" | "exhaustive" (every tiling timed: ~4 min more compile at DP3 dims, which
-    # the persistent compilation cache keeps; H100, bf16, batch 1, packed: 4 % less GPU busy
-    # time in a clean A/B; benchmarks/README.md, "Thirty-third session")
-    gemm_search: str = "default"
-    # the UNet inside the sampler: "module" (the flax module, conv_impl / norm_impl) | "packed"
-    # (nn/unet1d_packed.py: weights repacked once by policy.inference_params, one GEMM + one
-    # fused epilogue per conv block; norm_impl picks the epilogue). Training always uses the
-    # module; same params and actions either way.
-    unet_infer: str = "module"
-    # unet_infer=packed: the K split of the widest convs' GEMMs (Cin >= 2048) at batch-1 sizes
-    # (<= 64 rows), their partials added by the epilogue instead of XLA's own split-K
-    # reduction kernel (nn/unet1d_packed.conv_split; 90 fewer kernels per DP3-dims chunk);
-    # 1: XLA decides
+    # unet=packed: the K split (1, 2, 4, 8) of the widest convs' GEMMs (Cin >= 2048) at batch-1
+    # sizes (<= 64 rows), their partials added by the epilogue instead of XLA's own split-K
+    # reduction kernel (infer/unet_packed.conv_split); 1: XLA decides
     packed_split_k: int = 2
-    # unet_infer=packed, norm_impl=pallas: Triton warps per program of the conv epilogues
-    # (8 programs per conv at batch 1; 8 warps: 0.15 ms less busy per bf16 chunk than 4).
-    # With split 2: 3.58-3.63 vs 3.87-3.91 ms per bf16 chunk, 5.39 vs 5.61 fp32 (one quiet
-    # H100, DP3 dims; benchmarks/README.md, "Thirty-third session")
+    # unet=packed, norm_impl=pallas: Triton warps per program of the conv epilogues (1-16)
     epilogue_warps: int = 8
+    # XLA command buffers (CUDA graphs) of the jitted act function and the deployed agent step:
+    # "xla" (XLA's default set) | "off" | "all" (+ the DDIM while loop and conds)
+    command_buffers: str = "xla"
+    # XLA's search over Triton GEMM tilings of the same functions: "default" | "exhaustive"
+    # (every tiling timed: minutes more compile at DP3 dims, for a few % less GPU time)
+    gemm_search: str = "default"
 
 
 @dataclass(frozen=True)
@@ -426,6 +428,7 @@ class Config:
     sfcr: SFCrConfig = field(default_factory=SFCrConfig)
     query: QueryConfig = field(default_factory=QueryConfig)
     fcrp: FCrPConfig = field(default_factory=FCrPConfig)
+    infer: InferConfig = field(default_factory=InferConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     flow_train: TrainConfig = field(default_factory=lambda: TrainConfig(workdir="runs/flow"))
     policy_train: TrainConfig = field(  # the policy is evaluated with its EMA params
@@ -471,7 +474,42 @@ def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> list[dict]:
         raise ConfigError(f"{path}: a preset must be a mapping, got {type(raw).__name__}")
     base = raw.pop("_base_", None)
     chain = _read_yaml(_preset_path(str(base)), seen + (path,)) if base else []
-    return chain + [raw]
+    return chain + [upgrade_keys(raw)]
+
+
+# Keys that moved since run directories were first written: a YAML file (a preset or a run's
+# saved config.yaml) with an old key reads as the new one, and removed keys are dropped, so
+# old runs still load. Command-line overrides get no such help: an old key there is an error.
+MOVED_KEYS = {f"fcrp.{k}": f"infer.{k}" for k in (
+    "conv_impl", "norm_impl", "film_precompute", "packed_split_k", "epilogue_warps",
+    "command_buffers", "gemm_search")}
+MOVED_KEYS["fcrp.unet_infer"] = "infer.unet"
+REMOVED_KEYS = tuple(f"fcrp.{k}" for k in ("stream_programs", "stream_cols", "stream_stages",
+                                            "persist_per_sm", "persist_warps"))
+
+
+def upgrade_keys(raw: dict) -> dict:
+    """A preset mapping with ``MOVED_KEYS`` moved and ``REMOVED_KEYS`` dropped (a copy; a
+    value already at the new key wins)."""
+    def copy(d):
+        return {k: copy(v) if isinstance(v, dict) else v for k, v in d.items()}
+
+    out = copy(raw)
+    for old in REMOVED_KEYS + tuple(MOVED_KEYS):
+        *path, leaf = old.split(".")
+        section = out
+        for part in path:
+            section = section.get(part) if isinstance(section, dict) else None
+        if not isinstance(section, dict) or leaf not in section:
+            continue
+        value = section.pop(leaf)
+        if old in MOVED_KEYS:
+            *path, leaf = MOVED_KEYS[old].split(".")
+            section = out
+            for part in path:
+                section = section.setdefault(part, {})
+            section.setdefault(leaf, value)
+    return out
 
 
 def _merge(schema: Any, layers: Sequence[Any], where: Sequence[str]) -> Config:

@@ -145,9 +145,9 @@ def agent_policy(config: Config, task_id: int) -> LoopPolicy:
 def agent_params(sfcr_params, policy_params, norm, fcrp: Optional[FCrPConfig] = None) -> dict:
     """The ``params`` of ``agent_policy`` (sfcr_params may be None without flow). With the
     policy's ``fcrp`` config its params are prepared for inference once, here
-    (``policy.prepared_params``: bf16 cast, packed UNet), not in every jitted loop step."""
+    (``infer.prepared_params``: bf16 cast), not in every jitted loop step."""
     if fcrp is not None:
-        from sfcrp_jax.policy import prepared_params
+        from sfcrp_jax.infer import prepared_params
 
         policy_params = prepared_params(policy_params, fcrp)
     return {"sfcr": sfcr_params, "policy": policy_params, "norm": norm}

@@ -71,3 +71,20 @@ def test_cli_config_show():
     bad = subprocess.run([sys.executable, "-m", "sfcrp_jax.cli", "config", "show", "default", "fcrp.x=1"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "fcrp.x" in bad.stderr
+
+
+def test_run_configs_written_before_a_key_moved_still_load(tmp_path):
+    """A saved run config with the fast-path keys under ``fcrp`` (and the removed stream /
+    persist fields) reads them from their new section; an override with an old key is an
+    error naming it."""
+    old = tmp_path / "config.yaml"
+    old.write_text(yaml.safe_dump({"fcrp": {"horizon": 32, "unet_infer": "module",
+                                            "norm_impl": "xla", "epilogue_warps": 4,
+                                            "stream_cols": 32, "persist_warps": 4}}))
+    cfg = C.load_config(str(old))
+    assert cfg.fcrp.horizon == 32
+    assert (cfg.infer.unet, cfg.infer.norm_impl, cfg.infer.epilogue_warps) == ("module", "xla", 4)
+    assert C.load_config().infer == C.InferConfig()  # batch-1 defaults: packed, pallas
+    assert (C.InferConfig().unet, C.InferConfig().norm_impl) == ("packed", "pallas")
+    with pytest.raises(C.ConfigError, match="unet_infer"):
+        C.load_config(None, ["fcrp.unet_infer=packed"])

@@ -15,7 +15,8 @@ from sfcrp_jax.nn.conv1d import (MatmulConvTranspose1d, conv1d_shift, conv_trans
                                  matmul_conv_general_dilated)
 from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
-from sfcrp_jax.policy import inference_params, sample_actions
+from sfcrp_jax.infer import inference_params
+from sfcrp_jax.policy import sample_actions
 
 TOL = dict(rtol=1e-5, atol=1e-5)
 
@@ -143,7 +144,7 @@ def test_unet_output_is_the_same_with_every_impl(unets, impl):
 
 
 def test_unknown_conv_impl_is_a_clear_error():
-    model = FCrPNet(FCrPConfig(conv_impl="cudnn"))
+    model = FCrPNet(FCrPConfig(), conv_impl="cudnn")
     with pytest.raises(ValueError, match=r"conv_impl='cudnn'.*'xla', 'matmul', 'shift'"):
         jax.eval_shape(model.init, jax.random.key(0), *UNET_ARGS)
 
@@ -166,7 +167,7 @@ def test_sampler_casts_no_weights_when_given_bf16_params():
     obs = _obs()
     dcfg = DiffusionConfig(num_inference_steps=2)
     schedule = diffusion.schedule_from_config(dcfg)
-    cfg = dataclasses.replace(TINY, bf16=True, conv_impl="matmul")
+    cfg = dataclasses.replace(TINY, bf16=True)
     x = jnp.zeros((obs.proprio.shape[0], cfg.horizon, cfg.action_dim))
     params = random_params(FCrPNet(cfg), x, jnp.zeros((2,), jnp.int32), obs)
 

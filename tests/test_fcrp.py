@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sfcrp_jax.config import FCrPConfig
+from sfcrp_jax.config import FCrPConfig, InferConfig
+from sfcrp_jax.infer import MODULE
 from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 from sfcrp_jax.policy_obs import PolicyObs
@@ -146,9 +147,9 @@ def test_precomputed_films_give_the_same_output_and_sampled_actions(net):
     key = jax.random.key(3)
     acts = {}
     for flag in (True, False):
-        m = FCrPNet(dataclasses.replace(TINY, film_precompute=flag))
-        acts[flag] = np.asarray(jax.jit(lambda p, o: sample_actions(p, m, o, key, sched, dcfg))(
-            params, obs))
+        icfg = dataclasses.replace(MODULE, film_precompute=flag)
+        acts[flag] = np.asarray(jax.jit(lambda p, o: sample_actions(
+            p, model, o, key, sched, dcfg, icfg))(params, obs))
     np.testing.assert_allclose(acts[True], acts[False], rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="FiLM projections"):
         model.apply({"params": params}, x, None, None, obs.exec_mask, films[:-1],
@@ -156,42 +157,43 @@ def test_precomputed_films_give_the_same_output_and_sampled_actions(net):
 
 
 def test_command_buffer_setting_reaches_the_jit_and_bad_values_name_the_key():
-    from sfcrp_jax.policy import COMMAND_BUFFERS, act_compiler_options
+    from sfcrp_jax.infer import COMMAND_BUFFERS, compiler_options
 
-    assert act_compiler_options(TINY) is None  # XLA's defaults: no options passed
-    cfg = dataclasses.replace(TINY, command_buffers="all")
-    assert act_compiler_options(cfg) == COMMAND_BUFFERS["all"]
+    assert compiler_options(InferConfig()) is None  # XLA's defaults: no options passed
+    cfg = InferConfig(command_buffers="all")
+    assert compiler_options(cfg) == COMMAND_BUFFERS["all"]
     assert "WHILE" in COMMAND_BUFFERS["all"]["xla_gpu_enable_command_buffer"]
     # XLA accepts every set (a bad enum name would fail here, on any backend)
     for opts in COMMAND_BUFFERS.values():
         assert float(jax.jit(lambda x: x * 2, compiler_options=opts or None)(1.0)) == 2.0
     with pytest.raises(ValueError, match=r"command_buffers='graphs'"):
-        act_compiler_options(dataclasses.replace(TINY, command_buffers="graphs"))
+        compiler_options(InferConfig(command_buffers="graphs"))
 
 
 def test_gemm_search_setting_merges_with_command_buffers_and_bad_values_name_the_key():
-    from sfcrp_jax.policy import act_compiler_options
+    from sfcrp_jax.infer import compiler_options
 
-    cfg = dataclasses.replace(TINY, gemm_search="exhaustive", command_buffers="off")
-    opts = act_compiler_options(cfg)
+    cfg = InferConfig(gemm_search="exhaustive", command_buffers="off")
+    opts = compiler_options(cfg)
     assert opts == {"xla_gpu_enable_command_buffer": "", "xla_gpu_exhaustive_tiling_search": True}
     # XLA knows both options (a misspelt one fails to compile)
     assert float(jax.jit(lambda x: x * 2, compiler_options=opts)(1.0)) == 2.0
     with pytest.raises(ValueError, match=r"gemm_search='full'"):
-        act_compiler_options(dataclasses.replace(TINY, gemm_search="full"))
+        compiler_options(InferConfig(gemm_search="full"))
 
 
-def _loop_dots(cfg):
+def _loop_dots(icfg):
     """dot_generals inside the sampler's scan body of ``sample_actions`` (traced, not compiled)."""
     from sfcrp_jax import diffusion
     from sfcrp_jax.config import DiffusionConfig
     from sfcrp_jax.policy import sample_actions
 
-    model, dcfg = FCrPNet(cfg), DiffusionConfig(num_inference_steps=4)
+    model, dcfg = FCrPNet(TINY), DiffusionConfig(num_inference_steps=4)
     x, t = jnp.zeros((B, H, 4)), jnp.zeros((B,), jnp.int32)
     params = jax.eval_shape(model.init, jax.random.key(0), x, t, _obs())["params"]
     jaxpr = jax.make_jaxpr(lambda p: sample_actions(
-        p, model, _obs(), jax.random.key(0), diffusion.schedule_from_config(dcfg), dcfg))(params)
+        p, model, _obs(), jax.random.key(0), diffusion.schedule_from_config(dcfg), dcfg,
+        icfg))(params)
 
     def subjaxprs(v):
         if hasattr(v, "eqns"):
@@ -216,8 +218,8 @@ def _loop_dots(cfg):
 
 def test_precomputed_films_leave_only_the_convolutions_in_the_sampling_loop():
     n_blocks = len(ConditionalUnet1D(4, TINY.down_dims).block_features())
-    inline = _loop_dots(dataclasses.replace(TINY, film_precompute=False))
-    pre = _loop_dots(TINY)
+    inline = _loop_dots(dataclasses.replace(MODULE, film_precompute=False))
+    pre = _loop_dots(MODULE)
     # per step: 12 FiLM projections (one per residual block) + the 2-layer step-embedding MLP
     assert inline - pre == n_blocks + 2
     assert pre > 0

@@ -60,7 +60,7 @@ def test_matches_flax_group_norm_and_bf16_input():
 def test_bad_groups_and_impl_are_clear_errors():
     with pytest.raises(ValueError, match="not divisible by 5 groups"):
         group_norm_mish("xla", jnp.ones((1, 4, 8)), jnp.ones(8), jnp.zeros(8), 5)
-    model = FCrPNet(FCrPConfig(norm_impl="triton"))
+    model = FCrPNet(FCrPConfig(), norm_impl="triton")
     with pytest.raises(ValueError, match=r"norm_impl='triton'.*'xla', 'pallas'"):
         jax.eval_shape(model.init, jax.random.key(0), jnp.zeros((1, 16, 4)),
                        jnp.zeros((1,), jnp.int32), None)

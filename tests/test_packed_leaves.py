@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sfcrp_jax.packed_leaves import PackedLeaves, pack_leaves, unpacked
+from sfcrp_jax.infer.packed_leaves import PackedLeaves, pack_leaves, unpacked
 
 
 def _tree():

@@ -1,5 +1,5 @@
-"""The packed inference UNet (``nn/unet1d_packed.py``) and its conv-block epilogue
-(``nn/conv_epilogue.py``): numpy references, the flax UNet, the sampler, the CUDA lowering."""
+"""The packed inference UNet (``infer/unet_packed.py``) and its conv-block epilogue
+(``infer/conv_epilogue.py``): numpy references, the flax UNet, the sampler, the CUDA lowering."""
 import dataclasses
 import functools
 
@@ -10,12 +10,13 @@ import pytest
 from lowering import TRITON, lowered_text
 
 from sfcrp_jax import diffusion
-from sfcrp_jax.config import DiffusionConfig, FCrPConfig
-from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue, pow2_chunks
+from sfcrp_jax.config import DiffusionConfig, FCrPConfig, InferConfig
+from sfcrp_jax.infer import MODULE, inference_params
+from sfcrp_jax.infer.conv_epilogue import conv_block_epilogue, pow2_chunks
+from sfcrp_jax.infer.unet_packed import apply_packed, pack_films, pack_unet, packed_films
 from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
-from sfcrp_jax.nn.unet1d_packed import apply_packed, pack_films, pack_unet, packed_films
-from sfcrp_jax.policy import inference_params, sample_actions
+from sfcrp_jax.policy import sample_actions
 from test_fcrp import TINY, _obs, random_params
 
 
@@ -164,7 +165,7 @@ def test_bf16_packed_is_as_accurate_as_the_bf16_module(norm_impl, split_k, monke
     here) in bf16 (half the bytes; the module's convs store bf16 outputs too) and the
     epilogues sum them in float32, so against the float32 UNet the packed path is no less
     accurate than the bf16 module."""
-    from sfcrp_jax.nn import unet1d_packed
+    from sfcrp_jax.infer import unet_packed as unet1d_packed
 
     monkeypatch.setattr(unet1d_packed, "SPLIT_MIN_CIN", 64)
     dims, horizon = (16, 32, 64), 16
@@ -200,14 +201,14 @@ def test_repacked_samplers_give_the_module_actions_and_pack_once():
     acts = {}
     runs = [("module", True), ("packed", True), ("packed", False)]
     for infer, pre in runs:
-        cfg = dataclasses.replace(TINY, unet_infer=infer, film_precompute=pre)
-        p = inference_params(params, cfg)
+        icfg = dataclasses.replace(MODULE, unet=infer, film_precompute=pre)
+        p = inference_params(params, TINY, icfg)
         if infer != "module":
-            assert f"unet_{infer}" in p and inference_params(p, cfg) is p  # packed once
+            assert f"unet_{infer}" in p and inference_params(p, TINY, icfg) is p  # packed once
             assert "unet" not in p and set(p["unet_film"]) == {"Dense_0", "Dense_1", "films"}
-        m = FCrPNet(cfg)
+        m = FCrPNet(TINY)
         acts[infer, pre] = np.asarray(jax.jit(
-            lambda p, o: sample_actions(p, m, o, key, sched, dcfg))(p, _obs()))
+            lambda p, o: sample_actions(p, m, o, key, sched, dcfg, icfg))(p, _obs()))
     for k in runs[1:]:
         np.testing.assert_allclose(acts[k], acts["module", True], rtol=1e-5, atol=1e-5)
 
@@ -242,7 +243,7 @@ def test_split_k_takes_the_widest_batch1_convs(monkeypatch):
     """packed_split_k: the GEMMs of convs with Cin >= SPLIT_MIN_CIN (lowered here to the tiny
     UNet's 64) at <= 64 rows become batched GEMMs over Cin's slices whose partials the
     epilogues add: the same function, and still one Triton epilogue per conv block."""
-    from sfcrp_jax.nn import unet1d_packed
+    from sfcrp_jax.infer import unet_packed as unet1d_packed
 
     assert unet1d_packed.conv_split(8, 2048, 2) == 2 and unet1d_packed.conv_split(8, 2048, 1) == 1
     assert unet1d_packed.conv_split(65, 2048, 2) == 1  # batch > 1: XLA's tiling has the rows
@@ -271,11 +272,11 @@ def test_split_k_takes_the_widest_batch1_convs(monkeypatch):
 
 def test_bad_settings_are_clear_errors():
     with pytest.raises(ValueError, match=r"packed_split_k=3: expected one of \(1, 2, 4, 8\)"):
-        inference_params({}, dataclasses.replace(FCrPConfig(), packed_split_k=3))
+        inference_params({}, FCrPConfig(), InferConfig(packed_split_k=3))
     with pytest.raises(ValueError, match=r"epilogue_warps=5: expected one of \(1, 2, 4, 8,"):
-        inference_params({}, dataclasses.replace(FCrPConfig(), epilogue_warps=5))
-    with pytest.raises(ValueError, match=r"unet_infer='fast'.*'module', 'packed'"):
-        inference_params({}, dataclasses.replace(FCrPConfig(), unet_infer="fast"))
+        inference_params({}, FCrPConfig(), InferConfig(epilogue_warps=5))
+    with pytest.raises(ValueError, match=r"infer.unet='fast'.*'module', 'packed'"):
+        inference_params({}, FCrPConfig(), InferConfig(unet="fast"))
     u = ConditionalUnet1D(4, (16, 32), n_groups=4, step_embed_dim=8, kernel_size=4)
     with pytest.raises(ValueError, match="kernel_size must be odd"):
         apply_packed({"blocks": []}, u, jnp.zeros((1, 8, 5)), ())

@@ -32,7 +32,7 @@ CONV_IMPLS = ("xla", "matmul", "shift")
 def check_conv_impl(impl: str) -> str:
     """``impl`` if it is one of ``CONV_IMPLS``, else a ValueError naming the config field."""
     if impl not in CONV_IMPLS:
-        raise ValueError(f"FCrPConfig.conv_impl={impl!r}: expected one of {CONV_IMPLS}")
+        raise ValueError(f"infer.conv_impl={impl!r}: expected one of {CONV_IMPLS}")
     return impl
 
 

@@ -16,20 +16,13 @@ from sfcrp_jax.nn.dp3 import MLP, DP3PointEncoder, FlowEncoder
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D
 
 
-UNET_INFERS = ("module", "packed")
-WARPS = (1, 2, 4, 8, 16)  # Triton warps per program
-
-
-def unet_from_config(c: FCrPConfig) -> ConditionalUnet1D:
-    """The UNet of ``FCrPNet(c)`` (unbound: for ``nn.unet1d_packed``, which reads its fields)."""
-    if c.unet_infer not in UNET_INFERS:
-        raise ValueError(f"FCrPConfig.unet_infer={c.unet_infer!r}: expected one of {UNET_INFERS}")
-    for name, allowed in (("packed_split_k", (1, 2, 4, 8)), ("epilogue_warps", WARPS)):
-        if getattr(c, name) not in allowed:
-            raise ValueError(f"FCrPConfig.{name}={getattr(c, name)}: expected one of {allowed}")
+def unet_from_config(c: FCrPConfig, conv_impl: str = "matmul",
+                     norm_impl: str = "xla") -> ConditionalUnet1D:
+    """The UNet of ``FCrPNet(c, conv_impl, norm_impl)`` (unbound: for
+    ``infer.unet_packed``, which reads its fields)."""
     dtype = jnp.bfloat16 if c.bf16 else jnp.float32
     return ConditionalUnet1D(c.action_dim, c.down_dims, c.kernel_size, c.n_groups,
-                             c.step_embed_dim, dtype, c.conv_impl, c.norm_impl)
+                             c.step_embed_dim, dtype, conv_impl, norm_impl)
 
 
 def denoiser_input(c: FCrPConfig, x, exec_mask):
@@ -42,24 +35,27 @@ def denoiser_input(c: FCrPConfig, x, exec_mask):
 class FCrPNet(nn.Module):
     """Flow- and cropped-point-cloud-conditioned denoiser; switches from ``FCrPConfig``:
     ``use_point_cloud`` (w/o PC drops the point encoder), ``use_flow`` (DP3 baseline drops the
-    flow encoder), ``use_exec_mask`` (extra input channel), ``bf16`` (bfloat16 compute),
-    ``conv_impl`` / ``norm_impl`` (how the UNet's convolutions and GroupNorm-Mish epilogues
-    are computed; same params either way).
+    flow encoder), ``use_exec_mask`` (extra input channel), ``bf16`` (bfloat16 compute).
+    ``conv_impl`` / ``norm_impl``: how the UNet's convolutions and GroupNorm-Mish epilogues
+    are computed, not what (same params either way); training uses the defaults, acting
+    ``InferConfig``'s (``infer.acting_model``).
     """
 
     cfg: FCrPConfig
+    conv_impl: str = "matmul"
+    norm_impl: str = "xla"
 
     def setup(self):
         c = self.cfg
-        check_conv_impl(c.conv_impl)
-        check_norm_impl(c.norm_impl)
+        check_conv_impl(self.conv_impl)
+        check_norm_impl(self.norm_impl)
         dtype = jnp.bfloat16 if c.bf16 else jnp.float32
         if c.use_point_cloud:
             self.point_encoder = DP3PointEncoder(c.point_dims, c.point_out_dim, dtype)
         self.proprio_encoder = MLP((c.proprio_dim, c.proprio_dim), dtype)
         if c.use_flow:
             self.flow_encoder = FlowEncoder(c.flow_dim, dtype)
-        self.unet = unet_from_config(c)
+        self.unet = unet_from_config(c, self.conv_impl, self.norm_impl)
 
     def encode(self, obs):
         """PolicyObs with a batch axis -> (B, D) FiLM condition (float32).

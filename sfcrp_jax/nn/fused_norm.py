@@ -29,7 +29,7 @@ EPS = 1e-6  # flax nn.GroupNorm's default
 def check_norm_impl(impl: str) -> str:
     """``impl`` if it is one of ``NORM_IMPLS``, else a ValueError naming the config field."""
     if impl not in NORM_IMPLS:
-        raise ValueError(f"FCrPConfig.norm_impl={impl!r}: expected one of {NORM_IMPLS}")
+        raise ValueError(f"infer.norm_impl={impl!r}: expected one of {NORM_IMPLS}")
     return impl
 
 

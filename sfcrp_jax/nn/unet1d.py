@@ -121,7 +121,7 @@ class ConditionalUnet1D(nn.Module):
 
     def check_inputs(self, horizon: int, n_films: int) -> None:
         """ValueError unless the horizon survives the down-sampling and there is one FiLM
-        projection per residual block (shared by ``nn.unet1d_packed``)."""
+        projection per residual block (shared by ``infer.unet_packed``)."""
         n_blocks = len(self.block_features())
         if n_films != n_blocks:
             raise ValueError(f"ConditionalUnet1D: {n_films} FiLM projections for "

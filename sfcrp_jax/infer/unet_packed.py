@@ -13,7 +13,7 @@ up-sampling convs are a GEMM plus one elementwise XLA fusion (strided / interlea
 their taps). Per evaluation: one GEMM and one epilogue per conv block, ~60 kernels.
 
 The packed weights are a different layout of the same parameters: ``pack_unet`` runs once at
-deploy time (``policy.inference_params`` with ``FCrPConfig.unet_infer = "packed"``), never per
+deploy time (``infer.inference_params`` with ``InferConfig.unet = "packed"``), never per
 call, and ``apply_packed`` is the same function as ``ConditionalUnet1D.apply`` with
 precomputed FiLM projections (tests: the whole UNet against the flax module).
 """
@@ -24,14 +24,14 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from sfcrp_jax.config import FCrPConfig
+from sfcrp_jax.config import InferConfig
 from sfcrp_jax.nn.conv1d import conv_transpose_padding
-from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue, unsplit
+from sfcrp_jax.infer.conv_epilogue import conv_block_epilogue, unsplit
 from sfcrp_jax.nn.fused_norm import mish
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D, film_condition
 
 BLOCK = "ConditionalResidualBlock1D_{}"
-_DEFAULTS = FCrPConfig()  # apply_packed's split_k / warps: the config's defaults
+_DEFAULTS = InferConfig()  # apply_packed's split_k / warps: the config's defaults
 
 
 def _taps(*kernels, dtype) -> jax.Array:
@@ -87,7 +87,7 @@ SPLIT_MIN_CIN = 2048
 
 def conv_split(rows: int, cin: int, split_k: int) -> int:
     """The K split of a conv GEMM of ``rows`` rows and ``cin`` input channels under
-    ``FCrPConfig.packed_split_k``: split_k for the widest convs (Cin >= SPLIT_MIN_CIN, divisible)
+    ``InferConfig.packed_split_k``: split_k for the widest convs (Cin >= SPLIT_MIN_CIN, divisible)
     at <= SPLIT_MAX_ROWS rows, else 1."""
     ok = rows <= SPLIT_MAX_ROWS and cin >= SPLIT_MIN_CIN and cin % split_k == 0
     return split_k if ok else 1

@@ -1,4 +1,4 @@
-"""The epilogue of one UNet conv block on the packed inference path (``nn/unet1d_packed.py``):
+"""The epilogue of one UNet conv block on the packed inference path (``infer/unet_packed.py``):
 sum of the shifted tap products -> + bias -> GroupNorm -> Mish -> * mul + add (FiLM)
 -> + residual, stored zero-padded for the next convolution. One kernel (Pallas) per call.
 
