@@ -56,7 +56,7 @@ import l2_pin
 from common import traced
 
 from sfcrp_jax import normalizer as nz
-from sfcrp_jax.agent import PARAMS_AS
+from sfcrp_jax.deploy import PARAMS_AS
 from sfcrp_jax.config import DiffusionConfig, FCrPConfig, OptimConfig
 from sfcrp_jax.diffusion import STEP_INPUTS
 from sfcrp_jax.nn.conv1d import CONV_IMPLS

@@ -110,7 +110,8 @@ def load_agent(policy_run: str | Path, flow_run: Optional[str | Path], cfg: Conf
     """(config with the flow model's sfcr/query sections, agent params) of a ``train-policy``
     run (+ the ``train-flow`` run when the policy uses flow); ``cfg``: ``run_config(...)``."""
     from sfcrp_jax.evaluate import agent_params
-    from sfcrp_jax.policy_train import load_policy, require_checkpoint
+    from sfcrp_jax.policy_train import require_checkpoint
+    from sfcrp_jax.runs import load_params
 
     policy_run = Path(policy_run)
     require_checkpoint(policy_run)
@@ -119,13 +120,12 @@ def load_agent(policy_run: str | Path, flow_run: Optional[str | Path], cfg: Conf
         if flow_run is None:
             raise ConfigError(f"{policy_run}: the policy uses flow (fcrp.use_flow=true); pass the "
                               "SFCr run with --flow-run")
-        from sfcrp_jax.predict_flows import load_flow_model
-
-        flow_cfg, sfcr_params, _ = load_flow_model(flow_run)
+        flow_cfg, sfcr_params = load_params(flow_run, kind="flow")[:2]
         if flow_cfg.sfcr.horizon != cfg.data.horizon:
             raise ConfigError(f"{flow_run}: sfcr.horizon={flow_cfg.sfcr.horizon} but the policy "
                               f"{policy_run} was trained on flows of data.horizon={cfg.data.horizon}")
-    _, policy_params, norm = load_policy(policy_run)
+    policy = load_params(policy_run, kind="policy")
+    policy_params, norm = policy.params, policy.norm
     if flow_cfg is not None:
         cfg = replace(cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query)
     return cfg, agent_params(sfcr_params, policy_params, norm, cfg.fcrp)

@@ -20,13 +20,13 @@ from sfcrp_jax.config import Config, ConfigError
 from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.policy import init_params, jitted_act_fn, make_loss_fn, observe
 from sfcrp_jax.policy_obs import relative_actions
+from sfcrp_jax.runs import NORMALIZER_FILE
 from sfcrp_jax.train import sharding
 from sfcrp_jax.train.device_frames import DeviceFrames, jit_train_step, put_frames
 from sfcrp_jax.train.loop import run_training
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
 from sfcrp_jax.train.state import TrainState, create_train_state, make_train_step
 
-NORMALIZER_FILE = "normalizer.npz"
 OBS_FIELDS = ("points", "proprio", "flow")
 
 
@@ -196,37 +196,9 @@ def require_checkpoint(workdir: str | Path) -> None:
 
 
 def load_policy(workdir: str | Path, step: Optional[int] = None):
-    """(config, evaluation params, normaliser) of a policy run directory (for the agent)."""
-    from sfcrp_jax.config import load_config
-    from sfcrp_jax.train.checkpoint import Checkpointer
+    """(config, evaluation params, normaliser) of a policy run directory (params only:
+    ``runs.load_params``)."""
+    from sfcrp_jax.runs import load_params
 
-    workdir = Path(workdir)
-    cfg_path = workdir / "config.yaml"
-    if not cfg_path.exists():
-        raise FileNotFoundError(f"{workdir}: not a policy run directory (no config.yaml)")
-    cfg = load_config(str(cfg_path))
-    norm = nz.load(workdir / NORMALIZER_FILE)
-    ckpt = Checkpointer(workdir / "checkpoints", cfg.policy_train.keep_checkpoints, False)
-    try:
-        template = _state_template(cfg, norm)
-        state, _ = ckpt.restore(template, step)
-    finally:
-        ckpt.close()
-    return cfg, eval_params(state, cfg), norm
-
-
-def _state_template(cfg: Config, norm: nz.Normalizer) -> TrainState:
-    """Abstract TrainState (ShapeDtypeStructs, nothing computed) for orbax to restore into."""
-    f = cfg.fcrp
-    q, t, n = cfg.query.max_queries, cfg.data.horizon, f.n_crop_points
-    example = {"points": np.zeros((1, 3, n, 7), np.float32),
-               "points_mask": np.ones((1, 3, n), bool),
-               "proprio": np.zeros((1, 3, 3, 3), np.float32),
-               "flow_start": np.zeros((1, q, 3), np.float32),
-               "flow": np.zeros((1, q, t, 3), np.float32),
-               "flow_mask": np.ones((1, q), bool), "offset": np.zeros((1,), np.int32)}
-    model = FCrPNet(f)
-    tx = make_optimizer(cfg.policy_train.optim, cfg.policy_train.steps)
-    return jax.eval_shape(lambda: create_train_state(
-        init_params(model, example, jax.random.PRNGKey(0), norm), tx, 0,
-        use_ema=cfg.policy_train.ema))
+    run = load_params(workdir, step, kind="policy")
+    return run.config, run.params, run.norm

@@ -27,28 +27,12 @@ def flow_model_id(run_dir: str | Path, step: int) -> str:
 
 
 def load_flow_model(run_dir: str | Path, step: Optional[int] = None):
-    """(config, evaluation params, step) of an SFCr run directory (config.yaml + checkpoints/)."""
-    from sfcrp_jax.config import load_config
-    from sfcrp_jax.flow_train import build_flow_training
-    from sfcrp_jax.train import sharding
-    from sfcrp_jax.train.checkpoint import Checkpointer
+    """(config, evaluation params, step) of an SFCr run directory (config.yaml + checkpoints/;
+    params only: ``runs.load_params``)."""
+    from sfcrp_jax.runs import load_params
 
-    run_dir = Path(run_dir)
-    if not (run_dir / "config.yaml").exists():
-        raise FileNotFoundError(f"{run_dir}: not a flow run directory (no config.yaml); pass the "
-                                "workdir of `sfcrp train-flow`")
-    cfg = load_config(str(run_dir / "config.yaml"))
-    ckpt = Checkpointer(run_dir / "checkpoints", cfg.flow_train.keep_checkpoints, False)
-    try:
-        step = ckpt.latest_step() if step is None else step
-        if step is None:
-            raise FileNotFoundError(f"{run_dir}/checkpoints: no checkpoint")
-        template, _ = build_flow_training(cfg, sharding.make_mesh(jax.local_devices()))
-        state, _ = ckpt.restore(template, step)
-    finally:
-        ckpt.close()
-    params = state.ema_params if cfg.flow_train.ema and state.ema_params else state.params
-    return cfg, params, int(step)
+    run = load_params(run_dir, step, kind="flow")
+    return run.config, run.params, run.step
 
 
 def make_batched_flow_fn(params, cfg: Config):

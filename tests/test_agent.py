@@ -163,7 +163,7 @@ def test_flow_chunk_gives_the_same_flows_in_chunks(cfg):
 
 
 def test_from_runs_sampler_may_only_change_how_the_policy_is_sampled(tmp_path):
-    from sfcrp_jax.agent import SAMPLER_FIELDS, SFCrPAgent
+    from sfcrp_jax.deploy import SAMPLER_FIELDS, SFCrPAgent
     from sfcrp_jax.config import DiffusionConfig
 
     assert set(SAMPLER_FIELDS) < set(DiffusionConfig.__dataclass_fields__)

@@ -90,3 +90,25 @@ def test_pf_loader_reads_the_predicted_flows(predicted):
         f = int(batch["frames"][i, 0])
         np.testing.assert_allclose(batch["flow"][i], d["flow"][f])
         np.testing.assert_allclose(batch["flow_start"][i], d["flow_start"][f])
+
+
+def test_load_params_restores_the_saved_params_without_an_optimizer(predicted, monkeypatch):
+    """Params-only loading: the EMA params of the checkpoint (flow_train keeps EMA), read into
+    the model init's shapes with no optimiser and no train step built."""
+    import sfcrp_jax.flow_train as ft
+    from sfcrp_jax.runs import load_params
+
+    cfg, run, _ = predicted
+    state, _ = build_flow_training(cfg, sharding.make_mesh(jax.local_devices()))
+
+    def refuse(*a, **k):
+        raise AssertionError("load_params built an optimiser / train step")
+
+    monkeypatch.setattr(ft, "make_optimizer", refuse)
+    monkeypatch.setattr(ft, "build_flow_training", refuse)
+    loaded = load_params(run)
+    assert loaded.step == 3 and loaded.norm is None and loaded.config == cfg
+    want = state.ema_params if cfg.flow_train.ema else state.params
+    jax.tree.map(np.testing.assert_array_equal, loaded.params, want)
+    with pytest.raises(FileNotFoundError, match="not a flow run directory"):
+        load_params(run / "nowhere", kind="flow")

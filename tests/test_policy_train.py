@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sfcrp_jax.agent import AgentObs, SFCrPAgent
+from sfcrp_jax.agent import AgentObs
+from sfcrp_jax.deploy import SFCrPAgent
 from sfcrp_jax.cli import main
 from sfcrp_jax.config import ConfigError, load_config
 from sfcrp_jax.data.loader import policy_loader

@@ -10,7 +10,7 @@ ravels the small ones side by side; the result is a pytree of those few arrays, 
 ``unpacked`` inside the jitted function gives the original tree back with static slices.
 Measured (H100, bf16 act at DP3 dims, 159 -> 44 arrays): dispatch 0.29 ms less, GPU work
 0.09 ms more (the slices of the small leaves), one call 3.90 against 4.01 ms; weights compiled
-in as constants (``agent.SFCrPAgent``'s default) were faster still, 3.57 ms.
+in as constants (``deploy.SFCrPAgent``'s default) were faster still, 3.57 ms.
 """
 from __future__ import annotations
 

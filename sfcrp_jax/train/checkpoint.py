@@ -1,4 +1,5 @@
-"""Orbax checkpoints of the train state plus the data-iterator state (JSON).
+"""Orbax checkpoints of the train state plus the data-iterator state (JSON); params-only
+restores for evaluation and deployment (``restore_params``).
 
 Saves are asynchronous and atomic (orbax writes a temporary directory and renames it when
 complete), the last ``keep`` are kept. The data-iterator state (grain's ``get_state()``) is
@@ -29,6 +30,32 @@ def _decode_data_state(blob: dict) -> Any:
     if "json_bytes" in blob:
         return blob["json_bytes"].encode("utf-8")
     return blob["state"]
+
+
+def restore_params(directory: str | Path, shape, step: Optional[int] = None,
+                   ema: bool = False):
+    """(params, step): only the params (``ema``: the EMA params) of the TrainState saved at
+    ``step`` (default latest) under ``directory``, restored into ``shape`` (a pytree of arrays
+    or ShapeDtypeStructs, e.g. ``jax.eval_shape`` of the model init) on the default device;
+    the optimiser state and the rest of the state are not read. ``ema`` must match the run
+    (``*_train.ema``: without EMA its saved ``ema_params`` are empty)."""
+    directory = Path(directory).absolute()
+    # create=False: reading never makes the directory (a read-only manager says so in a warning)
+    mngr = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(create=False))
+    try:
+        step = mngr.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"{directory}: no checkpoint")
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        shape = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=device),
+                             shape)
+        item = {"ema_params" if ema else "params": shape}
+        out = mngr.restore(int(step), args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+            item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item),
+            partial_restore=True)))
+        return next(iter(out.state.values())), int(step)
+    finally:
+        mngr.close()
 
 
 class Checkpointer:
