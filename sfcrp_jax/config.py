@@ -22,6 +22,8 @@ import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from sfcrp_jax.sim.task_configs import FoldClothConfig, OpenDrawerConfig, PickBowlConfig
+
 
 class ConfigError(ValueError):
     """A preset or override that does not fit the schema (unknown key, wrong type, bad file)."""
@@ -299,7 +301,7 @@ class SimConfig:
     episodes: int = 10  # kept (successful) episodes per setting written by gen-demos
     max_attempts: int = 4  # gen-demos gives up on a setting after episodes * max_attempts rollouts
     # control steps per rollout (a demo is cut where the expert ends); 0 = each task's own
-    # length, its *_episode_time below (sim.tasks.episode_steps resolves it)
+    # length, sim.<task>.episode_time (sim.tasks.episode_steps resolves it)
     episode_steps: int = 0
     end_margin: int = 5  # control steps kept after the expert's last waypoint
     length_bucket: int = 10  # demo lengths are rounded up to a multiple of this (few compiles)
@@ -318,41 +320,6 @@ class SimConfig:
     effector_max: Tuple[float, float, float] = (0.85, 0.45, 0.4)
     home_noise: float = 0.02  # m, uniform half-range of the effector start position
     lift_height: float = 0.05  # m above the resting height = "lifted" (first stage)
-    # per-task episode lengths (s): the slowest expert plan over settings and embodiments + >= 10 %,
-    # rounded up to whole seconds (whole length_buckets at 10 Hz); the slack lets a learned
-    # policy be slower than the expert. Measured: benchmarks/expert_durations.py
-    bowl_episode_time: float = 10.0  # Pick Bowl: expert plans end by 9.0 s
-    # Open Drawer (tasks/open_drawer.py)
-    drawer_open_threshold: float = 0.08  # m the drawer must be open for success
-    drawer_move_threshold: float = 0.005  # m open = "started to move" (first stage: hooked)
-    drawer_travel: float = 0.16  # m, slide joint range
-    drawer_damping: float = 2.0  # N s/m, slide joint damping
-    drawer_armature: float = 0.05  # kg, slide joint armature (stabilises the light drawer)
-    drawer_pull: float = 0.12  # m the expert pulls along the slide axis (x [1, 1.15] per episode)
-    drawer_hook_offset: float = 0.0  # m added to the hook point along the slide axis (tests: miss)
-    drawer_episode_time: float = 7.0  # s (expert plans end by 6.0 s)
-    # m: the effector (gripper centre) within this distance of the handle bar's surface is
-    # "engaging" the handle; a maximal run of engaging control steps is one attempt at the
-    # first stage (eval: first-try / retry hooks, the paper's Table III). The robot expert is
-    # one attempt for radii 0.045-0.09 m (its back-off peaks below 0.045 m, its hover and
-    # retreat stay beyond 0.094 m): 0.07 sits mid-band
-    drawer_engage_radius: float = 0.07
-    # Fold Cloth (tasks/fold_cloth.py): a chain of hinged thin box panels + a hem the fingers pinch
-    cloth_panels: int = 4  # even: the far half folds onto the near half
-    cloth_length: float = 0.3  # m, near edge to far edge (without the hem)
-    cloth_width: float = 0.1  # m, across the fold (the fingers pinch the hem across it)
-    cloth_thickness: float = 0.008  # m
-    cloth_hem: float = 0.02  # m, length of the hem panel at the far edge
-    cloth_hem_thickness: float = 0.024  # m: a thick (rolled) hem that round fingertips can pinch
-    cloth_density: float = 200.0  # kg/m^3
-    cloth_stiffness: float = 0.001  # N m/rad per hinge (rest: flat)
-    cloth_damping: float = 0.001  # N m s/rad per hinge
-    cloth_armature: float = 5e-5  # kg m^2 per hinge (stabilises the light panels)
-    cloth_fold_threshold: float = 0.03  # m, far-edge corner to its mirrored target (success)
-    cloth_rest_height: float = 0.03  # m, far-edge corners below this = lying (not held up)
-    cloth_lift_height: float = 0.04  # m, hem height = "lifted" (first stage)
-    cloth_place_offset: float = 0.0  # m, release point shift along the cloth (+: to the far edge)
-    cloth_episode_time: float = 10.0  # s (expert plans end by 8.4 s)
     n_tracks: int = 1024  # ground-truth tracks per episode
     batch_size: int = 64  # environments per jitted rollout
     seed: int = 0
@@ -361,6 +328,10 @@ class SimConfig:
         speed=0.26, speed_jitter=0.2, approach_noise=0.006, hover_noise=0.03, pause_max=0.4,
         close_time=0.4, min_segment=0.3, profile="minjerk", arc_height=0.04))
     camera: CameraConfig = field(default_factory=CameraConfig)
+    # each task's own settings (sim/task_configs.py, beside the task in sim/tasks/<task>.py)
+    pick_bowl: PickBowlConfig = field(default_factory=PickBowlConfig)
+    open_drawer: OpenDrawerConfig = field(default_factory=OpenDrawerConfig)
+    fold_cloth: FoldClothConfig = field(default_factory=FoldClothConfig)
 
 
 @dataclass(frozen=True)
@@ -484,6 +455,11 @@ MOVED_KEYS = {f"fcrp.{k}": f"infer.{k}" for k in (
     "conv_impl", "norm_impl", "film_precompute", "packed_split_k", "epilogue_warps",
     "command_buffers", "gemm_search")}
 MOVED_KEYS["fcrp.unet_infer"] = "infer.unet"
+MOVED_KEYS["sim.bowl_episode_time"] = "sim.pick_bowl.episode_time"
+MOVED_KEYS.update({f"sim.drawer_{f.name}": f"sim.open_drawer.{f.name}"
+                   for f in dataclasses.fields(OpenDrawerConfig)})
+MOVED_KEYS.update({f"sim.cloth_{f.name}": f"sim.fold_cloth.{f.name}"
+                   for f in dataclasses.fields(FoldClothConfig)})
 REMOVED_KEYS = tuple(f"fcrp.{k}" for k in ("stream_programs", "stream_cols", "stream_stages",
                                             "persist_per_sm", "persist_warps"))
 

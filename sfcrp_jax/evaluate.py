@@ -18,7 +18,7 @@ counts on the host (numpy).
 
 Attempts (the paper's Table III, Open Drawer: first-try / retry hooks of the handle): for a task
 that defines ``Task.engaging`` (the effector at the first stage's target, e.g. within
-``sim.drawer_engage_radius`` of the handle bar) the scan also carries a small counter
+``sim.open_drawer.engage_radius`` of the handle bar) the scan also carries a small counter
 (``attempt_step``): an attempt is a maximal run of engaging control steps, and the first stage
 counts for the attempt during which it first holds, or the last one before it (a policy that
 leaves the target and comes back has started a new attempt; a first stage without any engaging

@@ -88,3 +88,23 @@ def test_run_configs_written_before_a_key_moved_still_load(tmp_path):
     assert (C.InferConfig().unet, C.InferConfig().norm_impl) == ("packed", "pallas")
     with pytest.raises(C.ConfigError, match="unet_infer"):
         C.load_config(None, ["fcrp.unet_infer=packed"])
+
+
+def test_task_settings_live_in_their_own_sections():
+    """sim.<task>.*: each task's dataclass (sim/task_configs.py), importable without jax; a saved
+    config with the old flat sim.drawer_* / cloth_* / bowl_* keys reads them from there."""
+    from sfcrp_jax.sim.tasks import open_drawer
+
+    cfg = C.load_config(None, ["sim.open_drawer.engage_radius=0.05", "sim.fold_cloth.panels=6"])
+    assert cfg.sim.open_drawer.engage_radius == 0.05 and cfg.sim.fold_cloth.panels == 6
+    assert open_drawer.default_config() == C.SimConfig().open_drawer
+    with pytest.raises(C.ConfigError, match="drawer_engage_radius"):
+        C.load_config(None, ["sim.drawer_engage_radius=0.05"])
+    up = C.upgrade_keys({"sim": {"drawer_engage_radius": 0.05, "cloth_hem_thickness": 0.02,
+                                 "bowl_episode_time": 9.0}})
+    assert up == {"sim": {"open_drawer": {"engage_radius": 0.05},
+                          "fold_cloth": {"hem_thickness": 0.02},
+                          "pick_bowl": {"episode_time": 9.0}}}
+    code = ("import sys, sfcrp_jax.config, sfcrp_jax.sim.task_configs; "
+            "assert 'jax' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True)

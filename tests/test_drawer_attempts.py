@@ -115,8 +115,8 @@ def test_only_the_drawer_counts_attempts_and_the_radius_is_checked(gen):
     assert get_task("open_drawer").counts_attempts
     assert not get_task("pick_bowl").counts_attempts and not get_task("fold_cloth").counts_attempts
     env = gen.env
-    bad = replace(env.cfg, drawer_engage_radius=0.0)
-    with pytest.raises(ConfigError, match="drawer_engage_radius"):
+    bad = replace(env.cfg, **{"open_drawer.engage_radius": 0.0})
+    with pytest.raises(ConfigError, match="open_drawer.engage_radius"):
         env.task.engaging(env._data0, 0, env.ids, bad)
 
 
@@ -127,7 +127,7 @@ def drawer_policy(env) -> ev.LoopPolicy:
     the bar (comes down, pulls nothing, retreats); MISS_RETRY does that, then waits
     ``HOVER_HOLD`` s at the real plan's hover keyframe and follows the real plan from there."""
     expert = ev.expert_policy(env)
-    miss_cfg = replace(env.cfg, drawer_hook_offset=MISS)
+    miss_cfg = replace(env.cfg, **{"open_drawer.hook_offset": MISS})
     miss_plan = lambda k, s: env.task.expert_waypoints(  # noqa: E731 (as env.expert_plan)
         k, s.data, s.setting, env.ids, env.embodiment.name, miss_cfg)
     profile = experts.expert_config(env.cfg, env.embodiment.name).profile

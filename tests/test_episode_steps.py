@@ -27,7 +27,7 @@ def test_every_task_has_its_own_length_from_config_seconds():
         task = get_task(name)
         n = episode_steps(sim, name)
         assert isinstance(n, int) and n == episode_steps(sim, task)
-        seconds = getattr(sim, task.episode_time_key)
+        seconds = task.settings(sim).episode_time
         assert n * _dt(sim) == pytest.approx(seconds) and n % sim.length_bucket == 0
         # demos: the slowest plan + the end margin; evaluation: >= 10 % for a slower policy
         assert n * _dt(sim) >= SLOWEST_PLAN_S[name] + sim.end_margin * _dt(sim)
@@ -41,7 +41,7 @@ def test_seconds_follow_the_control_rate():
     sim = replace(CFG.sim, substeps=5)  # 20 Hz: twice the steps for the same seconds
     for name in TASKS:
         assert episode_steps(sim, name) == 2 * episode_steps(CFG.sim, name)
-    odd = replace(CFG.sim, drawer_episode_time=6.55)
+    odd = replace(CFG.sim, **{"open_drawer.episode_time": 6.55})
     assert episode_steps(odd, "open_drawer") == math.ceil(6.55 / _dt(odd)) == 66
 
 
@@ -56,8 +56,8 @@ def test_overrides_win_in_order():
 def test_bad_lengths_name_the_key():
     with pytest.raises(ConfigError, match="sim.episode_steps=-2"):
         episode_steps(replace(CFG.sim, episode_steps=-2), "pick_bowl", override=5)
-    with pytest.raises(ConfigError, match="sim.cloth_episode_time=0.0"):
-        episode_steps(replace(CFG.sim, cloth_episode_time=0.0), "fold_cloth")
+    with pytest.raises(ConfigError, match="sim.fold_cloth.episode_time=0.0"):
+        episode_steps(replace(CFG.sim, **{"fold_cloth.episode_time": 0.0}), "fold_cloth")
     with pytest.raises(ValueError, match="unknown task"):
         episode_steps(CFG.sim, "stack_cups")
 

@@ -95,16 +95,17 @@ def test_panel_tracks_follow_their_bodies_and_end_folded(robot, human):
         n = len(env.ids.panel_body)
         far = np.asarray(env.ids.panel_body)[n // 2:]
         is_far = np.isin(body, far)
-        half = 0.5 * CFG.cloth_length
+        half = 0.5 * CFG.fold_cloth.length
         assert np.all(along[ok][:, is_far] > -0.03) and np.all(along[ok][:, is_far] < half + 0.03)
-        assert np.all(pts[ok][:, is_far, -1, 2] > 0.5 * CFG.cloth_thickness)  # on top
+        assert np.all(pts[ok][:, is_far, -1, 2] > 0.5 * CFG.fold_cloth.thickness)  # on top
         moved = np.linalg.norm(pts[ok][:, ~is_far, -1] - pts[ok][:, ~is_far, 0], axis=-1)
         assert moved.max() < 0.03
 
 
 def test_cloth_model_follows_the_config():
     n = 6
-    cfg = replace(CFG, cloth_panels=n, cloth_stiffness=0.003, cloth_damping=0.002)
+    cfg = replace(CFG, **{"fold_cloth.panels": n, "fold_cloth.stiffness": 0.003,
+                   "fold_cloth.damping": 0.002})
     sc = build_scene("fold_cloth", "robot", cfg)
     m = sc.mj_model
     panels = [sc.body(f"cloth_panel_{k}") for k in range(n)]
@@ -117,8 +118,8 @@ def test_cloth_model_follows_the_config():
     np.testing.assert_allclose(m.dof_damping[m.jnt_dofadr[hinges]], 0.002)
     assert mujoco.mjtGeom.mjGEOM_CYLINDER not in set(m.geom_type)
     g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "cloth_panel_0_geom")
-    np.testing.assert_allclose(m.geom_size[g], [cfg.cloth_length / (2 * n), cfg.cloth_width / 2,
-                                                cfg.cloth_thickness / 2])
+    c = cfg.fold_cloth
+    np.testing.assert_allclose(m.geom_size[g], [c.length / (2 * n), c.width / 2, c.thickness / 2])
     # explicit layer pairs: far panel k on near panel n-1-k (but the middle: parent and
     # child), the hem on panel 0
     pairs = {(int(a), int(b)) for a, b in zip(m.pair_geom1, m.pair_geom2)}
@@ -127,7 +128,7 @@ def test_cloth_model_follows_the_config():
     assert pairs == {(gid[n - 1 - k], gid[k]) for k in range(n // 2 + 1, n)} | {(gid[0], hem)}
     # panels + hem on the table, the layer pairs, the two fingers x the hem
     assert sc.n_pairs == (n + 1) + n // 2 + 2
-    k = CFG.cloth_panels
+    k = CFG.fold_cloth.panels
     assert build_scene("fold_cloth", "human", CFG).n_pairs == (k + 1) + k // 2 + 2
-    with pytest.raises(ValueError, match="cloth_panels"):
-        build_scene("fold_cloth", "robot", replace(CFG, cloth_panels=5))
+    with pytest.raises(ValueError, match="fold_cloth.panels"):
+        build_scene("fold_cloth", "robot", replace(CFG, **{"fold_cloth.panels": 5}))

@@ -20,7 +20,7 @@ MISS = 0.07  # m along the slide axis: the fingers come down in front of the han
 @pytest.fixture(scope="module")
 def robot():
     return expert_rollouts("open_drawer", "robot", seed=0, n_per_setting=N_PER_SETTING,
-                           bad_overrides={"drawer_hook_offset": MISS}, n_bad=TASK.n_settings)
+                           bad_overrides={"open_drawer.hook_offset": MISS}, n_bad=TASK.n_settings)
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +37,8 @@ def test_robot_expert_opens_the_drawer(robot):
     good = slice(0, robot.n_good)
     assert min(expert_rates(robot)) >= 0.95  # opened, handle hooked
     opening = _opening(robot, robot.final.data)[good]
-    assert np.median(opening) > CFG.drawer_open_threshold + 0.01, opening
-    assert np.all(opening <= CFG.drawer_travel + 1e-3)
+    assert np.median(opening) > CFG.open_drawer.open_threshold + 0.01, opening
+    assert np.all(opening <= CFG.open_drawer.travel + 1e-3)
 
 
 def test_human_expert_opens_the_drawer(human):
@@ -89,7 +89,7 @@ def test_drawer_front_tracks_move_along_the_slide_axis(robot):
     rel = np.asarray(xpos[:, :, ids.drawer_body] - xpos[:, :, ids.cabinet_body])
     opening = np.einsum("btk,bk->bt", rel, axis)
     assert np.abs(along - (opening - opening[:, :1])[:, None]).max() < 1e-3
-    assert (opening[: robot.n_good, -1] > CFG.drawer_open_threshold).mean() >= 0.95
+    assert (opening[: robot.n_good, -1] > CFG.open_drawer.open_threshold).mean() >= 0.95
     # the cabinet (a static part) stays put while the drawer is pulled
     cab = np.asarray(xpos[:, :, ids.cabinet_body])
     assert np.abs(cab - cab[:, :1]).max() < 2e-3
@@ -107,8 +107,8 @@ def test_scene_contacts_and_bodies():
         assert m.body_parentid[drawer] == cab and drawer != cab
         j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "drawer_slide")
         assert m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE
-        np.testing.assert_allclose(m.jnt_range[j], [0.0, CFG.drawer_travel])
-        assert m.dof_damping[m.jnt_dofadr[j]] == pytest.approx(CFG.drawer_damping)
+        np.testing.assert_allclose(m.jnt_range[j], [0.0, CFG.open_drawer.travel])
+        assert m.dof_damping[m.jnt_dofadr[j]] == pytest.approx(CFG.open_drawer.damping)
     assert set(TASK.robot_settings) < set(range(TASK.n_settings))
 
 

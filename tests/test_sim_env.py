@@ -14,7 +14,8 @@ from sim_helpers import Run
 pytestmark = pytest.mark.xla_optimized
 
 # these seeds' plans end by 8.5 s (asserted): 90 steps hold them + the end margin, the task's
-# own 100 (sim.bowl_episode_time) would only add run time; gen-demos below has the same override
+# own 100 (sim.pick_bowl.episode_time) would only add run time; gen-demos below has the same
+# override
 STEPS = ["sim.episode_steps=90"]
 CFG = load_config(None, STEPS).sim
 N_PER_SETTING = 16

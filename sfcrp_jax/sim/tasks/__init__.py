@@ -10,8 +10,11 @@ Modules are discovered automatically, so adding a task = adding one file here. A
 - its checks (``success``, ``first_stage``: booleans from an ``mjx.Data``);
 - its expert (``expert_waypoints``: a waypoint plan for either embodiment, turned into actions
   by ``experts.py``);
-- its episode length (``episode_time_key``: the ``SimConfig`` field holding it in seconds;
-  ``episode_steps(cfg, task)`` turns it into control steps for every rollout).
+- its settings section (``settings(cfg)``: ``cfg.<name>``, a dataclass of
+  ``sim/task_configs.py`` composed into ``SimConfig``, e.g. ``sim.open_drawer.engage_radius``;
+  the task module's ``default_config()`` gives its defaults), which holds its episode length in
+  seconds (``episode_time``; ``episode_steps(cfg, task)`` turns it into control steps for every
+  rollout).
 - optionally, attempts at its first stage (``engaging``: the effector is at the first stage's
   target; the closed-loop evaluation counts maximal runs of engaging steps as attempts and
   splits first-stage successes into first-try and retry, the paper's Table III). Tasks that do
@@ -43,9 +46,10 @@ class Task(abc.ABC):
     n_settings: int = 0
     # settings with robot demonstrations (the rest are evaluation-only / human-only)
     robot_settings: tuple = ()
-    # SimConfig field (s) of the episode length: seconds, not steps, so that the length covers
-    # the expert (whose plans are timed in seconds) at any control rate
-    episode_time_key: str = ""
+
+    def settings(self, cfg: SimConfig):
+        """This task's section of ``cfg`` (``cfg.<name>``)."""
+        return getattr(cfg, self.name)
 
     @abc.abstractmethod
     def add_to(self, spec, cfg: SimConfig) -> None:
@@ -100,9 +104,9 @@ _SIM_FIELDS = {f.name for f in dataclasses.fields(SimConfig)}
 def register(task: Task) -> Task:
     if not task.name or task.task_id < 0 or task.n_settings <= 0:
         raise ValueError(f"task {task!r} must set name, task_id and n_settings")
-    if task.episode_time_key not in _SIM_FIELDS:
-        raise ValueError(f"task {task.name!r}: episode_time_key {task.episode_time_key!r} is not "
-                         "a SimConfig field")
+    if task.name not in _SIM_FIELDS:
+        raise ValueError(f"task {task.name!r} has no SimConfig section sim.{task.name} "
+                         "(add its settings dataclass to sim/task_configs.py)")
     for other in _TASKS.values():
         if other.name != task.name and other.task_id == task.task_id:
             raise ValueError(f"task id {task.task_id} of {task.name!r} already used by {other.name!r}")
@@ -136,7 +140,8 @@ def episode_steps(cfg: SimConfig, task: str | Task, override: int = 0) -> int:
     the closed-loop evaluation and the benchmarks get it from.
 
     ``override`` > 0 (a caller's own length, e.g. ``eval.episode_steps``) wins, then
-    ``cfg.episode_steps`` > 0, else the task's ``cfg.<episode_time_key>`` seconds at the control
+    ``cfg.episode_steps`` > 0, else the task's ``cfg.<task>.episode_time`` seconds (seconds,
+    not steps, so the length covers the expert's plans, timed in seconds) at the control
     rate (``cfg.substeps * cfg.timestep`` s per step, as ``Env.dt``), rounded up.
     """
     if cfg.episode_steps < 0:
@@ -147,8 +152,8 @@ def episode_steps(cfg: SimConfig, task: str | Task, override: int = 0) -> int:
     if cfg.episode_steps > 0:
         return int(cfg.episode_steps)
     task = get_task(task) if isinstance(task, str) else task
-    seconds = getattr(cfg, task.episode_time_key)
+    seconds = task.settings(cfg).episode_time
     if not seconds > 0:
-        raise ConfigError(f"sim.{task.episode_time_key}={seconds}: expected seconds > 0")
+        raise ConfigError(f"sim.{task.name}.episode_time={seconds}: expected seconds > 0")
     # the tolerance keeps 9.0 s at 0.1 s per step 90 steps despite float rounding
     return math.ceil(seconds / (cfg.substeps * cfg.timestep) - 1e-6)

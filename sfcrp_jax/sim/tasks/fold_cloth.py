@@ -1,6 +1,6 @@
 """Fold Cloth #0-#3: grasp the cloth's far edge and fold it over the near half.
 
-MJX's JAX backend has no flex, so the cloth is a chain of ``cfg.cloth_panels`` thin box panels
+MJX's JAX backend has no flex, so the cloth is a chain of ``cfg.fold_cloth.panels`` thin box panels
 along its length (local +x, from the near edge to the far edge), each a body hinged to the
 previous one about the cloth's width axis, with the hinge stiffness/damping of the config.
 The hinges lie on the top surface of the shared edges, so a panel folded by 180 degrees lands
@@ -12,9 +12,9 @@ of sinking through it; box-box pairs are what MJX pays most for, so only these e
 
 Settings vary the cloth pose (position and yaw); every setting randomises the position by
 +-``cfg.randomisation`` in x and y. Robot demonstrations cover #0-#1, human ones all four.
-Success: both far-edge corners lie within ``cfg.cloth_fold_threshold`` (horizontally) of their
-mirrored targets, the near-edge corners, and below ``cfg.cloth_rest_height``. First stage: the
-hem is lifted above ``cfg.cloth_lift_height``.
+Success: both far-edge corners lie within ``cfg.fold_cloth.fold_threshold`` (horizontally) of their
+mirrored targets, the near-edge corners, and below ``cfg.fold_cloth.rest_height``. First stage: the
+hem is lifted above ``cfg.fold_cloth.lift_height``.
 """
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ from sfcrp_jax.config import SimConfig
 from sfcrp_jax.sim import experts
 from sfcrp_jax.sim.embodiments import get_embodiment
 from sfcrp_jax.sim.scene import EFFECTOR, OBJECT, STATIC
+from sfcrp_jax.sim.task_configs import FoldClothConfig
 from sfcrp_jax.sim.tasks import Task, register, yaw_quat
 
 # setting -> (near-edge centre x, y (m), yaw (deg)); the cloth runs along +x rotated by yaw
@@ -48,6 +49,11 @@ ARC_DEG = (60.0, 120.0, 180.0)
 PRESHAPE_GAP = 0.003  # m per side: the fingers first close to just inside the hem's width
 PLACE_Z = 0.03  # hem height when released over the near edge
 RETREAT_Z = 0.18
+
+
+def default_config() -> FoldClothConfig:
+    """Fold Cloth's simulation settings (``sim.fold_cloth``) with their defaults."""
+    return FoldClothConfig()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,16 +78,16 @@ class FoldCloth(Task):
     task_id = 2
     n_settings = len(SETTINGS)
     robot_settings = (0, 1)
-    episode_time_key = "cloth_episode_time"
 
     def add_to(self, spec: mujoco.MjSpec, cfg: SimConfig) -> None:
-        n = cfg.cloth_panels
+        n = cfg.fold_cloth.panels
         if n < 2 or n % 2:
-            raise ValueError(f"sim.cloth_panels must be an even number >= 2, got {n}")
+            raise ValueError(f"sim.fold_cloth.panels must be an even number >= 2, got {n}")
         spec.add_material(name="cloth", rgba=[0.20, 0.45, 0.70, 1.0])
         spec.add_material(name="cloth_alt", rgba=[0.30, 0.55, 0.80, 1.0])
         spec.add_material(name="cloth_hem", rgba=[0.85, 0.85, 0.30, 1.0])
-        length, hw, h = cfg.cloth_length / n, 0.5 * cfg.cloth_width, 0.5 * cfg.cloth_thickness
+        c = cfg.fold_cloth
+        length, hw, h = c.length / n, 0.5 * c.width, 0.5 * c.thickness
         fr = [cfg.friction, 0.005, 0.0001]
         parent = spec.worldbody
         pos = [*SETTINGS[0, :2], 2 * h]
@@ -94,13 +100,12 @@ class FoldCloth(Task):
             else:  # positive angle folds the panel up and back over its parent; the hem's
                 # seam is limp, so the cloth turning does not twist the hem in the pinch
                 body.add_joint(name=f"{name}_hinge", type=mujoco.mjtJoint.mjJNT_HINGE,
-                               axis=[0, -1, 0], stiffness=0.0 if hem else cfg.cloth_stiffness,
-                               damping=0.0 if hem else cfg.cloth_damping,
-                               armature=cfg.cloth_armature)
-            lx = 0.5 * (cfg.cloth_hem if hem else length)
-            hz = 0.5 * cfg.cloth_hem_thickness if hem else h  # the hem also rests on the table
+                               axis=[0, -1, 0], stiffness=0.0 if hem else c.stiffness,
+                               damping=0.0 if hem else c.damping, armature=c.armature)
+            lx = 0.5 * (c.hem if hem else length)
+            hz = 0.5 * c.hem_thickness if hem else h  # the hem also rests on the table
             body.add_geom(name=f"{name}_geom", type=mujoco.mjtGeom.mjGEOM_BOX,
-                          pos=[lx, 0, hz - 2 * h], size=[lx, hw, hz], density=cfg.cloth_density,
+                          pos=[lx, 0, hz - 2 * h], size=[lx, hw, hz], density=c.density,
                           friction=fr,
                           material="cloth_hem" if hem else ("cloth", "cloth_alt")[k % 2],
                           **_bits(hem))
@@ -151,12 +156,12 @@ class FoldCloth(Task):
         return far, near
 
     def first_stage(self, data, setting, ids, cfg):
-        return data.xpos[ids.hem_body][2] > cfg.cloth_lift_height
+        return data.xpos[ids.hem_body][2] > cfg.fold_cloth.lift_height
 
     def success(self, data, setting, ids, cfg):
         far, near = self.edges(data, ids)
-        close = jnp.linalg.norm(far[:, :2] - near[:, :2], axis=-1) < cfg.cloth_fold_threshold
-        down = far[:, 2] < cfg.cloth_rest_height
+        close = jnp.linalg.norm(far[:, :2] - near[:, :2], axis=-1) < cfg.fold_cloth.fold_threshold
+        down = far[:, 2] < cfg.fold_cloth.rest_height
         return jnp.all(close & down)
 
     def expert_waypoints(self, key, data, setting, ids, embodiment, cfg):
@@ -176,13 +181,13 @@ class FoldCloth(Task):
         fold = data.xpos[ids.panel_body[len(ids.panel_body) // 2]]
         r0 = jnp.dot(hem - fold, axis)
         angle = jnp.deg2rad(jnp.asarray(ARC_DEG, jnp.float32))
-        radius = r0 - 0.5 * cfg.cloth_hem * angle / jnp.pi
+        radius = r0 - 0.5 * cfg.fold_cloth.hem * angle / jnp.pi
         arc_pts = (fold[None, :2] + (radius * jnp.cos(angle))[:, None] * axis[None, :2]
                    + (grasp - hem)[None, :2])
         arc_z = GRASP_Z + radius * jnp.sin(angle)
         carry = jnp.concatenate([arc_pts, arc_z[:, None]], axis=1)
         place = carry[-1].at[2].set(PLACE_Z)
-        place = place.at[:2].add(axis[:2] * cfg.cloth_place_offset)
+        place = place.at[:2].add(axis[:2] * cfg.fold_cloth.place_offset)
         place = experts.jitter(k_place, place, ecfg.approach_noise)
         retreat = place.at[2].set(RETREAT_Z)
         # close in two steps: slowly onto the hem's sides (fast fingers would tunnel into the

@@ -8,10 +8,10 @@ the fingers with the bar move the drawer. Settings vary the cabinet pose (positi
 every setting randomises the position by +-``cfg.randomisation`` in x and y. Robot
 demonstrations cover settings #0-#2, human ones all five.
 
-Success: the drawer is open more than ``cfg.drawer_open_threshold``. First stage (handle
+Success: the drawer is open more than ``cfg.open_drawer.open_threshold``. First stage (handle
 hooked): a finger touches the handle bar while the drawer has opened more than
-``cfg.drawer_move_threshold``.
-Attempts (``engaging``): the effector (gripper centre) is within ``cfg.drawer_engage_radius``
+``cfg.open_drawer.move_threshold``.
+Attempts (``engaging``): the effector (gripper centre) is within ``cfg.open_drawer.engage_radius``
 of the handle bar's surface. The robot expert's approach (pre-hook, hook, pull, back-off) stays
 within 0.045 m of it and its hover / retreat keyframes lie >= 0.094 m away, so the default
 0.07 m makes its whole hook one attempt; a policy that misses, backs off past the radius and
@@ -30,6 +30,7 @@ from sfcrp_jax.config import ConfigError, SimConfig
 from sfcrp_jax.sim import experts
 from sfcrp_jax.sim.embodiments import FINGERS
 from sfcrp_jax.sim.scene import add_box
+from sfcrp_jax.sim.task_configs import OpenDrawerConfig
 from sfcrp_jax.sim.tasks import Task, register, yaw_quat
 
 # setting -> (cabinet front x, y (m), yaw (deg)); the front faces +x rotated by yaw
@@ -58,6 +59,11 @@ BACK_OFF = 0.015  # release: move back towards the cabinet before lifting out of
 RETREAT_DZ = 0.12
 
 
+def default_config() -> OpenDrawerConfig:
+    """Open Drawer's simulation settings (``sim.open_drawer``) with their defaults."""
+    return OpenDrawerConfig()
+
+
 @dataclasses.dataclass(frozen=True)
 class OpenDrawerIds:
     cabinet_qpos: int  # qpos address of the cabinet's free joint
@@ -74,7 +80,6 @@ class OpenDrawer(Task):
     task_id = 1
     n_settings = len(SETTINGS)
     robot_settings = (0, 1, 2)
-    episode_time_key = "drawer_episode_time"
 
     def add_to(self, spec: mujoco.MjSpec, cfg: SimConfig) -> None:
         fr = [cfg.friction, 0.005, 0.0001]
@@ -88,8 +93,9 @@ class OpenDrawer(Task):
                 friction=fr)
         drawer = cab.add_body(name="drawer", pos=[0, 0, 0])
         drawer.add_joint(name="drawer_slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0],
-                         range=[0.0, cfg.drawer_travel], limited=mujoco.mjtLimited.mjLIMITED_TRUE,
-                         damping=cfg.drawer_damping, armature=cfg.drawer_armature)
+                         range=[0.0, cfg.open_drawer.travel],
+                         limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+                         damping=cfg.open_drawer.damping, armature=cfg.open_drawer.armature)
         zb, zt = FRONT_Z
         hw = HALF_WIDTH - 0.01
         m_part = DRAWER_MASS / 5
@@ -148,10 +154,10 @@ class OpenDrawer(Task):
         touch = (((g[:, 0] == ids.bar_geom) & jnp.isin(g[:, 1], fingers))
                  | ((g[:, 1] == ids.bar_geom) & jnp.isin(g[:, 0], fingers)))
         hooked = jnp.any(touch & (c.dist < 0))
-        return hooked & (self.opening(data, ids) > cfg.drawer_move_threshold)
+        return hooked & (self.opening(data, ids) > cfg.open_drawer.move_threshold)
 
     def success(self, data, setting, ids, cfg):
-        return self.opening(data, ids) > cfg.drawer_open_threshold
+        return self.opening(data, ids) > cfg.open_drawer.open_threshold
 
     @staticmethod
     def bar_distance(data, ids) -> jax.Array:
@@ -162,21 +168,21 @@ class OpenDrawer(Task):
         return jnp.linalg.norm(local - jnp.clip(local, -half, half))
 
     def engaging(self, data, setting, ids, cfg):
-        if not cfg.drawer_engage_radius > 0:
-            raise ConfigError(f"sim.drawer_engage_radius={cfg.drawer_engage_radius}: expected a "
-                              "distance > 0 (m) from the handle bar")
-        return self.bar_distance(data, ids) < cfg.drawer_engage_radius
+        if not cfg.open_drawer.engage_radius > 0:
+            raise ConfigError(f"sim.open_drawer.engage_radius={cfg.open_drawer.engage_radius}: "
+                              "expected a distance > 0 (m) from the handle bar")
+        return self.bar_distance(data, ids) < cfg.open_drawer.engage_radius
 
     def expert_waypoints(self, key, data, setting, ids, embodiment, cfg):
         ecfg = experts.expert_config(cfg, embodiment)
         k_hover, k_hook, k_pull, k_plan = jax.random.split(key, 4)
         axis = data.xmat[ids.cabinet_body][:, 0]  # slide direction (world), horizontal
         bar = data.geom_xpos[ids.bar_geom]
-        hook = bar - axis * (BAR_HALF[0] + 0.5 * BAR_GAP - cfg.drawer_hook_offset)
+        hook = bar - axis * (BAR_HALF[0] + 0.5 * BAR_GAP - cfg.open_drawer.hook_offset)
         hook = experts.jitter(k_hook, hook.at[2].add(-HOOK_DEPTH), ecfg.approach_noise)
         pre = hook.at[2].add(PRE_HOOK_DZ)
         hover = experts.jitter(k_hover, hook.at[2].add(HOVER_DZ), ecfg.hover_noise)
-        pull_len = cfg.drawer_pull * jax.random.uniform(k_pull, (), minval=1.0, maxval=1.15)
+        pull_len = cfg.open_drawer.pull * jax.random.uniform(k_pull, (), minval=1.0, maxval=1.15)
         pulled = hook + axis * pull_len
         back = pulled - axis * BACK_OFF
         retreat = back.at[2].add(RETREAT_DZ)

@@ -19,7 +19,13 @@ import numpy as np
 from sfcrp_jax.config import SimConfig
 from sfcrp_jax.sim import experts
 from sfcrp_jax.sim.scene import add_box
+from sfcrp_jax.sim.task_configs import PickBowlConfig
 from sfcrp_jax.sim.tasks import Task, register
+
+
+def default_config() -> PickBowlConfig:
+    """Pick Bowl's simulation settings (``sim.pick_bowl``) with their defaults."""
+    return PickBowlConfig()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,7 +81,6 @@ class PickBowl(Task):
     task_id = 0
     n_settings = len(SETTINGS)
     robot_settings = (0, 1, 2, 3)
-    episode_time_key = "bowl_episode_time"
 
     def add_to(self, spec: mujoco.MjSpec, cfg: SimConfig) -> None:
         fr = [cfg.friction, 0.005, 0.0001]
