@@ -1,7 +1,7 @@
 """Closed-loop evaluation throughput: E MJX environments, camera -> cloud -> policy -> step, one jit.
 
     python benchmarks/closed_loop.py --small                  # CPU check (quickstart models, E=2)
-    python benchmarks/closed_loop.py --batch 256 1024 4096    # GPU, DESIGN.md model sizes
+    python benchmarks/closed_loop.py --batch 256 1024 4096    # GPU, the design's model sizes
 
 One JSON line per (case, batch); each times ``evaluate.ClosedLoop.compiled(steps)`` (vmapped
 reset + one ``lax.scan`` of ``--steps`` control steps) after an ahead-of-time compile:
@@ -66,7 +66,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=2, help="timed repetitions (median)")
     ap.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
     ap.add_argument("--no-flow", action="store_true", help="agent without SFCr (DP3 baseline)")
-    ap.add_argument("--preset", default=None, help="config preset (default: DESIGN.md sizes)")
+    ap.add_argument("--preset", default=None, help="config preset (default: the design's sizes)")
     ap.add_argument("overrides", nargs="*", help="key.sub=value config overrides")
     a = ap.parse_args()
     preset = a.preset or ("quickstart" if a.small else None)

@@ -22,7 +22,7 @@ One JSON line per case (each with ``device_kind``, ``knn_method`` and ``compile_
 Every case compiles once (``lower().compile()``, timed as ``compile_s``) and runs that
 executable. ``--profile DIR`` keeps a perfetto trace of 5 bf16 train steps at the largest
 batch as ``DIR/perfetto_trace.json.gz`` (``benchmarks/trace_summary.py DIR`` summarises it).
-Each mode fits one GPU call (see benchmarks/README.md for the timings):
+Each mode fits one GPU call (benchmarks/RESULTS.md has the timings):
 
     python benchmarks/sfcr.py --only ablation --batches 256 --dtypes bf16 fp32 --profile DIR
     python benchmarks/sfcr.py --only train --batches 64 256 --dtypes bf16

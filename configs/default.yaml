@@ -1,2 +1,2 @@
-# Defaults of DESIGN.md; every other preset starts from here.
+# Defaults of docs/design.md; every other preset starts from here.
 name: default

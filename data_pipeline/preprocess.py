@@ -29,7 +29,8 @@ from data_pipeline.voxel import sample_fixed, statistical_outliers, voxel_downsa
 from sfcrp_jax.config import PipelineConfig
 from sfcrp_jax.data.store import DatasetReader, DatasetWriter, Episode
 
-ROBOT_COLOUR = np.array([1.0, 0.0, 1.0], np.float32)  # recolour of robot/hand points (DESIGN.md)
+# recolour of robot/hand points (docs/design.md, "SFCr")
+ROBOT_COLOUR = np.array([1.0, 0.0, 1.0], np.float32)
 SEGMENTERS = ("auto", "masks", "grabcut", "none")
 
 

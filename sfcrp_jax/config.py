@@ -8,7 +8,7 @@ converted back into plain frozen dataclass instances, so code never sees OmegaCo
 Presets may inherit: a top-level ``_base_: other_preset`` key merges ``other_preset`` first.
 
 This module must not import jax: ``data_pipeline`` (numpy-only) reads its section from here.
-Every default stated in DESIGN.md lives here, never as a literal deep inside the code.
+Every default of docs/design.md lives here, never as a literal deep inside the code.
 """
 from __future__ import annotations
 
@@ -79,7 +79,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class SFCrConfig:
-    """Scene-flow Transformer (DESIGN.md "SFCr")."""
+    """Scene-flow Transformer (docs/design.md, "SFCr")."""
 
     n_groups: int = 256  # G FPS centres
     group_size: int = 32  # K neighbours per group
@@ -103,7 +103,6 @@ class SFCrConfig:
     precompute_groups: bool = True
     # Decoder attention: "flax" (nn.dot_product_attention, einsum + fp32 softmax), "xla" or
     # "cudnn" (jax.nn.dot_product_attention; cudnn = fused flash attention, GPU + bf16 only).
-    # The H100 profile of the bf16 step puts its softmax / mask / transpose kernels in the top 25.
     attention_impl: str = "flax"
 
 
@@ -118,7 +117,7 @@ class QueryConfig:
 
 @dataclass(frozen=True)
 class FCrPConfig:
-    """Flow- and cropped-point-cloud-conditioned policy (DESIGN.md "FCrP")."""
+    """Flow- and cropped-point-cloud-conditioned policy (docs/design.md, "FCrP")."""
 
     crop_half_extent: float = 0.12  # m
     n_crop_points: int = 512
@@ -148,8 +147,8 @@ class FCrPConfig:
     skip_window: int = 8  # ... within this many next steps
     # deploy, batched agent: environments whose flows SFCr predicts at once (lax.map over
     # chunks; 0 = all E in one vmap; E <= flow_chunk is one vmap either way). Bounds SFCr's
-    # (E, groups, neighbours, C) activations: at E = 4096 and DESIGN.md sizes one vmap asks
-    # for a 32 GiB buffer and fails on an 80 GB H100 (benchmarks/README.md)
+    # (E, groups, neighbours, C) activations: at E = 4096 and the design's sizes one vmap asks
+    # for a 32 GiB buffer, which an 80 GB card's GEMM autotuner cannot fit
     flow_chunk: int = 1024
     gripper_closed_above: float = 0.5  # gripper command above this = closed
     normalizer_range_eps: float = 1e-4  # limits normaliser: narrower ranges are not scaled

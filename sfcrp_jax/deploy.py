@@ -89,12 +89,11 @@ class SFCrPAgent:
 
         - ``"constants"``: compiled into this agent's step (jax embeds closed-over arrays in
           the program), so a call passes only the state, observation and key: the fastest
-          control step (bf16 act at batch 1, DP3 dims, H100: 3.57 ms against 4.01 with the
-          weights as arguments; benchmarks/README.md, "Thirty-sixth session"), at the cost of
-          one compilation per agent, holding the weights (~0.5-1 GB at DP3's dims);
+          control step (benchmarks/RESULTS.md, "FCrP"), at the cost of one compilation per
+          agent, holding the weights (~0.5-1 GB at DP3's dims);
         - ``"arguments"``: passed to one jitted step shared by every agent of ``config``
           (``trained_step_fn``), their small leaves packed into one array per dtype
-          (``packed_leaves``: ~40 arrays per call instead of ~150; 3.90 ms above): swapping
+          (``infer.packed_leaves``: ~40 arrays per call instead of ~150): swapping
           checkpoints recompiles nothing.
         """
         from sfcrp_jax.infer import prepared_params

@@ -70,11 +70,11 @@ def farthest_point_sample(
 
 
 KNN_METHODS = ("fused_min", "fused_lex", "rounds", "top_k")
-# Per backend, the fastest for SFCr's grouping (256 queries x 4096 points, k = 32), measured
-# with benchmarks/knn_variants.py: the dev CPU runs fused_min ~3x faster than rounds; an H100
-# runs rounds fastest (12.6 vs 17.4 ms fused_min, 18.2 top_k at B = 256; the (Q, N) matrix is
-# cheap in HBM, while recomputing it per round is not). All methods give identical results, so
-# this is purely a speed choice.
+# Per backend, the fastest for SFCr's grouping (256 queries x 4096 points, k = 32) by
+# benchmarks/knn_variants.py (numbers: benchmarks/RESULTS.md): on a CPU fused_min, which never
+# materialises the (Q, N) matrix; on a GPU rounds (the matrix is cheap in HBM, while
+# recomputing it per round is not). All methods give identical results, so this is purely a
+# speed choice.
 KNN_DEFAULT = {"cpu": "fused_min", "gpu": "rounds"}
 
 

@@ -5,8 +5,8 @@ clouds, a block of frames for the small per-frame arrays) and full size along th
 chunk written (``write_empty_chunks``) so that a missing chunk file means corruption rather than
 "all fill value".
 
-Reading a handful of frames through zarr's generic (async) machinery costs ~0.5 ms per chunk, an
-order of magnitude more than decoding the chunk itself, and the loaders read several frames per
+Reading a handful of frames through zarr's generic (async) machinery costs an order of
+magnitude more than decoding the chunk itself, and the loaders read several frames per
 sample. ``ChunkedArray`` therefore reads chunks of arrays whose metadata match exactly the layout
 written here straight from the chunk files laid out by the zarr v3 spec (default chunk key
 encoding ``c/i/j/k``, ``bytes`` + ``blosc`` codecs); any other layout falls back to zarr.

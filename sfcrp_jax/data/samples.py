@@ -138,7 +138,7 @@ def _clouds(reader: DatasetReader, info: EpisodeInfo, frames, n_points: int,
 
 def _displacements(traj: np.ndarray) -> np.ndarray:
     """(Q, T+1, 3) positions -> (Q, T, 3) F_i - F_0 (explicit repeat: numpy's broadcast over
-    a length-1 axis with 3 channels is ~3x slower)."""
+    a length-1 axis with 3 channels is slower)."""
     return traj[:, 1:] - np.repeat(traj[:, :1], traj.shape[1] - 1, axis=1)
 
 
@@ -154,7 +154,7 @@ def _rows(arr: np.ndarray, idx: np.ndarray, mask: np.ndarray,
     shape = (idx.size,) + (arr.shape[1:] if frames is None else (frames.size,) + arr.shape[2:])
     if arr.shape[0] == 0 or not mask.any():
         return np.zeros(shape, arr.dtype)
-    # whole rows first, then the frame axis: ~3x faster than one 2-D fancy index
+    # whole rows first, then the frame axis: faster than one 2-D fancy index
     out = arr[np.where(mask, idx, 0)]
     if frames is not None:
         out = np.take(out, frames, axis=1)

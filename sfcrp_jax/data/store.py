@@ -67,7 +67,8 @@ PREDICTED_FLOW_LAYOUT = {
 
 @dataclass
 class Episode:
-    """One demonstration video (DESIGN.md "Data"). T frames, N points, M tracks, A action dims.
+    """One demonstration video (docs/design.md, "Data model"). T frames, N points, M tracks,
+    A action dims.
 
     points (T,N,7) f32: xyz (m, world), rgb in [0,1], seg flag (1 = robot/hand); points_mask
     (T,N) bool; tracks (M,T,3) f32 world positions at every frame; track_visible (M,T) bool;

@@ -2,15 +2,13 @@
 per argument.
 
 Why: a jitted call pays host time for every array it is passed (jax's argument checks, PjRt's
-buffer handling), ~2 us each on a GPU host. A deployed policy's params are ~140 leaves at DP3's
-dims, 110 of them under 64 k elements (biases, norm affines), so a batch-1 act call spent
-~0.3 ms before its first kernel (benchmarks/README.md, "FCrP"). ``pack_leaves`` keeps the large
-leaves as they are (unpacking a slice of a packed weight would cost a copy on the GPU) and
-ravels the small ones side by side; the result is a pytree of those few arrays, and
-``unpacked`` inside the jitted function gives the original tree back with static slices.
-Measured (H100, bf16 act at DP3 dims, 159 -> 44 arrays): dispatch 0.29 ms less, GPU work
-0.09 ms more (the slices of the small leaves), one call 3.90 against 4.01 ms; weights compiled
-in as constants (``deploy.SFCrPAgent``'s default) were faster still, 3.57 ms.
+buffer handling). A deployed policy's params are ~140 leaves at DP3's dims, 110 of them under
+64 k elements (biases, norm affines), a large part of a batch-1 act call's host time.
+``pack_leaves`` keeps the large leaves as they are (unpacking a slice of a packed weight would
+cost a copy on the GPU) and ravels the small ones side by side; the result is a pytree of
+those few arrays, and ``unpacked`` inside the jitted function gives the original tree back
+with static slices (a little more GPU work for much less dispatch). Weights compiled in as
+constants (``deploy.SFCrPAgent``'s default) need no arguments at all.
 """
 from __future__ import annotations
 

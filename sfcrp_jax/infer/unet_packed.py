@@ -100,8 +100,8 @@ def _gemm(x, w, n_taps: int, dtype, split_k: int = 1) -> jax.Array:
     it in float32. With ``conv_split(B Lp, Cin, split_k)`` = S > 1: the S partial products
     over Cin's S slices, (S, B, Lp, T, Cout) in ``dtype`` too, one batched GEMM whose partials
     the epilogue adds (XLA's own split-K adds float32 partials in a separate kernel; in bf16
-    the partials, as the taps, cost half the bytes: with float32 ones the split convs'
-    epilogues took 3.2-3.7 us on an H100, the others 2.0-2.7)."""
+    the partials, as the taps, cost half the bytes, which the split convs' epilogues read
+    twice)."""
     b, lp, cin = x.shape
     s = conv_split(b * lp, cin, split_k)
     if s == 1:

@@ -1,5 +1,5 @@
 """FCrP network: DP3 point encoder per state + proprio MLP + flow encoder -> FiLM condition of a
-conditional UNet1D that denoises the action sequence (DESIGN.md "FCrP").
+conditional UNet1D that denoises the action sequence (docs/design.md, "FCrP").
 
 ``encode(obs) -> cond`` runs once per observation; ``denoise(x, t, cond, exec_mask)`` runs once
 per diffusion step; ``__call__`` chains both (used for init and training).

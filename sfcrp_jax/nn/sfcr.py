@@ -1,4 +1,4 @@
-"""SFCr: the cross-embodiment scene-flow Transformer (DESIGN.md "SFCr").
+"""SFCr: the cross-embodiment scene-flow Transformer (docs/design.md, "SFCr").
 
 One scene cloud ``(N, 7)`` (xyz m, rgb in [0,1], seg flag) becomes ``G`` group tokens: FPS centres,
 ``K`` nearest neighbours each (xyz relative to the centre), a PointNet with a masked max-pool plus a
