@@ -8,7 +8,7 @@ converted back into plain frozen dataclass instances, so code never sees OmegaCo
 Presets may inherit: a top-level ``_base_: other_preset`` key merges ``other_preset`` first.
 
 This module must not import jax: ``data_pipeline`` (numpy-only) reads its section from here.
-Every default stated in DESIGN.md lives here, never as a literal deep inside the code.
+Every default of docs/design.md lives here, never as a literal deep inside the code.
 """
 from __future__ import annotations
 
@@ -21,6 +21,8 @@ from typing import Any, Optional, Sequence, Tuple
 import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
+
+from sfcrp_jax.sim.task_configs import FoldClothConfig, OpenDrawerConfig, PickBowlConfig
 
 
 class ConfigError(ValueError):
@@ -78,7 +80,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class SFCrConfig:
-    """Scene-flow Transformer (DESIGN.md "SFCr")."""
+    """Scene-flow Transformer (docs/design.md, "SFCr")."""
 
     n_groups: int = 256  # G FPS centres
     group_size: int = 32  # K neighbours per group
@@ -113,7 +115,6 @@ class SFCrConfig:
     precompute_groups: bool = True
     # Decoder attention: "flax" (nn.dot_product_attention, einsum + fp32 softmax), "xla" or
     # "cudnn" (jax.nn.dot_product_attention; cudnn = fused flash attention, GPU + bf16 only).
-    # The H100 profile of the bf16 step puts its softmax / mask / transpose kernels in the top 25.
     attention_impl: str = "flax"
 
 
@@ -128,7 +129,7 @@ class QueryConfig:
 
 @dataclass(frozen=True)
 class FCrPConfig:
-    """Flow- and cropped-point-cloud-conditioned policy (DESIGN.md "FCrP")."""
+    """Flow- and cropped-point-cloud-conditioned policy (docs/design.md, "FCrP")."""
 
     crop_half_extent: float = 0.12  # m
     n_crop_points: int = 512
@@ -158,70 +159,50 @@ class FCrPConfig:
     skip_window: int = 8  # ... within this many next steps
     # deploy, batched agent: environments whose flows SFCr predicts at once (lax.map over
     # chunks; 0 = all E in one vmap; E <= flow_chunk is one vmap either way). Bounds SFCr's
-    # (E, groups, neighbours, C) activations: at E = 4096 and DESIGN.md sizes one vmap asks
-    # for a 32 GiB buffer and fails on an 80 GB H100 (benchmarks/README.md)
+    # (E, groups, neighbours, C) activations: at E = 4096 and the design's sizes one vmap asks
+    # for a 32 GiB buffer, which an 80 GB card's GEMM autotuner cannot fit
     flow_chunk: int = 1024
     gripper_closed_above: float = 0.5  # gripper command above this = closed
     normalizer_range_eps: float = 1e-4  # limits normaliser: narrower ranges are not scaled
     normalizer_samples: int = 4096  # training samples the limits are fitted on (-1 = one epoch)
     flow_id: str = ""  # PF: id of the stored predicted flows (the SFCr checkpoint id)
     bf16: bool = False
-    # UNet convolutions: "matmul" (im2col + one matmul per conv) | "xla" (lax conv, cuDNN on GPU)
-    # | "shift" (stride-1 convs: one GEMM batched over the taps, shifted sum; nn/conv1d.py).
-    # H100, DP3 dims: matmul 7.1 vs 16.0 ms per batch-1 chunk (fp32), 30.3 vs 39.9 ms at batch
-    # 256, train step 22.1 vs 26.7 ms (benchmarks/README.md, FCrP)
+
+
+@dataclass(frozen=True)
+class InferConfig:
+    """How a trained policy is computed when it acts (``sfcrp_jax/infer/``), never what: the
+    same params and, up to float rounding, the same actions. The defaults are the batch-1
+    choices measured on an H100 (docs/design.md, "Deploying at batch 1"). The deployed agent
+    (``SFCrPAgent``) uses this section; training always runs the flax module, and acting at
+    large batch (training evaluation, the batched closed-loop evaluator) uses
+    ``sfcrp_jax.infer.MODULE`` (the flax module, faster than packed from batch ~256 up)."""
+
+    # the UNet inside the sampler: "packed" (infer/unet_packed.py: weights repacked once at
+    # deploy time, one GEMM + one fused epilogue per conv block) | "module" (the flax module)
+    unet: str = "packed"
+    # GroupNorm -> Mish -> FiLM/residual: "pallas" (one kernel per conv block with unet=packed,
+    # per norm with unet=module; Triton on GPU, Pallas' interpreter elsewhere; power-of-two
+    # lengths / group sizes, others take the jnp path) | "xla" (jnp, XLA fuses)
+    norm_impl: str = "pallas"
+    # unet=module: the convolutions, "matmul" (im2col + one matmul per conv) | "xla" (lax conv,
+    # cuDNN on GPU) | "shift" (one GEMM batched over the taps, shifted sum; nn/conv1d.py)
     conv_impl: str = "matmul"
-    # sampling computes every block's FiLM scale/bias for all inference steps before the DDIM
-    # loop (one matmul per block, not one per step; same actions); false: inside each step
+    # every block's FiLM scale/bias for all inference steps before the DDIM loop (one matmul
+    # per block, not one per step); false: inside each step
     film_precompute: bool = True
-    # UNet GroupNorm -> Mish -> FiLM/residual: "xla" (jnp, XLA fuses) | "pallas" (one kernel
-    # per norm; Triton on GPU, Pallas' interpreter elsewhere; power-of-two lengths/group sizes)
-    norm_impl: str = "xla"
-    # XLA command buffers (CUDA graphs) of the jitted act function and the deployed agent step:
-    # "xla" (XLA's default set) | "off" | "all" (+ the DDIM while loop and conds); policy.py
-    command_buffers: str = "xla"
-    # XLA's search over Triton GEMM tilings for the jitted act function and the deployed agent
-    # step: "default" | "exhaustive" (every tiling timed: ~4 min more compile at DP3 dims, which
-    # the persistent compilation cache keeps; H100, bf16, batch 1, packed: 4 % less GPU busy
-    # time in a clean A/B; benchmarks/README.md, "Thirty-third session")
-    gemm_search: str = "default"
-    # the UNet inside the sampler: "module" (the flax module, conv_impl / norm_impl) | "packed"
-    # (nn/unet1d_packed.py: weights repacked once by policy.inference_params, one GEMM + one
-    # fused epilogue per conv block; norm_impl picks the epilogue) | "stream" (nn/unet1d_stream
-    # .py: weights tiled once, one weight-streaming Pallas kernel per conv, epilogue included
-    # with norm_impl=pallas; for small batches) | "persist" (nn/unet1d_persist.py: the stream
-    # convs in ONE persistent kernel per evaluation, a grid barrier between convs; batch 1;
-    # needs norm_impl=pallas; ~2 min to compile; slower than packed: H200, DP3 dims, bf16
-    # 4.80 vs 4.22 ms, fp32 7.15 vs 5.37). Training always uses the module; same params and
-    # actions either way. H100, DP3 dims, bf16: packed 3.9-4.6 vs
-    # 6.2 ms at batch 1, 20.7 vs 17.3 ms at 256; stream no faster than packed at batch 1
-    # (H200: 4.8 vs 3.9 ms; H100: 4.64 vs 4.56 at stream_cols=64, stream_stages=3)
-    # (benchmarks/README.md, "FCrP")
-    unet_infer: str = "module"
-    # unet_infer=packed: the K split of the widest convs' GEMMs (Cin >= 2048) at batch-1 sizes
-    # (<= 64 rows), their partials added by the epilogue instead of XLA's own split-K
-    # reduction kernel (nn/unet1d_packed.conv_split; 90 fewer kernels per DP3-dims chunk);
-    # 1: XLA decides
+    # unet=packed: the K split (1, 2, 4, 8) of the widest convs' GEMMs (Cin >= 2048) at batch-1
+    # sizes (<= 64 rows), their partials added by the epilogue instead of XLA's own split-K
+    # reduction kernel (infer/unet_packed.conv_split); 1: XLA decides
     packed_split_k: int = 2
-    # unet_infer=packed, norm_impl=pallas: Triton warps per program of the conv epilogues
-    # (8 programs per conv at batch 1; 8 warps: 0.15 ms less busy per bf16 chunk than 4).
-    # With split 2: 3.58-3.63 vs 3.87-3.91 ms per bf16 chunk, 5.39 vs 5.61 fp32 (one quiet
-    # H100, DP3 dims; benchmarks/README.md, "Thirty-third session")
+    # unet=packed, norm_impl=pallas: Triton warps per program of the conv epilogues (1-16)
     epilogue_warps: int = 8
-    # unet_infer=stream/persist: ~programs per conv (nn/stream_conv.default_tiles: the Cin
-    # split; more programs keep more weight bytes in flight, more partials to add); tiling only
-    stream_programs: int = 256
-    # unet_infer=stream/persist: output channels per unit (a power of two >= 16; weights are
-    # tiled so when prepared) and the software-pipeline depth of its weight reads
-    stream_cols: int = 32
-    stream_stages: int = 2
-    # unet_infer=persist: resident programs per SM (the kernel's grid is this x the SM count;
-    # more than fit at once and every barrier times out: NaN actions, not a hang). H200 bf16:
-    # 2 per SM 4.80 ms, 1 per SM 6.83 (twice the weight reads in flight)
-    persist_per_sm: int = 2
-    # unet_infer=persist: warps per program (Triton's num_warps: 1, 2, 4, 8 or 16; 8 at one
-    # program per SM is no faster than 4: 6.90 vs 6.83 ms)
-    persist_warps: int = 4
+    # XLA command buffers (CUDA graphs) of the jitted act function and the deployed agent step:
+    # "xla" (XLA's default set) | "off" | "all" (+ the DDIM while loop and conds)
+    command_buffers: str = "xla"
+    # XLA's search over Triton GEMM tilings of the same functions: "default" | "exhaustive"
+    # (every tiling timed: minutes more compile at DP3 dims, for a few % less GPU time)
+    gemm_search: str = "default"
 
 
 @dataclass(frozen=True)
@@ -331,7 +312,7 @@ class SimConfig:
     episodes: int = 10  # kept (successful) episodes per setting written by gen-demos
     max_attempts: int = 4  # gen-demos gives up on a setting after episodes * max_attempts rollouts
     # control steps per rollout (a demo is cut where the expert ends); 0 = each task's own
-    # length, its *_episode_time below (sim.tasks.episode_steps resolves it)
+    # length, sim.<task>.episode_time (sim.tasks.episode_steps resolves it)
     episode_steps: int = 0
     end_margin: int = 5  # control steps kept after the expert's last waypoint
     length_bucket: int = 10  # demo lengths are rounded up to a multiple of this (few compiles)
@@ -350,41 +331,6 @@ class SimConfig:
     effector_max: Tuple[float, float, float] = (0.85, 0.45, 0.4)
     home_noise: float = 0.02  # m, uniform half-range of the effector start position
     lift_height: float = 0.05  # m above the resting height = "lifted" (first stage)
-    # per-task episode lengths (s): the slowest expert plan over settings and embodiments + >= 10 %,
-    # rounded up to whole seconds (whole length_buckets at 10 Hz); the slack lets a learned
-    # policy be slower than the expert. Measured: benchmarks/expert_durations.py
-    bowl_episode_time: float = 10.0  # Pick Bowl: expert plans end by 9.0 s
-    # Open Drawer (tasks/open_drawer.py)
-    drawer_open_threshold: float = 0.08  # m the drawer must be open for success
-    drawer_move_threshold: float = 0.005  # m open = "started to move" (first stage: hooked)
-    drawer_travel: float = 0.16  # m, slide joint range
-    drawer_damping: float = 2.0  # N s/m, slide joint damping
-    drawer_armature: float = 0.05  # kg, slide joint armature (stabilises the light drawer)
-    drawer_pull: float = 0.12  # m the expert pulls along the slide axis (x [1, 1.15] per episode)
-    drawer_hook_offset: float = 0.0  # m added to the hook point along the slide axis (tests: miss)
-    drawer_episode_time: float = 7.0  # s (expert plans end by 6.0 s)
-    # m: the effector (gripper centre) within this distance of the handle bar's surface is
-    # "engaging" the handle; a maximal run of engaging control steps is one attempt at the
-    # first stage (eval: first-try / retry hooks, the paper's Table III). The robot expert is
-    # one attempt for radii 0.045-0.09 m (its back-off peaks below 0.045 m, its hover and
-    # retreat stay beyond 0.094 m): 0.07 sits mid-band
-    drawer_engage_radius: float = 0.07
-    # Fold Cloth (tasks/fold_cloth.py): a chain of hinged thin box panels + a hem the fingers pinch
-    cloth_panels: int = 4  # even: the far half folds onto the near half
-    cloth_length: float = 0.3  # m, near edge to far edge (without the hem)
-    cloth_width: float = 0.1  # m, across the fold (the fingers pinch the hem across it)
-    cloth_thickness: float = 0.008  # m
-    cloth_hem: float = 0.02  # m, length of the hem panel at the far edge
-    cloth_hem_thickness: float = 0.024  # m: a thick (rolled) hem that round fingertips can pinch
-    cloth_density: float = 200.0  # kg/m^3
-    cloth_stiffness: float = 0.001  # N m/rad per hinge (rest: flat)
-    cloth_damping: float = 0.001  # N m s/rad per hinge
-    cloth_armature: float = 5e-5  # kg m^2 per hinge (stabilises the light panels)
-    cloth_fold_threshold: float = 0.03  # m, far-edge corner to its mirrored target (success)
-    cloth_rest_height: float = 0.03  # m, far-edge corners below this = lying (not held up)
-    cloth_lift_height: float = 0.04  # m, hem height = "lifted" (first stage)
-    cloth_place_offset: float = 0.0  # m, release point shift along the cloth (+: to the far edge)
-    cloth_episode_time: float = 10.0  # s (expert plans end by 8.4 s)
     n_tracks: int = 1024  # ground-truth tracks per episode
     batch_size: int = 64  # environments per jitted rollout
     seed: int = 0
@@ -393,6 +339,10 @@ class SimConfig:
         speed=0.26, speed_jitter=0.2, approach_noise=0.006, hover_noise=0.03, pause_max=0.4,
         close_time=0.4, min_segment=0.3, profile="minjerk", arc_height=0.04))
     camera: CameraConfig = field(default_factory=CameraConfig)
+    # each task's own settings (sim/task_configs.py, beside the task in sim/tasks/<task>.py)
+    pick_bowl: PickBowlConfig = field(default_factory=PickBowlConfig)
+    open_drawer: OpenDrawerConfig = field(default_factory=OpenDrawerConfig)
+    fold_cloth: FoldClothConfig = field(default_factory=FoldClothConfig)
 
 
 @dataclass(frozen=True)
@@ -460,6 +410,7 @@ class Config:
     sfcr: SFCrConfig = field(default_factory=SFCrConfig)
     query: QueryConfig = field(default_factory=QueryConfig)
     fcrp: FCrPConfig = field(default_factory=FCrPConfig)
+    infer: InferConfig = field(default_factory=InferConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     flow_train: TrainConfig = field(default_factory=lambda: TrainConfig(workdir="runs/flow"))
     policy_train: TrainConfig = field(  # the policy is evaluated with its EMA params
@@ -505,7 +456,47 @@ def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> list[dict]:
         raise ConfigError(f"{path}: a preset must be a mapping, got {type(raw).__name__}")
     base = raw.pop("_base_", None)
     chain = _read_yaml(_preset_path(str(base)), seen + (path,)) if base else []
-    return chain + [raw]
+    return chain + [upgrade_keys(raw)]
+
+
+# Keys that moved since run directories were first written: a YAML file (a preset or a run's
+# saved config.yaml) with an old key reads as the new one, and removed keys are dropped, so
+# old runs still load. Command-line overrides get no such help: an old key there is an error.
+MOVED_KEYS = {f"fcrp.{k}": f"infer.{k}" for k in (
+    "conv_impl", "norm_impl", "film_precompute", "packed_split_k", "epilogue_warps",
+    "command_buffers", "gemm_search")}
+MOVED_KEYS["fcrp.unet_infer"] = "infer.unet"
+MOVED_KEYS["sim.bowl_episode_time"] = "sim.pick_bowl.episode_time"
+MOVED_KEYS.update({f"sim.drawer_{f.name}": f"sim.open_drawer.{f.name}"
+                   for f in dataclasses.fields(OpenDrawerConfig)})
+MOVED_KEYS.update({f"sim.cloth_{f.name}": f"sim.fold_cloth.{f.name}"
+                   for f in dataclasses.fields(FoldClothConfig)})
+REMOVED_KEYS = tuple(f"fcrp.{k}" for k in ("stream_programs", "stream_cols", "stream_stages",
+                                            "persist_per_sm", "persist_warps"))
+
+
+def upgrade_keys(raw: dict) -> dict:
+    """A preset mapping with ``MOVED_KEYS`` moved and ``REMOVED_KEYS`` dropped (a copy; a
+    value already at the new key wins)."""
+    def copy(d):
+        return {k: copy(v) if isinstance(v, dict) else v for k, v in d.items()}
+
+    out = copy(raw)
+    for old in REMOVED_KEYS + tuple(MOVED_KEYS):
+        *path, leaf = old.split(".")
+        section = out
+        for part in path:
+            section = section.get(part) if isinstance(section, dict) else None
+        if not isinstance(section, dict) or leaf not in section:
+            continue
+        value = section.pop(leaf)
+        if old in MOVED_KEYS:
+            *path, leaf = MOVED_KEYS[old].split(".")
+            section = out
+            for part in path:
+                section = section.setdefault(part, {})
+            section.setdefault(leaf, value)
+    return out
 
 
 def _merge(schema: Any, layers: Sequence[Any], where: Sequence[str]) -> Config:

@@ -18,7 +18,7 @@ counts on the host (numpy).
 
 Attempts (the paper's Table III, Open Drawer: first-try / retry hooks of the handle): for a task
 that defines ``Task.engaging`` (the effector at the first stage's target, e.g. within
-``sim.drawer_engage_radius`` of the handle bar) the scan also carries a small counter
+``sim.open_drawer.engage_radius`` of the handle bar) the scan also carries a small counter
 (``attempt_step``): an attempt is a maximal run of engaging control steps, and the first stage
 counts for the attempt during which it first holds, or the last one before it (a policy that
 leaves the target and comes back has started a new attempt; a first stage without any engaging
@@ -145,9 +145,9 @@ def agent_policy(config: Config, task_id: int) -> LoopPolicy:
 def agent_params(sfcr_params, policy_params, norm, fcrp: Optional[FCrPConfig] = None) -> dict:
     """The ``params`` of ``agent_policy`` (sfcr_params may be None without flow). With the
     policy's ``fcrp`` config its params are prepared for inference once, here
-    (``policy.prepared_params``: bf16 cast, packed UNet), not in every jitted loop step."""
+    (``infer.prepared_params``: bf16 cast), not in every jitted loop step."""
     if fcrp is not None:
-        from sfcrp_jax.policy import prepared_params
+        from sfcrp_jax.infer import prepared_params
 
         policy_params = prepared_params(policy_params, fcrp)
     return {"sfcr": sfcr_params, "policy": policy_params, "norm": norm}

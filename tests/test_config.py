@@ -94,3 +94,40 @@ def test_range_rules_name_real_fields_and_words_stay_words():
         assert set(rules) <= {f.name for f in dataclasses.fields(classes[name])}, name
     cfg = C.load_config("default", ["data.device_frames=off", "policy_train.ema=off"])
     assert cfg.data.device_frames == "off" and cfg.policy_train.ema is False
+
+
+def test_run_configs_written_before_a_key_moved_still_load(tmp_path):
+    """A saved run config with the fast-path keys under ``fcrp`` (and the removed stream /
+    persist fields) reads them from their new section; an override with an old key is an
+    error naming it."""
+    old = tmp_path / "config.yaml"
+    old.write_text(yaml.safe_dump({"fcrp": {"horizon": 32, "unet_infer": "module",
+                                            "norm_impl": "xla", "epilogue_warps": 4,
+                                            "stream_cols": 32, "persist_warps": 4}}))
+    cfg = C.load_config(str(old))
+    assert cfg.fcrp.horizon == 32
+    assert (cfg.infer.unet, cfg.infer.norm_impl, cfg.infer.epilogue_warps) == ("module", "xla", 4)
+    assert C.load_config().infer == C.InferConfig()  # batch-1 defaults: packed, pallas
+    assert (C.InferConfig().unet, C.InferConfig().norm_impl) == ("packed", "pallas")
+    with pytest.raises(C.ConfigError, match="unet_infer"):
+        C.load_config(None, ["fcrp.unet_infer=packed"])
+
+
+def test_task_settings_live_in_their_own_sections():
+    """sim.<task>.*: each task's dataclass (sim/task_configs.py), importable without jax; a saved
+    config with the old flat sim.drawer_* / cloth_* / bowl_* keys reads them from there."""
+    from sfcrp_jax.sim.tasks import open_drawer
+
+    cfg = C.load_config(None, ["sim.open_drawer.engage_radius=0.05", "sim.fold_cloth.panels=6"])
+    assert cfg.sim.open_drawer.engage_radius == 0.05 and cfg.sim.fold_cloth.panels == 6
+    assert open_drawer.default_config() == C.SimConfig().open_drawer
+    with pytest.raises(C.ConfigError, match="drawer_engage_radius"):
+        C.load_config(None, ["sim.drawer_engage_radius=0.05"])
+    up = C.upgrade_keys({"sim": {"drawer_engage_radius": 0.05, "cloth_hem_thickness": 0.02,
+                                 "bowl_episode_time": 9.0}})
+    assert up == {"sim": {"open_drawer": {"engage_radius": 0.05},
+                          "fold_cloth": {"hem_thickness": 0.02},
+                          "pick_bowl": {"episode_time": 9.0}}}
+    code = ("import sys, sfcrp_jax.config, sfcrp_jax.sim.task_configs; "
+            "assert 'jax' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -13,7 +13,7 @@ up-sampling convs are a GEMM plus one elementwise XLA fusion (strided / interlea
 their taps). Per evaluation: one GEMM and one epilogue per conv block, ~60 kernels.
 
 The packed weights are a different layout of the same parameters: ``pack_unet`` runs once at
-deploy time (``policy.inference_params`` with ``FCrPConfig.unet_infer = "packed"``), never per
+deploy time (``infer.inference_params`` with ``InferConfig.unet = "packed"``), never per
 call, and ``apply_packed`` is the same function as ``ConditionalUnet1D.apply`` with
 precomputed FiLM projections (tests: the whole UNet against the flax module).
 """
@@ -24,14 +24,14 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from sfcrp_jax.config import FCrPConfig
+from sfcrp_jax.config import InferConfig
 from sfcrp_jax.nn.conv1d import conv_transpose_padding
-from sfcrp_jax.nn.conv_epilogue import conv_block_epilogue, unsplit
+from sfcrp_jax.infer.conv_epilogue import conv_block_epilogue, unsplit
 from sfcrp_jax.nn.fused_norm import mish
 from sfcrp_jax.nn.unet1d import ConditionalUnet1D, film_condition
 
 BLOCK = "ConditionalResidualBlock1D_{}"
-_DEFAULTS = FCrPConfig()  # apply_packed's split_k / warps: the config's defaults
+_DEFAULTS = InferConfig()  # apply_packed's split_k / warps: the config's defaults
 
 
 def _taps(*kernels, dtype) -> jax.Array:
@@ -44,12 +44,12 @@ def _f32(v) -> jax.Array:
     return jnp.asarray(v, jnp.float32)
 
 
-def _conv_block(p, dtype, res=None, lay=None) -> dict:
+def _conv_block(p, dtype, res=None) -> dict:
     """A Conv1dBlock's params {Conv_0, GroupNorm_0} (+ a residual 1x1 conv) packed; the
-    vectors in float32, as the epilogue computes (no cast inside the sampling loop).
-    lay(kernels, dtype): the weights' layout (default: the taps side by side)."""
+    vectors in float32, as the epilogue computes (no cast inside the sampling loop); the
+    kernels' taps side by side."""
     kernels = [p["Conv_0"]["kernel"]] + ([res["kernel"]] if res is not None else [])
-    out = dict(w=lay(kernels, dtype) if lay else _taps(*kernels, dtype=dtype),
+    out = dict(w=_taps(*kernels, dtype=dtype),
                b=_f32(p["Conv_0"]["bias"]),
                scale=_f32(p["GroupNorm_0"]["scale"]), gbias=_f32(p["GroupNorm_0"]["bias"]))
     if res is not None:
@@ -57,29 +57,26 @@ def _conv_block(p, dtype, res=None, lay=None) -> dict:
     return out
 
 
-def pack_unet(params, unet: ConditionalUnet1D, lay=None) -> dict:
+def pack_unet(params, unet: ConditionalUnet1D) -> dict:
     """The packed inference weights of ``unet``'s params (its ``{"params": ...}`` contents):
     conv kernels in the module's compute dtype, biases and norm affines in float32. Pure
-    (jittable): run it once, outside the sampler. lay(kernels, dtype): the weight layout of
-    every conv but the output projection (``nn.unet1d_stream`` tiles them); by default, and
-    for the projection, the taps side by side."""
+    (jittable): run it once, outside the sampler. Every conv's taps side by side."""
     dt = unet.dtype
     blocks = []
     for i in range(len(unet.block_features())):
         p = params[BLOCK.format(i)]
-        blocks.append(dict(c1=_conv_block(p["Conv1dBlock_0"], dt, p.get("Conv_0"), lay),
-                           c2=_conv_block(p["Conv1dBlock_1"], dt, lay=lay)))
+        blocks.append(dict(c1=_conv_block(p["Conv1dBlock_0"], dt, p.get("Conv_0")),
+                           c2=_conv_block(p["Conv1dBlock_1"], dt)))
     n = len(unet.down_dims)
-    taps = lambda ks, dt_: _taps(*ks, dtype=dt_)  # noqa: E731
 
-    def resample(q, lay_):
-        return dict(w=(lay_ or taps)([q["kernel"]], dt), b=_f32(q["bias"]))
+    def resample(q):
+        return dict(w=_taps(q["kernel"], dtype=dt), b=_f32(q["bias"]))
 
     return dict(blocks=blocks,
-                down=[resample(params[f"Conv_{i}"], lay) for i in range(n - 1)],
-                up=[resample(params[f"ConvTranspose_{i}"], lay) for i in range(n - 1)],
-                final=_conv_block(params["Conv1dBlock_0"], dt, lay=lay),
-                out=resample(params[f"Conv_{n - 1}"], None))
+                down=[resample(params[f"Conv_{i}"]) for i in range(n - 1)],
+                up=[resample(params[f"ConvTranspose_{i}"]) for i in range(n - 1)],
+                final=_conv_block(params["Conv1dBlock_0"], dt),
+                out=resample(params[f"Conv_{n - 1}"]))
 
 
 # split_k applies to GEMMs of at most this many rows (B (L + 2 pad)): batch-1 sizes, where a
@@ -90,7 +87,7 @@ SPLIT_MIN_CIN = 2048
 
 def conv_split(rows: int, cin: int, split_k: int) -> int:
     """The K split of a conv GEMM of ``rows`` rows and ``cin`` input channels under
-    ``FCrPConfig.packed_split_k``: split_k for the widest convs (Cin >= SPLIT_MIN_CIN, divisible)
+    ``InferConfig.packed_split_k``: split_k for the widest convs (Cin >= SPLIT_MIN_CIN, divisible)
     at <= SPLIT_MAX_ROWS rows, else 1."""
     ok = rows <= SPLIT_MAX_ROWS and cin >= SPLIT_MIN_CIN and cin % split_k == 0
     return split_k if ok else 1
@@ -103,8 +100,8 @@ def _gemm(x, w, n_taps: int, dtype, split_k: int = 1) -> jax.Array:
     it in float32. With ``conv_split(B Lp, Cin, split_k)`` = S > 1: the S partial products
     over Cin's S slices, (S, B, Lp, T, Cout) in ``dtype`` too, one batched GEMM whose partials
     the epilogue adds (XLA's own split-K adds float32 partials in a separate kernel; in bf16
-    the partials, as the taps, cost half the bytes: with float32 ones the split convs'
-    epilogues took 3.2-3.7 us on an H100, the others 2.0-2.7)."""
+    the partials, as the taps, cost half the bytes, which the split convs' epilogues read
+    twice)."""
     b, lp, cin = x.shape
     s = conv_split(b * lp, cin, split_k)
     if s == 1:
