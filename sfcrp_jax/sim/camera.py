@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from sfcrp_jax.sim.mjx_quiet import mjx
 
 from sfcrp_jax.config import CameraConfig
 

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mujoco import mjx
+from sfcrp_jax.sim.mjx_quiet import mjx
 
 from sfcrp_jax.sim.camera import Camera, Frame, posed, render
 

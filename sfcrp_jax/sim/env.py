@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from mujoco import mjx
+from sfcrp_jax.sim.mjx_quiet import mjx
 
 from sfcrp_jax.config import SimConfig
 from sfcrp_jax.sim import embodiments, experts

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
+from sfcrp_jax.sim.mjx_quiet import mjx
 
 from sfcrp_jax.sim.camera import Camera, cast, quat_to_mat
 from sfcrp_jax.sim.cloud import Cloud
