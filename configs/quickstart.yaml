@@ -22,6 +22,8 @@ data:
 query:
   max_queries: 32
 sfcr:
+  loss: l2  # departure from the paper's L1, as in configs/main.yaml (README "Departures")
+  offset_scale: 0.1
   n_groups: 32
   group_size: 16
   pointnet_dims: [32, 64]
