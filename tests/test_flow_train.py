@@ -144,3 +144,23 @@ def test_cli_train_flow_on_a_store(tmp_path):
 def test_horizon_mismatch_is_a_config_error():
     with pytest.raises(ConfigError, match="data.horizon"):
         ft.check_flow_config(load_config(None, ["sfcr.horizon=8"]))
+
+
+@pytest.mark.parametrize("loss", ["l1", "l2"])
+def test_flow_loss_matches_numpy_reference(loss, monkeypatch):
+    import dataclasses
+
+    import jax
+
+    cfg = dataclasses.replace(load_config(None, OVERFIT).sfcr, loss=loss, offset_scale=0.1)
+    rng = np.random.default_rng(1)
+    b, q, t = 2, 3, 4
+    pred = rng.normal(0, 0.05, (b, q, t, 3)).astype(np.float32)
+    batch = {"targets": rng.normal(0, 0.05, (b, q, t, 3)).astype(np.float32),
+             "target_mask": rng.random((b, q, t)) > 0.3, "query_mask": rng.random((b, q)) > 0.2}
+    monkeypatch.setattr(ft, "batched_offsets", lambda *a, **k: jax.numpy.asarray(pred))
+    value, _ = ft.flow_loss(None, batch, None, config=cfg)
+    valid = batch["target_mask"] & batch["query_mask"][:, :, None]
+    d = (pred - batch["targets"])[valid] / 0.1
+    ref = np.abs(d).mean() if loss == "l1" else (d ** 2).mean()
+    np.testing.assert_allclose(float(value), ref, rtol=1e-5)

@@ -189,3 +189,32 @@ def test_attention_impls_agree_and_are_checked(params, apply):
         with pytest.raises(ConfigError, match=match):
             sfcr_apply(params, cloud[0], mask[0], q[0], qm[0], 0,
                        config=SFCrConfig(**{**CFG.__dict__, **bad}))
+
+
+def test_offset_scale_scales_the_output_linearly(params):
+    import dataclasses
+
+    cloud, mask, queries, qmask = make_scene(3)
+    scaled = dataclasses.replace(CFG, offset_scale=0.1)
+    a = sfcr_offsets(params, cloud, mask, queries, qmask, 1, config=CFG)
+    b = sfcr_offsets(params, cloud, mask, queries, qmask, 1, config=scaled)
+    np.testing.assert_allclose(np.asarray(b), 0.1 * np.asarray(a), rtol=1e-5, atol=1e-7)
+
+
+def test_fourier_features_match_numpy_and_feed_the_spatial_encoder():
+    import dataclasses
+
+    from sfcrp_jax.nn.sfcr import fourier_features
+
+    xyz = np.random.default_rng(0).uniform(-0.5, 0.5, (5, 3)).astype(np.float32)
+    out = np.asarray(fourier_features(jnp.asarray(xyz), 3, 2.0))
+    w = 2 * np.pi * 2.0 ** np.arange(3) / 2.0
+    ang = (xyz[:, :, None] * w).reshape(5, -1)  # per coordinate, all frequencies
+    np.testing.assert_allclose(out, np.c_[xyz, np.sin(ang), np.cos(ang)], rtol=1e-5, atol=1e-6)
+    assert fourier_features(jnp.asarray(xyz), 0, 2.0).shape == (5, 3)
+    cfg = dataclasses.replace(CFG, pos_freqs=4)
+    p = init_sfcr(jax.random.PRNGKey(0), cfg, N, Q)
+    assert p["spatial_encoder"]["mlp"]["fc1"]["kernel"].shape[0] == 3 + 6 * 4
+    cloud, mask, queries, qmask = make_scene(4)
+    out = sfcr_offsets(p, cloud, mask, queries, qmask, 0, config=cfg)
+    assert out.shape == (Q, CFG.horizon, 3) and np.isfinite(np.asarray(out)).all()
