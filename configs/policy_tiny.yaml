@@ -16,6 +16,7 @@ fcrp:
   n_action: 4
   max_offset: 8
   flow_every: 8
+  skip_near_grasp: false  # a kept flow would re-plan at offsets 8-12, past max_offset 8
   down_dims: [64, 128]
   n_groups: 4
   point_dims: [16, 32]

@@ -32,9 +32,12 @@ sfcr:
   horizon: 8
 fcrp:
   n_crop_points: 128
-  horizon: 16
+  # the paper's cadence at half its lengths (H 48, offsets < 32, flow every 16, 8 actions):
+  # re-plans at offsets 0 and 4, and 8 and 12 after a flow kept near the grasp, all trained
+  horizon: 24
   n_action: 4
-  max_offset: 8
+  max_offset: 16
+  flow_every: 8
   down_dims: [64, 128]
   n_groups: 4
   point_dims: [16, 32]

@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 
 from sfcrp_jax.config import Config, FCrPConfig
+from sfcrp_jax.run_checks import (SAMPLER_FIELDS, check_cadence, check_flow_run,
+                                  check_flow_run_given, replan_offset_max)
 
 FlowFn = Callable[..., tuple[jax.Array, jax.Array]]
 PlanFn = Callable[[dict, jax.Array], jax.Array]
@@ -87,8 +89,9 @@ def flow_due(state: AgentState, cfg: FCrPConfig) -> tuple[jax.Array, jax.Array]:
     due = (t % cfg.flow_every) == 0
     near = plan_closes_gripper(state.plan, t - state.plan_step, cfg.skip_window,
                                cfg.gripper_closed_above)
-    # after a skip, re-plans until the next check use offsets up to t - f + flow_every - n_action
-    in_range = (t - state.flow_step) + cfg.flow_every - cfg.n_action < cfg.max_offset
+    # after a skip, re-plans until the next check use offsets up to t - f + flow_every - gcd
+    in_range = ((t - state.flow_step) + replan_offset_max(cfg.flow_every, cfg.n_action)
+                < cfg.max_offset)
     skip = due & (t > 0) & cfg.skip_near_grasp & near & in_range
     return due & ~skip, skip
 
@@ -125,6 +128,7 @@ def make_batched_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -
     use_flow = cfg.use_flow
     if cfg.flow_chunk < 0:
         raise ValueError(f"FCrPConfig.flow_chunk={cfg.flow_chunk}: expected >= 0")
+    check_cadence(cfg)  # re-plans only at offsets t - f the policy trained on
 
     def new_flow(s: AgentState, obs: AgentObs, key):
         start, flow, fmask = flow_fn(obs.cloud, obs.mask, obs.proprio, s.task_id, key)
@@ -230,10 +234,9 @@ def _jitted_step(models: Callable, cfg: FCrPConfig) -> Callable:
 
 
 PARAMS_AS = ("constants", "arguments")  # SFCrPAgent.from_params: how the step gets weights
-# the DiffusionConfig fields a deployed policy may change (SFCrPAgent.from_runs(sampler=)):
-# how the trained denoiser is sampled, never the schedule or prediction it was trained for
-SAMPLER_FIELDS = ("num_inference_steps", "sampler", "eta", "timestep_spacing", "scan_unroll",
-                  "step_inputs", "solver", "picard_tol", "picard_iters")
+# SAMPLER_FIELDS (run_checks): the DiffusionConfig fields a deployed policy may change
+# (SFCrPAgent.from_runs(sampler=)): how the trained denoiser is sampled, never the schedule
+# or prediction it was trained for
 
 
 def _trained_models(p, config: Config) -> tuple[Optional[FlowFn], PlanFn]:
@@ -309,7 +312,9 @@ class SFCrPAgent:
                   policy_step: Optional[int] = None, params_as: str = "constants",
                   sampler: Optional[dict] = None) -> "SFCrPAgent":
         """Load a ``sfcrp train-flow`` and a ``sfcrp train-policy`` run directory (EMA params
-        where kept); the flow model's ``sfcr``/``query`` sections join the policy's config.
+        where kept); the flow model's ``sfcr``/``query`` sections join the policy's config
+        (``run_checks.check_flow_run``: they must give the flows the policy trained on;
+        flow_run may be None for a policy without flow).
         params_as: as ``from_params``. sampler: ``DiffusionConfig`` fields to change for
         deployment (``SAMPLER_FIELDS``), e.g. ``dict(solver="picard", picard_iters=4)`` for
         the batch-1 latency of the Picard solver (benchmarks/README.md, "Thirty-seventh
@@ -322,10 +327,15 @@ class SFCrPAgent:
         if bad:
             raise ValueError(f"SFCrPAgent.from_runs: sampler may set {SAMPLER_FIELDS}, not "
                              f"{bad} (the trained schedule and prediction type stay)")
-        flow_cfg, sfcr_params, _ = load_flow_model(flow_run, flow_step)
         policy_cfg, policy_params, norm = load_policy(policy_run, policy_step)
-        config = replace(policy_cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query,
-                         **{f"diffusion.{k}": v for k, v in (sampler or {}).items()})
+        check_flow_run_given(policy_cfg, flow_run, f"SFCrPAgent.from_runs({policy_run})")
+        changes = {f"diffusion.{k}": v for k, v in (sampler or {}).items()}
+        sfcr_params = None
+        if policy_cfg.fcrp.use_flow:
+            flow_cfg, sfcr_params, step = load_flow_model(flow_run, flow_step)
+            check_flow_run(policy_cfg, flow_cfg, flow_run, step)
+            changes.update(sfcr=flow_cfg.sfcr, query=flow_cfg.query)
+        config = replace(policy_cfg, **changes)
         return cls.from_params(sfcr_params, policy_params, norm, config, seed, params_as)
 
     def reset(self, obs: AgentObs, task_id: int = 0) -> None:

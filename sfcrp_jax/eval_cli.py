@@ -77,12 +77,18 @@ def seen_settings(cfg: Config, task: str, episodes) -> tuple[int, ...]:
 
 
 def run_config(policy_run: str | Path, overrides: Sequence[str] = ()) -> Config:
-    """The policy run's ``config.yaml`` with ``overrides``."""
+    """The policy run's ``config.yaml`` with ``overrides``, which may change how the policy is
+    deployed and evaluated but nothing it was trained with (``run_checks.check_overrides``)."""
+    from sfcrp_jax.run_checks import check_overrides
+
     policy_run = Path(policy_run)
     if not (policy_run / "config.yaml").exists():
         raise FileNotFoundError(f"{policy_run}: not a policy run directory (no config.yaml); "
                                 "pass the workdir of `sfcrp train-policy`")
-    return load_config(str(policy_run / "config.yaml"), overrides)
+    trained = load_config(str(policy_run / "config.yaml"))
+    cfg = load_config(str(policy_run / "config.yaml"), overrides)
+    check_overrides(trained, cfg)
+    return cfg
 
 
 class EvalTask(NamedTuple):
@@ -114,17 +120,15 @@ def load_agent(policy_run: str | Path, flow_run: Optional[str | Path], cfg: Conf
 
     policy_run = Path(policy_run)
     require_checkpoint(policy_run)
+    from sfcrp_jax.run_checks import check_flow_run, check_flow_run_given
+
     sfcr_params = flow_cfg = None
+    check_flow_run_given(cfg, flow_run, str(policy_run))
     if cfg.fcrp.use_flow:
-        if flow_run is None:
-            raise ConfigError(f"{policy_run}: the policy uses flow (fcrp.use_flow=true); pass the "
-                              "SFCr run with --flow-run")
         from sfcrp_jax.predict_flows import load_flow_model
 
-        flow_cfg, sfcr_params, _ = load_flow_model(flow_run)
-        if flow_cfg.sfcr.horizon != cfg.data.horizon:
-            raise ConfigError(f"{flow_run}: sfcr.horizon={flow_cfg.sfcr.horizon} but the policy "
-                              f"{policy_run} was trained on flows of data.horizon={cfg.data.horizon}")
+        flow_cfg, sfcr_params, flow_step = load_flow_model(flow_run)
+        check_flow_run(cfg, flow_cfg, flow_run, flow_step)
     _, policy_params, norm = load_policy(policy_run)
     if flow_cfg is not None:
         cfg = replace(cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query)

@@ -128,8 +128,10 @@ def _stage_eval(cfg: Config, run_dir: Path, flow_run: Path, policy_run: Path) ->
 
 def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
     """Run every stage for ``cfg`` under ``run_dir``; returns (and writes) the summary."""
+    from sfcrp_jax.policy_train import check_policy_config
     from sfcrp_jax.train.metrics import read_metrics
 
+    check_policy_config(cfg)  # before the demonstrations, not after the flow model
     run_dir = Path(run_dir or cfg.main.workdir)
     run_dir.mkdir(parents=True, exist_ok=True)
     config_path = save_config(cfg, run_dir)

@@ -45,12 +45,14 @@ def _train(args) -> int:
 
     from sfcrp_jax import normalizer as nz
     from sfcrp_jax.config import ConfigError, load_config, replace
-    from sfcrp_jax.policy_train import NORMALIZER_FILE, fit_normalizer, train_policy
+    from sfcrp_jax.policy_train import (NORMALIZER_FILE, check_policy_config, fit_normalizer,
+                                        train_policy)
     from sfcrp_jax.train.loop import NonFiniteLossError
 
     cfg = load_config(args.preset, args.overrides)
     if args.workdir:
         cfg = replace(cfg, **{"policy_train.workdir": args.workdir})
+    check_policy_config(cfg)  # before any data is read
     workdir = Path(cfg.policy_train.workdir)
     train, fit, held, reader, episodes, table = policy_data(cfg)
     example = next(fit)

@@ -20,6 +20,7 @@ from sfcrp_jax.config import Config, ConfigError
 from sfcrp_jax.nn.fcrp import FCrPNet
 from sfcrp_jax.policy import init_params, jitted_act_fn, make_loss_fn, observe
 from sfcrp_jax.policy_obs import relative_actions
+from sfcrp_jax.run_checks import check_cadence
 from sfcrp_jax.train import sharding
 from sfcrp_jax.train.device_frames import DeviceFrames, jit_train_step, put_frames
 from sfcrp_jax.train.loop import run_training
@@ -42,6 +43,7 @@ def check_policy_config(cfg: Config) -> None:
                           f"{f.max_offset + f.n_action} actions from s_f")
     if f.crop_method not in ("random", "fps", "first"):
         raise ConfigError(f"fcrp.crop_method must be random|fps|first, got {f.crop_method!r}")
+    check_cadence(f)  # the deploy cadence re-plans only at offsets it trains on
 
 
 def flow_key(cfg: Config) -> str:

@@ -170,3 +170,15 @@ def test_from_runs_sampler_may_only_change_how_the_policy_is_sampled(tmp_path):
     with pytest.raises(ValueError, match="prediction_type"):  # checked before any loading
         SFCrPAgent.from_runs(tmp_path, tmp_path, sampler=dict(solver="picard",
                                                               prediction_type="epsilon"))
+
+
+def test_kept_flows_replan_only_at_trained_offsets_for_any_cadence():
+    """flow every 6, plans every 4 (offsets 0, 4, 2): skip-near-grasp keeps a flow only while
+    every re-plan until the next check stays below max_offset."""
+    cfg = FCrPConfig(horizon=H, flow_every=6, n_action=4, max_offset=16)
+    for grasp in (8, 14, 15):
+        rows = _run(cfg, grasp_step=grasp, n_steps=40)
+        replans = [i["offset"] for _, i in rows if i["replanned"]]
+        assert max(replans) < cfg.max_offset and max(replans) >= 6, (grasp, replans)
+        assert any(i["skipped_flow"] for _, i in rows)
+        assert all(a[0] == t for t, (a, _) in enumerate(rows))
