@@ -437,6 +437,9 @@ class EvalConfig:
     settings: Tuple[int, ...] = ()  # empty = every setting of each task
     record: bool = False  # keep per-step actions and proprio of every trial in the output
     workdir: str = "runs/eval"  # output directory of eval.json
+    # m: the effector within this distance of the object's grasp point (Task.grasp_point) is
+    # the "reached" phase of the per-phase failure breakdown
+    reach_radius: float = 0.02
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,10 @@ trials of every (task, setting), ``eval.batch_size`` environments per jitted cal
 the paper's Table II (successes, first stage reached but failed, seen / unseen averages) printed
 and written with every trial's row and the resolved config to ``OUT/eval.json`` (atomically).
 Tasks that count attempts (Open Drawer) add Table III: first-stage first-try and retry successes
-per setting and per task (``table.first_stage_tries``), attempts per trial.
+per setting and per task (``table.first_stage_tries``), attempts per trial. Every row and trial
+says how far it got through the task's phases (``Task.phase_names``, e.g. Pick Bowl: reached,
+grasped, lifted, released, succeeded): per setting the trials per phase reached and the failures
+per furthest phase, per trial its furthest phase and the step each phase was first reached.
 The config is the policy run's ``config.yaml`` plus the overrides (e.g. ``eval.trials=5``); with
 flow, the flow run's ``sfcr``/``query`` sections join it as in ``SFCrPAgent.from_runs``.
 """
@@ -162,6 +165,10 @@ def evaluate_agent(cfg: Config, params, plan=None, progress: bool = True) -> dic
             row = {"task": task, "setting": int(s[i]), "trial": int(j[i])}
             row.update({k: res[k][i].item() for k in ("success", "ever_success", "first_stage",
                                                        "success_step", "first_stage_step")})
+            names = get_task(task).phase_names
+            reached = int(ev.furthest_phase(res["phases"][i]))
+            row.update(furthest_phase=(["none"] + list(names))[reached],
+                       phase_steps={n: int(v) for n, v in zip(names, res["phase_step"][i])})
             if res.get("attempts") is not None:  # tasks with attempts (Table III)
                 row.update(attempts=int(res["attempts"][i]),
                            first_stage_attempt=int(res["first_stage_attempt"][i]))

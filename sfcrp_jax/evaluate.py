@@ -36,8 +36,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from sfcrp_jax.agent import AgentObs, init_state, make_batched_agent_step, make_flow_fn, make_plan_fn
-from sfcrp_jax.config import Config, FCrPConfig
+from sfcrp_jax.config import Config, ConfigError, FCrPConfig
 from sfcrp_jax.sim import experts
+from sfcrp_jax.sim.tasks import get_task
 from sfcrp_jax.sim.env import ACTION_DIM
 
 
@@ -65,6 +66,10 @@ class Outcome(NamedTuple):
     the first stage (maximal runs of engaging steps); first_stage_attempt (E,) int32 the attempt
     the first stage was reached in (1 = first try, >= 2 = retry, 0 = never); engaging (E, T)
     bool after each step, when recorded.
+    Phases (``Task.phase_names``, P of them): phases (E, P) bool, reached in order (a phase
+    counts once it holds at a step by which every earlier one was reached; the last, the task
+    solved, is ``success``); phase_step (E, P) int32 the control steps taken when each was first
+    reached (-1 = never).
     """
 
     success: jax.Array
@@ -78,6 +83,8 @@ class Outcome(NamedTuple):
     attempts: Optional[jax.Array] = None
     first_stage_attempt: Optional[jax.Array] = None
     engaging: Optional[jax.Array] = None
+    phases: Optional[jax.Array] = None
+    phase_step: Optional[jax.Array] = None
 
 
 # ----------------------------------------------------------------------------- attempts
@@ -121,6 +128,37 @@ def count_attempts(engaging, reached) -> tuple[jax.Array, jax.Array]:
                         attempts_init(engaging.shape[:-1]),
                         (jnp.moveaxis(engaging, -1, 0), jnp.moveaxis(reached, -1, 0)))
     return c.attempts, c.first_stage_attempt
+
+
+# ----------------------------------------------------------------------------- phases
+def latch_phases(phase_step: jax.Array, now: jax.Array, t: jax.Array) -> jax.Array:
+    """One control step of the phase record. phase_step (..., P) int32 steps at which each phase
+    was first reached (-1 = not yet); now (..., P) bool the phases' conditions after this step;
+    t (...) steps taken. Phase p is reached at the first step where it holds and phase p - 1
+    has been reached (this step included), so a trial's phases are a prefix of the task's."""
+    out, before = [], jnp.ones(now.shape[:-1], bool)
+    for p in range(now.shape[-1]):
+        old = phase_step[..., p]
+        new = jnp.where((old < 0) & now[..., p] & before, t, old)
+        out.append(new)
+        before = new >= 0
+    return jnp.stack(out, axis=-1)
+
+
+def furthest_phase(phases: np.ndarray) -> np.ndarray:
+    """(...,) int: the number of phases reached in order (0 = none) of phases (..., P) bool."""
+    return np.cumprod(np.asarray(phases, bool), axis=-1).sum(axis=-1)
+
+
+def phase_counts(names: Sequence[str], phases: np.ndarray, success: np.ndarray) -> dict:
+    """{"phases": {name: trials that reached it}, "failures_by_phase": {"none" | name: failed
+    trials whose furthest phase it is}} of phases (n, P) bool, success (n,) bool."""
+    names = list(names)
+    far = furthest_phase(phases)
+    fail = far[~np.asarray(success, bool)]
+    return {"phases": {n: int((far > i).sum()) for i, n in enumerate(names)},
+            "failures_by_phase": {n: int((fail == i).sum())
+                                  for i, n in enumerate(["none"] + names[:-1])}}
 
 
 # ----------------------------------------------------------------------------- policies
@@ -185,6 +223,9 @@ class ClosedLoop:
         self.gen, self.env, self.policy = gen, gen.env, policy
         chunk = gen.cfg.sim.camera.render_chunk if render_chunk is None else render_chunk
         self.render_chunk = int(chunk)
+        self.reach_radius = float(gen.cfg.eval.reach_radius)
+        if not self.reach_radius > 0:
+            raise ConfigError(f"eval.reach_radius={self.reach_radius}: expected a distance > 0 (m)")
         self.compiler_options = compiler_options
 
     def observe(self, states, keys: jax.Array) -> AgentObs:
@@ -220,33 +261,44 @@ class ClosedLoop:
                             k_init)
         never = jnp.full(settings.shape, -1, jnp.int32)
         task, counts = env.task, env.task.counts_attempts
-        rec0 = (states.success, never, never, attempts_init(settings.shape) if counts else None)
+        n_phases = len(task.phase_names)
+        phase0 = jnp.full(settings.shape + (n_phases,), -1, jnp.int32)
+        rec0 = (states.success, never, never, attempts_init(settings.shape) if counts else None,
+                phase0)
+        radius = self.reach_radius
 
         def body(c, t):
-            states, carry, (ever, s_step, f_step, att) = c
+            states, carry, (ever, s_step, f_step, att, p_step) = c
             k = step_keys(k_loop, t)
             obs = self.observe(states, k[:, 0])
             carry, actions, info = policy.step(params, carry, obs, k[:, 1])
             states = jax.vmap(env.step)(states, actions)
             s_step = jnp.where((s_step < 0) & states.success, states.t, s_step)
             f_step = jnp.where((f_step < 0) & states.lifted, states.t, f_step)
+            now = jax.vmap(lambda s: task.phases(s.data, s.setting, env.ids, env.cfg, radius))(
+                states)
+            p_step = latch_phases(p_step, now, states.t)
             eng = None
             if counts:
                 eng = jax.vmap(lambda s: task.engaging(s.data, s.setting, env.ids, env.cfg))(states)
                 att = attempt_step(att, eng, states.lifted)
             out = (info, actions, states.proprio, eng) if record else (info,)
-            return (states, carry, (ever | states.success, s_step, f_step, att)), out
+            return (states, carry, (ever | states.success, s_step, f_step, att, p_step)), out
 
-        (states, _, (ever, s_step, f_step, att)), out = jax.lax.scan(
+        (states, _, (ever, s_step, f_step, att, p_step)), out = jax.lax.scan(
             body, (states, carry, rec0), jnp.arange(n_steps))
         per_env = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), out)
-        return Outcome(success=states.success, ever_success=ever, first_stage=states.lifted,
+        success = states.success
+        # the last phase is the outcome itself, whichever earlier phase a check missed
+        p_step = p_step.at[:, -1].set(jnp.where(success, s_step, -1))
+        return Outcome(success=success, ever_success=ever, first_stage=states.lifted,
                        success_step=s_step, first_stage_step=f_step, info=per_env[0],
                        actions=per_env[1] if record else None,
                        proprio=per_env[2] if record else None,
                        attempts=att.attempts if counts else None,
                        first_stage_attempt=att.first_stage_attempt if counts else None,
-                       engaging=per_env[3] if record else None)
+                       engaging=per_env[3] if record else None,
+                       phases=p_step >= 0, phase_step=p_step)
 
     def compiled(self, n_steps: int, record: bool = False) -> Callable:
         """jit(episodes): (params, keys (E,), settings (E,)) -> Outcome; compiled once per
@@ -311,7 +363,8 @@ def success_table(task: str, settings: np.ndarray, results: dict,
     parenthesised count (first stage reached but the task not solved), first_stage and its rate
     (Open Drawer: handle hooked), ever_successes, mean_success_step over successes (or None).
     Tasks with attempts (``results["first_stage_attempt"]`` not None) add Table III's
-    ``first_try_counts`` and mean_attempts."""
+    ``first_try_counts`` and mean_attempts; results with ``phases`` add ``phase_counts`` (trials
+    per phase reached, failures per furthest phase)."""
     settings = np.asarray(settings)
     tries = results.get("first_stage_attempt")
     rows = []
@@ -332,6 +385,9 @@ def success_table(task: str, settings: np.ndarray, results: dict,
             k = np.asarray(tries)[m]
             row.update(first_try_counts(n, int((k == 1).sum()), int((k >= 2).sum())),
                        mean_attempts=float(np.asarray(results["attempts"])[m].mean()))
+        if results.get("phases") is not None:
+            row.update(phase_counts(get_task(task).phase_names, np.asarray(results["phases"])[m],
+                                    ok))
         rows.append(row)
     return rows
 
@@ -363,7 +419,8 @@ def _count_rate(count: int, rate: Optional[float]) -> str:
 def format_table(table: dict) -> str:
     """The table as text: ``successes/trials (+first-stage failures)`` per setting; when a task
     counts attempts, the first-stage first-try and retry successes (their %) per setting (``-``
-    for other tasks) and Table III per task. Tables without attempts print as before."""
+    for other tasks) and Table III per task; per setting with phases, one line of its failures
+    per furthest phase reached ("none": not even the first)."""
     tries = any("first_try_successes" in r for r in table["rows"])
     head = (f"{'task':<12} {'setting':>7} {'seen':>5} {'success':>14} {'rate %':>7} "
             f"{'1st stage %':>11}")
@@ -380,6 +437,12 @@ def format_table(table: dict) -> str:
                      f"{cell:>14} {100 * r['success_rate']:>7.2f} "
                      f"{100 * r['first_stage_rate']:>11.2f}"
                      + (f" {first:>14} {retry:>11}" if tries else ""))
+    for r in table["rows"]:
+        fails = r.get("failures_by_phase")
+        if fails is not None:
+            n = sum(fails.values())
+            where = ", ".join(f"{k} {v}" for k, v in fails.items()) if n else "-"
+            lines.append(f"{r['task']} #{r['setting']}: {n} failures stopped after: {where}")
     for name in ("seen", "unseen"):
         v = table[f"{name}_success_rate"]
         lines.append(f"{name} average success: " + ("-" if v is None else f"{100 * v:.2f} %"))

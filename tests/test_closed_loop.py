@@ -106,6 +106,45 @@ def test_lifting_without_placing_counts_as_first_stage_failure(scripted):
     assert "(+1)" in ev.format_table(ev.summarize(rows))
 
 
+def test_phases_say_where_each_trial_stopped(scripted):
+    """The expert goes through every phase in order; holding still reaches none; lifting
+    without placing stops after "lifted". The table counts failures per furthest phase."""
+    settings, r = scripted
+    names = ("reached", "grasped", "lifted", "released", "succeeded")
+    assert ev.get_task("pick_bowl").phase_names == names
+    assert r["phases"].shape == (6, 5) and r["phases"][:4].all()
+    steps = r["phase_step"][:4]
+    assert (np.diff(steps, axis=1) >= 0).all() and (steps[:, 0] > 0).all()
+    np.testing.assert_array_equal(steps[:, 2], r["first_stage_step"][:4])  # lifted
+    np.testing.assert_array_equal(steps[:, 4], r["success_step"][:4])
+    assert steps[:, 2].min() > steps[:, 1].max() - 40  # grasped shortly before the lift
+    assert not r["phases"][4].any() and (r["phase_step"][4] == -1).all()  # held still
+    np.testing.assert_array_equal(r["phases"][5], [True, True, True, False, False])
+    np.testing.assert_array_equal(ev.furthest_phase(r["phases"]), [5, 5, 5, 5, 0, 3])
+    rows = ev.success_table("pick_bowl", settings, r, seen_settings=(0, 1, 2, 3))
+    by = {row["setting"]: row for row in rows}
+    assert by[0]["phases"] == {"reached": 1, "grasped": 1, "lifted": 1, "released": 1,
+                               "succeeded": 1}
+    assert by[0]["failures_by_phase"] == {"none": 1, "reached": 0, "grasped": 0, "lifted": 0,
+                                          "released": 0}
+    assert by[1]["failures_by_phase"]["lifted"] == 1 and by[2]["failures_by_phase"]["none"] == 0
+    text = ev.format_table(ev.summarize(rows))
+    assert ("pick_bowl #1: 1 failures stopped after: none 0, reached 0, grasped 0, lifted 1, "
+            "released 0") in text
+    assert "pick_bowl #2: 0 failures stopped after: -" in text
+
+
+def test_phases_latch_in_order():
+    p = jnp.full((2, 3), -1, jnp.int32)
+    # env 0: phase 1 holds before phase 0 (not counted), then both; env 1: all at once
+    p = ev.latch_phases(p, jnp.array([[False, True, True], [True, True, True]]), jnp.array([1, 1]))
+    p = ev.latch_phases(p, jnp.array([[True, False, False], [False, False, False]]),
+                        jnp.array([2, 2]))
+    p = ev.latch_phases(p, jnp.array([[False, True, False], [False, False, False]]),
+                        jnp.array([3, 3]))
+    np.testing.assert_array_equal(np.asarray(p), [[2, 3, -1], [1, 1, 1]])
+
+
 def test_padding_keeps_per_trial_results_and_counts_only_real_trials(loop, scripted):
     """The scripted fixture's 6 trials again, as 7 trials in batches of 6 (one full call, one
     padded with 5 copies): the oracle trials in reversed positions and trial 0 once more in the
@@ -116,7 +155,8 @@ def test_padding_keeps_per_trial_results_and_counts_only_real_trials(loop, scrip
     modes = jnp.array([ORACLE] * 4 + [HOLD, LIFT_ONLY])
     out = ev.run_trials(loop, modes, keys[order], settings[order], N_STEPS, batch=6)
     assert out["success"].shape == (7,)
-    for k in ("success", "ever_success", "first_stage", "success_step", "first_stage_step"):
+    for k in ("success", "ever_success", "first_stage", "success_step", "first_stage_step",
+              "phase_step"):
         np.testing.assert_array_equal(out[k], ref[k][order], err_msg=k)
     rows = ev.success_table("pick_bowl", settings[order], out, seen_settings=(0, 1, 2, 3))
     assert [r["trials"] for r in rows] == [3, 2, 1, 1]

@@ -197,6 +197,18 @@ def test_missing_then_coming_again_is_a_retry_success(drawer):
     assert r["success"][x].all()  # and opened the drawer
 
 
+def test_phases_of_the_drawer(drawer):
+    """reached the hook point, hooked, pulled, succeeded: the expert and the retry all four in
+    order; holding still and the hook that comes down in front of the bar none."""
+    _, modes, r = drawer
+    assert ev.get_task("open_drawer").phase_names == ("reached", "hooked", "pulled", "succeeded")
+    done = (modes == ORACLE) | (modes == MISS_RETRY)
+    assert r["phases"][done].all() and not r["phases"][~done].any()
+    steps = r["phase_step"][done]
+    assert (np.diff(steps, axis=1) >= 0).all()
+    np.testing.assert_array_equal(steps[:, 2], r["first_stage_step"][done])  # pulled
+
+
 def test_loop_counter_equals_the_counter_over_recorded_flags(drawer):
     _, _, r = drawer
     assert r["engaging"].shape == (len(r["success"]), N_STEPS)
@@ -240,6 +252,9 @@ def test_eval_policy_rows_and_table_carry_attempts(loop, monkeypatch):
     rows = out["trials"]
     assert [r["attempts"] for r in rows] == [1, 1, 0, 1, 2, 2]
     assert [r["first_stage_attempt"] for r in rows] == [1, 1, 0, 0, 2, 2]
+    assert [r["furthest_phase"] for r in rows] == ["succeeded"] * 2 + ["none"] * 2 + [
+        "succeeded"] * 2
+    assert rows[0]["phase_steps"]["pulled"] == rows[0]["first_stage_step"]
     for r in rows:
         e = np.asarray(r["engaging"])
         assert e.shape == (N_STEPS,) and r["attempts"] == (e & ~np.r_[False, e[:-1]]).sum()

@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from sfcrp_jax.config import replace
+from sfcrp_jax.config import load_config, replace
 from sfcrp_jax.sim import tracks
 from sfcrp_jax.sim.scene import build_scene
 from sfcrp_jax.sim.tasks import get_task
@@ -131,3 +131,24 @@ def test_cloth_model_follows_the_config():
     assert build_scene("fold_cloth", "human", CFG).n_pairs == (k + 1) + k // 2 + 2
     with pytest.raises(ValueError, match="cloth_panels"):
         build_scene("fold_cloth", "robot", replace(CFG, cloth_panels=5))
+
+
+def test_phases_of_the_expert(robot):
+    """The robot expert came within the evaluation's reach radius of the hem's pinch point
+    (frames: effector and hem poses) and ends released and folded; the pinch above the hem
+    never reached it."""
+    from types import SimpleNamespace
+
+    env, frames, good = robot.env, robot.frames, slice(0, robot.n_good)
+    radius = load_config(None).eval.reach_radius
+    hem = frames.geom_xpos[:, :, env.ids.hem_geom]  # (B, T, 3)
+    point = jax.vmap(jax.vmap(lambda g: TASK.grasp_point(
+        SimpleNamespace(geom_xpos=jnp.zeros_like(frames.geom_xpos[0, 0]).at[
+            env.ids.hem_geom].set(g)), 0, env.ids)))(hem)
+    eff = frames.xpos[:, :, env.ids.effector_body]
+    closest = np.asarray(jnp.linalg.norm(eff - point, axis=-1)).min(axis=1)
+    assert (closest[good] < radius).all() and (closest[robot.n_good:] > radius).all(), closest
+    final = jax.jit(jax.vmap(lambda d, s: TASK.phases(d, s, env.ids, env.cfg, radius)))(
+        robot.final.data, robot.final.setting)
+    final = np.asarray(final)[good]  # reached, grasped, lifted, released, succeeded now
+    assert not final[:, :3].any() and final[:, 3:].all(), final

@@ -12,6 +12,9 @@ Modules are discovered automatically, so adding a task = adding one file here. A
   by ``experts.py``);
 - its episode length (``episode_time_key``: the ``SimConfig`` field holding it in seconds;
   ``episode_steps(cfg, task)`` turns it into control steps for every rollout).
+- its phases (``phase_names``, ``phases``): the steps of the task in order (Pick Bowl: reached
+  the bowl, grasped, lifted, released, succeeded), so that an evaluation says where a failed
+  trial stopped; "reached" is the effector within a radius of ``grasp_point``;
 - optionally, attempts at its first stage (``engaging``: the effector is at the first stage's
   target; the closed-loop evaluation counts maximal runs of engaging steps as attempts and
   splits first-stage successes into first-try and retry, the paper's Table III). Tasks that do
@@ -31,6 +34,7 @@ from typing import Any, Dict, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sfcrp_jax.config import ConfigError, SimConfig
 
@@ -73,6 +77,18 @@ class Task(abc.ABC):
                          embodiment: str, cfg: SimConfig):
         """An ``experts.Plan`` of waypoints for ``embodiment`` from the reset state ``data``."""
 
+    # the task's phases in order; the last is the task solved (evaluate latches them in order)
+    phase_names: tuple = ("first_stage", "succeeded")
+
+    def phases(self, data, setting: jax.Array, ids: Any, cfg: SimConfig,
+               reach_radius: float) -> jax.Array:
+        """(len(phase_names),) bool: each phase's condition in state ``data`` (not latched; the
+        closed-loop evaluation counts a phase once it holds at a step by which every earlier
+        phase has been reached). reach_radius (m): "reached" = the effector within it of
+        ``grasp_point``. Default: first stage, success."""
+        return jnp.stack([self.first_stage(data, setting, ids, cfg),
+                          self.success(data, setting, ids, cfg)])
+
     def engaging(self, data, setting: jax.Array, ids: Any, cfg: SimConfig) -> Optional[jax.Array]:
         """() bool: the effector is at the first stage's target in state ``data`` (Open Drawer:
         near the handle bar); a maximal run of engaging control steps is one attempt at the first
@@ -83,6 +99,25 @@ class Task(abc.ABC):
     def counts_attempts(self) -> bool:
         """Whether the task defines ``engaging`` (its evaluation reports first-try / retry)."""
         return type(self).engaging is not Task.engaging
+
+
+def body_geoms(model, bodies) -> np.ndarray:
+    """(len(bodies), ngeom) bool: the geoms of each body (an int or a sequence of ints)."""
+    gb = np.asarray(model.geom_bodyid)
+    return np.stack([np.isin(gb, np.atleast_1d(b)) for b in bodies])
+
+
+def touching(data, geoms_a: jax.Array, geoms_b: jax.Array) -> jax.Array:
+    """() bool: some geom of set a (ngeom,) bool penetrates some geom of set b in ``data``."""
+    c = data._impl.contact
+    g0, g1 = c.geom[:, 0], c.geom[:, 1]
+    pair = (geoms_a[g0] & geoms_b[g1]) | (geoms_a[g1] & geoms_b[g0])
+    return jnp.any(pair & (c.dist < 0))
+
+
+def within(effector: jax.Array, point: jax.Array, radius: float) -> jax.Array:
+    """() bool: the effector (3,) within ``radius`` m of ``point`` (3,)."""
+    return jnp.linalg.norm(effector - point) < radius
 
 
 def yaw_quat(yaw: jax.Array) -> jax.Array:

@@ -14,7 +14,9 @@ Settings vary the cloth pose (position and yaw); every setting randomises the po
 +-``cfg.randomisation`` in x and y. Robot demonstrations cover #0-#1, human ones all four.
 Success: both far-edge corners lie within ``cfg.cloth_fold_threshold`` (horizontally) of their
 mirrored targets, the near-edge corners, and below ``cfg.cloth_rest_height``. First stage: the
-hem is lifted above ``cfg.cloth_lift_height``.
+hem is lifted above ``cfg.cloth_lift_height``. Phases: reached (the effector near the expert's
+pinch point on the hem), grasped (both fingers touch the hem), lifted (first stage), released
+(no finger on the hem, the hem below the lift height), succeeded.
 """
 from __future__ import annotations
 
@@ -27,9 +29,9 @@ import numpy as np
 
 from sfcrp_jax.config import SimConfig
 from sfcrp_jax.sim import experts
-from sfcrp_jax.sim.embodiments import get_embodiment
+from sfcrp_jax.sim.embodiments import FINGERS, get_embodiment
 from sfcrp_jax.sim.scene import EFFECTOR, OBJECT, STATIC
-from sfcrp_jax.sim.tasks import Task, register, yaw_quat
+from sfcrp_jax.sim.tasks import Task, body_geoms, register, touching, within, yaw_quat
 
 # setting -> (near-edge centre x, y (m), yaw (deg)); the cloth runs along +x rotated by yaw
 # (the fingers close along world y: a yawed hem is pinched at its corners and slips)
@@ -60,6 +62,8 @@ class FoldClothIds:
     effector_body: int
     panel_length: float
     half_width: float
+    finger_geoms: np.ndarray  # (2, ngeom) bool: geoms of the left / right finger
+    hem_geoms: np.ndarray  # (ngeom,) bool: the hem's geom
 
 
 def _bits(hem: bool) -> dict:
@@ -73,6 +77,7 @@ class FoldCloth(Task):
     n_settings = len(SETTINGS)
     robot_settings = (0, 1)
     episode_time_key = "cloth_episode_time"
+    phase_names = ("reached", "grasped", "lifted", "released", "succeeded")
 
     def add_to(self, spec: mujoco.MjSpec, cfg: SimConfig) -> None:
         n = cfg.cloth_panels
@@ -129,6 +134,9 @@ class FoldCloth(Task):
             effector_body=scene.body("effector"),
             panel_length=float(2 * m.geom_size[g, 0]),
             half_width=float(m.geom_size[g, 1]),
+            finger_geoms=body_geoms(m, [scene.body(f) for f in FINGERS]),
+            hem_geoms=np.arange(m.ngeom) == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM,
+                                                             "cloth_hem_geom"),
         )
 
     # ------------------------------------------------------------------ pure functions
@@ -158,6 +166,23 @@ class FoldCloth(Task):
         close = jnp.linalg.norm(far[:, :2] - near[:, :2], axis=-1) < cfg.cloth_fold_threshold
         down = far[:, 2] < cfg.cloth_rest_height
         return jnp.all(close & down)
+
+    def grasp_point(self, data, setting, ids):
+        """(3,) world m: the expert's pinch target without its noise (the hem's centre at the
+        effector's pinch height)."""
+        return data.geom_xpos[ids.hem_geom].at[2].set(GRASP_Z)
+
+    def phases(self, data, setting, ids, cfg, reach_radius):
+        fingers, hem = jnp.asarray(ids.finger_geoms), jnp.asarray(ids.hem_geoms)
+        left, right = touching(data, fingers[0], hem), touching(data, fingers[1], hem)
+        down = data.xpos[ids.hem_body][2] < cfg.cloth_lift_height
+        return jnp.stack([
+            within(data.xpos[ids.effector_body], self.grasp_point(data, setting, ids),
+                   reach_radius),
+            left & right,
+            self.first_stage(data, setting, ids, cfg),
+            ~left & ~right & down,
+            self.success(data, setting, ids, cfg)])
 
     def expert_waypoints(self, key, data, setting, ids, embodiment, cfg):
         ecfg = experts.expert_config(cfg, embodiment)

@@ -16,6 +16,8 @@ of the handle bar's surface. The robot expert's approach (pre-hook, hook, pull, 
 within 0.045 m of it and its hover / retreat keyframes lie >= 0.094 m away, so the default
 0.07 m makes its whole hook one attempt; a policy that misses, backs off past the radius and
 comes again makes two (the second a retry).
+Phases: reached (the effector near the expert's hook point, between bar and front), hooked (a
+finger touches the bar), pulled (the first stage: hooked and the drawer moving), succeeded.
 """
 from __future__ import annotations
 
@@ -30,7 +32,7 @@ from sfcrp_jax.config import ConfigError, SimConfig
 from sfcrp_jax.sim import experts
 from sfcrp_jax.sim.embodiments import FINGERS
 from sfcrp_jax.sim.scene import add_box
-from sfcrp_jax.sim.tasks import Task, register, yaw_quat
+from sfcrp_jax.sim.tasks import Task, register, touching, within, yaw_quat
 
 # setting -> (cabinet front x, y (m), yaw (deg)); the front faces +x rotated by yaw
 SETTINGS = np.array([
@@ -75,6 +77,7 @@ class OpenDrawer(Task):
     n_settings = len(SETTINGS)
     robot_settings = (0, 1, 2)
     episode_time_key = "drawer_episode_time"
+    phase_names = ("reached", "hooked", "pulled", "succeeded")
 
     def add_to(self, spec: mujoco.MjSpec, cfg: SimConfig) -> None:
         fr = [cfg.friction, 0.005, 0.0001]
@@ -141,14 +144,34 @@ class OpenDrawer(Task):
         """() m the drawer is pulled out of the cabinet."""
         return data.qpos[ids.drawer_qpos]
 
-    def first_stage(self, data, setting, ids, cfg):
+    @staticmethod
+    def hooked(data, ids) -> jax.Array:
+        """() bool: a finger touches the handle bar."""
         c = data._impl.contact
         g = c.geom
         fingers = jnp.asarray(ids.finger_geoms)
         touch = (((g[:, 0] == ids.bar_geom) & jnp.isin(g[:, 1], fingers))
                  | ((g[:, 1] == ids.bar_geom) & jnp.isin(g[:, 0], fingers)))
-        hooked = jnp.any(touch & (c.dist < 0))
-        return hooked & (self.opening(data, ids) > cfg.drawer_move_threshold)
+        return jnp.any(touch & (c.dist < 0))
+
+    def first_stage(self, data, setting, ids, cfg):
+        return self.hooked(data, ids) & (self.opening(data, ids) > cfg.drawer_move_threshold)
+
+    def grasp_point(self, data, setting, ids):
+        """(3,) world m: the expert's hook target without its noise (between bar and front,
+        ``HOOK_DEPTH`` below the bar's centre)."""
+        axis = data.xmat[ids.cabinet_body][:, 0]
+        hook = data.geom_xpos[ids.bar_geom] - axis * (BAR_HALF[0] + 0.5 * BAR_GAP)
+        return hook.at[2].add(-HOOK_DEPTH)
+
+    def phases(self, data, setting, ids, cfg, reach_radius):
+        hooked = self.hooked(data, ids)
+        return jnp.stack([
+            within(data.xpos[ids.effector_body], self.grasp_point(data, setting, ids),
+                   reach_radius),
+            hooked,
+            hooked & (self.opening(data, ids) > cfg.drawer_move_threshold),
+            self.success(data, setting, ids, cfg)])
 
     def success(self, data, setting, ids, cfg):
         return self.opening(data, ids) > cfg.drawer_open_threshold

@@ -5,7 +5,10 @@ walls): ``bowl`` (settings #0-#5) and ``bowl_tall`` (#6: taller, smaller rim). T
 by a setting is parked behind the camera, out of view. #0-#3 are the seen positions, #4-#5 new
 positions. Every setting randomises the bowl position by +-``cfg.randomisation`` in x and y.
 Success: the bowl rests upright on the platform and the fingers have let go. First stage: the
-bowl is lifted ``cfg.lift_height`` above the table.
+bowl is lifted ``cfg.lift_height`` above the table. Phases: reached (the effector near the
+expert's grasp point, the bowl's centre at its grasp height), grasped (both fingers touch the
+bowl), lifted (first stage), released (the bowl down on the platform, the fingers open),
+succeeded.
 """
 from __future__ import annotations
 
@@ -18,8 +21,9 @@ import numpy as np
 
 from sfcrp_jax.config import SimConfig
 from sfcrp_jax.sim import experts
+from sfcrp_jax.sim.embodiments import FINGERS
 from sfcrp_jax.sim.scene import add_box
-from sfcrp_jax.sim.tasks import Task, register
+from sfcrp_jax.sim.tasks import Task, body_geoms, register, touching, within
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +72,8 @@ class PickBowlIds:
     bowl_dof: np.ndarray  # (2,) dof address of each instance's free joint
     finger_qpos: np.ndarray  # (2,) qpos address of the two finger slides
     effector_body: int
+    finger_geoms: np.ndarray  # (2, ngeom) bool: geoms of the left / right finger
+    bowl_geoms: np.ndarray  # (2, ngeom) bool: geoms of each bowl instance
 
 
 class PickBowl(Task):
@@ -76,6 +82,7 @@ class PickBowl(Task):
     n_settings = len(SETTINGS)
     robot_settings = (0, 1, 2, 3)
     episode_time_key = "bowl_episode_time"
+    phase_names = ("reached", "grasped", "lifted", "released", "succeeded")
 
     def add_to(self, spec: mujoco.MjSpec, cfg: SimConfig) -> None:
         fr = [cfg.friction, 0.005, 0.0001]
@@ -101,6 +108,8 @@ class PickBowl(Task):
             bowl_dof=np.array([scene.joint_dof(f"{b.name}_free") for b in BOWLS]),
             finger_qpos=np.array([scene.joint_qpos(f"finger_{s}_slide") for s in ("left", "right")]),
             effector_body=scene.body("effector"),
+            finger_geoms=body_geoms(scene.mj_model, [scene.body(f) for f in FINGERS]),
+            bowl_geoms=body_geoms(scene.mj_model, [scene.body(b.name) for b in BOWLS]),
         )
 
     # ------------------------------------------------------------------ pure functions
@@ -133,15 +142,38 @@ class PickBowl(Task):
         pos, _, _, _ = self._bowl(data, setting, ids)
         return pos[2] > cfg.lift_height
 
-    def success(self, data, setting, ids, cfg):
+    def _placed(self, data, setting, ids):
+        """(on the platform: inside it at its height, upright and still, the fingers open)."""
         pos, up, speed, inst = self._bowl(data, setting, ids)
         half = jnp.asarray([b.half_width for b in BOWLS])[inst]
         top = 2 * PLATFORM_HALF[2]
         inside = jnp.all(jnp.abs(pos[:2] - jnp.asarray(PLATFORM_POS)) < jnp.asarray(PLATFORM_HALF[:2]))
-        resting = (jnp.abs(pos[2] - top) < 0.01) & (up[2] > 0.95) & (speed < 0.05)
+        on = inside & (jnp.abs(pos[2] - top) < 0.01)
         q = data.qpos[jnp.asarray(ids.finger_qpos)]
         released = jnp.all(q > half + 0.004)
-        return inside & resting & released
+        return on, (up[2] > 0.95) & (speed < 0.05), released
+
+    def success(self, data, setting, ids, cfg):
+        on, resting, released = self._placed(data, setting, ids)
+        return on & resting & released
+
+    def grasp_point(self, data, setting, ids):
+        """(3,) world m: the expert's grasp target without its noise (bowl centre, grasp height)."""
+        pos, _, _, inst = self._bowl(data, setting, ids)
+        return pos + jnp.array([0.0, 0.0, 1.0]) * jnp.asarray([b.grasp_z for b in BOWLS])[inst]
+
+    def phases(self, data, setting, ids, cfg, reach_radius):
+        inst = self._instance(setting)
+        bowl = jnp.asarray(ids.bowl_geoms)[inst]
+        fingers = jnp.asarray(ids.finger_geoms)
+        on, resting, released = self._placed(data, setting, ids)
+        return jnp.stack([
+            within(data.xpos[ids.effector_body], self.grasp_point(data, setting, ids),
+                   reach_radius),
+            touching(data, fingers[0], bowl) & touching(data, fingers[1], bowl),
+            self.first_stage(data, setting, ids, cfg),
+            on & released,
+            on & resting & released])
 
     def expert_waypoints(self, key, data, setting, ids, embodiment, cfg):
         ecfg = experts.expert_config(cfg, embodiment)
