@@ -437,6 +437,10 @@ class EvalConfig:
     settings: Tuple[int, ...] = ()  # empty = every setting of each task
     record: bool = False  # keep per-step actions and proprio of every trial in the output
     workdir: str = "runs/eval"  # output directory of eval.json
+    # when a trial succeeds: "any_step" = the task is solved at some control step (the paper's
+    # real-world trials end once the task is done, so what a policy does after it does not
+    # count) | "episode_end" = solved after the last step
+    success: str = "any_step"
     # m: the effector within this distance of the object's grasp point (Task.grasp_point) is
     # the "reached" phase of the per-phase failure breakdown
     reach_radius: float = 0.02

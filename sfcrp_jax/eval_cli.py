@@ -163,8 +163,9 @@ def evaluate_agent(cfg: Config, params, plan=None, progress: bool = True) -> dic
                   if np.asarray(v).dtype == bool}
         for i in range(len(s)):
             row = {"task": task, "setting": int(s[i]), "trial": int(j[i])}
-            row.update({k: res[k][i].item() for k in ("success", "ever_success", "first_stage",
-                                                       "success_step", "first_stage_step")})
+            row.update({k: res[k][i].item() for k in ("success", "ever_success", "final_success",
+                                                       "first_stage", "success_step",
+                                                       "first_stage_step")})
             names = get_task(task).phase_names
             reached = int(ev.furthest_phase(res["phases"][i]))
             row.update(furthest_phase=(["none"] + list(names))[reached],

@@ -58,7 +58,10 @@ class LoopPolicy(NamedTuple):
 class Outcome(NamedTuple):
     """Per environment (leading axis E; per-step fields (E, T, ...)).
 
-    success: solved after the last step; ever_success: solved at some step; first_stage: first
+    success: the trial's outcome by ``eval.success`` (default "any_step": solved at some step,
+    as a real-world trial ends once the task is done; "episode_end": solved after the last
+    step); ever_success: solved at some step; final_success: solved after the last step;
+    first_stage: first
     stage reached at some step (``State.lifted``); success_step / first_stage_step: control steps
     taken when first reached (int32, -1 = never); info: the policy's per-step info; actions
     (E, T, 4) and proprio (E, T, 3, 3) (m) of each step when recorded, else None.
@@ -74,6 +77,7 @@ class Outcome(NamedTuple):
 
     success: jax.Array
     ever_success: jax.Array
+    final_success: jax.Array
     first_stage: jax.Array
     success_step: jax.Array
     first_stage_step: jax.Array
@@ -208,6 +212,9 @@ def expert_policy(env) -> LoopPolicy:
 
 
 # ----------------------------------------------------------------------------- the loop
+SUCCESS_RULES = ("any_step", "episode_end")  # EvalConfig.success
+
+
 class ClosedLoop:
     """Closed-loop episodes of one (task, embodiment) scene under one ``LoopPolicy``.
 
@@ -223,6 +230,10 @@ class ClosedLoop:
         self.gen, self.env, self.policy = gen, gen.env, policy
         chunk = gen.cfg.sim.camera.render_chunk if render_chunk is None else render_chunk
         self.render_chunk = int(chunk)
+        self.success_rule = gen.cfg.eval.success
+        if self.success_rule not in SUCCESS_RULES:
+            raise ConfigError(f"eval.success={self.success_rule!r}: expected one of "
+                              f"{SUCCESS_RULES}")
         self.reach_radius = float(gen.cfg.eval.reach_radius)
         if not self.reach_radius > 0:
             raise ConfigError(f"eval.reach_radius={self.reach_radius}: expected a distance > 0 (m)")
@@ -288,10 +299,11 @@ class ClosedLoop:
         (states, _, (ever, s_step, f_step, att, p_step)), out = jax.lax.scan(
             body, (states, carry, rec0), jnp.arange(n_steps))
         per_env = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), out)
-        success = states.success
+        success = ever if self.success_rule == "any_step" else states.success
         # the last phase is the outcome itself, whichever earlier phase a check missed
         p_step = p_step.at[:, -1].set(jnp.where(success, s_step, -1))
-        return Outcome(success=success, ever_success=ever, first_stage=states.lifted,
+        return Outcome(success=success, ever_success=ever, final_success=states.success,
+                       first_stage=states.lifted,
                        success_step=s_step, first_stage_step=f_step, info=per_env[0],
                        actions=per_env[1] if record else None,
                        proprio=per_env[2] if record else None,

@@ -13,7 +13,7 @@ import pytest
 
 from sfcrp_jax import cli
 from sfcrp_jax import evaluate as ev
-from sfcrp_jax.config import load_config, replace, save_config
+from sfcrp_jax.config import ConfigError, load_config, replace, save_config
 from sfcrp_jax.sim import experts
 from sfcrp_jax.sim.demos import DemoGenerator
 from sim_helpers import FAST_COMPILE
@@ -22,13 +22,15 @@ SMALL = ["sim.camera.width=20", "sim.camera.height=15", "data.n_points=128"]
 # the oracle's plans of these keys end within 90 steps; Pick Bowl's own 100 would only add run time
 CFG = load_config(None, SMALL + ["sim.episode_steps=90"])
 N_STEPS = CFG.sim.episode_steps
-ORACLE, HOLD, LIFT_ONLY = 0, 1, 2
+ORACLE, HOLD, LIFT_ONLY, REGRASP = 0, 1, 2, 3
+MODES = [ORACLE] * 3 + [REGRASP, HOLD, LIFT_ONLY]  # the scripted fixture's batch
 
 
 def scripted_policy(env) -> ev.LoopPolicy:
     """params = mode (E,) int: ORACLE follows the expert's plan (``ev.expert_policy``), HOLD keeps
     the effector at its start with the gripper open, LIFT_ONLY follows the plan until the bowl is
-    lifted (the first closed-gripper keyframe) and holds it there."""
+    lifted (the first closed-gripper keyframe) and holds it there, REGRASP places the bowl as
+    the expert does and, once the fingers have opened, closes them on the bowl again."""
     expert = ev.expert_policy(env)
     profile = experts.expert_config(env.cfg, env.embodiment.name).profile
 
@@ -39,8 +41,13 @@ def scripted_policy(env) -> ev.LoopPolicy:
         stop = jnp.take_along_axis(plans.times, lift_k[:, None], axis=-1)[:, 0]
         lift = jax.vmap(lambda p, s: experts.plan_action(p, s, profile))(
             plans, jnp.minimum(t * env.dt, stop))
+        place = plans.pos.shape[1] - 2  # the place keyframe; the fingers open in its dwell
+        opened = plans.times[:, place] + plans.dwell[:, place + 1]
+        back = jnp.concatenate([plans.pos[:, place], jnp.ones((len(t), 1))], axis=-1)
+        regrasp = jnp.where(((t + 1) * env.dt > opened)[:, None], back, oracle)
         pick = lambda m, a: (mode == m)[:, None]  # noqa: E731
         act = jnp.where(pick(HOLD, hold), hold, jnp.where(pick(LIFT_ONLY, lift), lift, oracle))
+        act = jnp.where(pick(REGRASP, regrasp), regrasp, act)
         return (plans, t), act, info
 
     return ev.LoopPolicy(expert.init, step)
@@ -59,9 +66,8 @@ def loop(gen):
 @pytest.fixture(scope="module")
 def scripted(loop):
     settings = np.array([0, 1, 2, 3, 0, 1], np.int32)
-    modes = jnp.array([ORACLE] * 4 + [HOLD, LIFT_ONLY])
     keys = jax.random.split(jax.random.PRNGKey(3), len(settings))
-    out = loop.compiled(N_STEPS)(modes, keys, jnp.asarray(settings))
+    out = loop.compiled(N_STEPS)(jnp.array(MODES), keys, jnp.asarray(settings))
     return settings, jax.tree.map(np.asarray, out._asdict())
 
 
@@ -86,6 +92,22 @@ def test_oracle_succeeds_and_table_counts_match_flags(scripted):
     rates = {row["setting"]: row["success_rate"] for row in rows}
     assert table["seen_success_rate"] == pytest.approx(np.mean(list(rates.values())))
     assert table["unseen_success_rate"] is None
+
+
+def test_success_is_reached_at_some_step_as_in_the_papers_trials(scripted, gen):
+    """eval.success = "any_step" (default): a trial is a success once the task is solved, as a
+    real-world trial ends there; closing the fingers on the placed bowl again (REGRASP) loses
+    the final state's success but not the trial's."""
+    _, r = scripted
+    assert gen.cfg.eval.success == "any_step"
+    assert r["final_success"][:3].all() and r["success"][:4].all()
+    assert r["ever_success"][3] and not r["final_success"][3]  # solved, then grasped again
+    np.testing.assert_array_equal(r["success"], r["ever_success"])
+    assert ev.furthest_phase(r["phases"][3]) == 5
+    bad = replace(CFG, **{"eval.success": "last"})
+    with pytest.raises(ConfigError, match="eval.success='last'"):
+        ev.ClosedLoop(DemoGenerator(bad, "pick_bowl", "robot", env=gen.env),
+                      scripted_policy(gen.env))
 
 
 def test_holding_still_fails_before_the_first_stage(scripted):
@@ -151,12 +173,11 @@ def test_padding_keeps_per_trial_results_and_counts_only_real_trials(loop, scrip
     padded call. The mode is per position, so each trial keeps its mode."""
     settings, ref = scripted
     keys = jax.random.split(jax.random.PRNGKey(3), len(settings))
-    order = np.array([3, 2, 1, 0, 4, 5, 0])
-    modes = jnp.array([ORACLE] * 4 + [HOLD, LIFT_ONLY])
-    out = ev.run_trials(loop, modes, keys[order], settings[order], N_STEPS, batch=6)
+    order = np.array([2, 1, 0, 3, 4, 5, 0])
+    out = ev.run_trials(loop, jnp.array(MODES), keys[order], settings[order], N_STEPS, batch=6)
     assert out["success"].shape == (7,)
-    for k in ("success", "ever_success", "first_stage", "success_step", "first_stage_step",
-              "phase_step"):
+    for k in ("success", "ever_success", "final_success", "first_stage", "success_step",
+              "first_stage_step", "phase_step"):
         np.testing.assert_array_equal(out[k], ref[k][order], err_msg=k)
     rows = ev.success_table("pick_bowl", settings[order], out, seen_settings=(0, 1, 2, 3))
     assert [r["trials"] for r in rows] == [3, 2, 1, 1]
