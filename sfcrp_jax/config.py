@@ -141,6 +141,11 @@ class FCrPConfig:
     use_exec_mask: bool = True  # execution-mask input channel (off for DP3)
     fixed_offset: int = -1  # t - f; -1 = uniform in [0, max_offset); DP3 baseline: 1 (f = t-1)
     crop_method: str = "random"  # subsampling inside the box: random | fps | first
+    # training: actions past a demo's end repeat its last one (hold still, the gripper command
+    # kept) and are learned, as diffusion_policy / DP3 pad their sequences, so that a policy
+    # evaluated for a whole episode stays put after the task; true: left out of the loss
+    # (before: the policy never learned what to do once the demo ended)
+    mask_past_end: bool = False
     flow_every: int = 16  # deploy: re-predict the flow every this many steps
     skip_near_grasp: bool = True  # deploy: keep the old flow when the plan closes the gripper
     skip_window: int = 8  # ... within this many next steps

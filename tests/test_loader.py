@@ -214,7 +214,10 @@ def test_policy_sample_contents(store):
         n_act = min(FCFG.horizon, info.n_frames - f)
         np.testing.assert_array_equal(smp["action"][:n_act], act[f:f + n_act])
         assert (smp["action"][n_act:] == act[-1]).all()
-        assert smp["action_mask"].sum() == n_act
+        assert smp["action_mask"].all()  # padded by the last action, learned (hold still)
+        old = policy_sample(store, info, f, np.random.default_rng(s), CFG,
+                            replace(FCFG, mask_past_end=True), QCFG)
+        assert old["action_mask"].sum() == n_act
         q = smp["flow_mask"]
         grip = smp["proprio"][0, 0]
         tracks, vis = store.read(ep, "tracks"), store.read(ep, "track_visible")[:, f]

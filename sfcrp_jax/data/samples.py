@@ -22,6 +22,11 @@ Policy sample at flow state f and current state t, 0 <= t - f < FCrPConfig.max_o
   flow_start (Q,3) f32, flow (Q,T,3) f32,            the flow at s_f as start points and
   flow_mask (Q,) bool                                  displacements F_i - F_0 (SFCr's output)
   action (H,A) f32, action_mask (H,) bool            stored actions f..f+H-1, the last repeated
+                                                     past the demo's end (hold still, keep the
+                                                     gripper command: the policy learns to stay
+                                                     put, as diffusion_policy / DP3 pad); the
+                                                     mask (the loss's) all True, or with
+                                                     FCrPConfig.mask_past_end only inside it
   offset, task_id, episode: () int32; frames (3,) int32 = (f, t-1, t)
 The ground-truth flow takes the tracks visible at f that start inside the box of half extent
 QueryConfig.box_half_extent around the s_f gripper (a random subset of at most Q), frames past
@@ -307,7 +312,8 @@ def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
         **cloud, "proprio": tab.proprio[states],
         "flow_start": start.astype(np.float32), "flow": flow.astype(np.float32),
         "flow_mask": fmask,
-        "action": tab.action[np.minimum(act_frames, n - 1)], "action_mask": act_frames <= n - 1,
+        "action": tab.action[np.minimum(act_frames, n - 1)],
+        "action_mask": (act_frames <= n - 1) | (not fcfg.mask_past_end),
         "offset": np.int32(t - f), "frames": states,
         "task_id": np.int32(info.task_id), "episode": np.int32(info.index),
     }
