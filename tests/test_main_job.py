@@ -48,7 +48,7 @@ def test_every_stage_writes_its_outputs(run):
     assert [(r["setting"], r["seen"], r["trials"]) for r in rows] == [(0, True, 1), (4, False, 1)]
     result = json.loads((run_dir / "eval" / "eval.json").read_text())
     assert result["table"] == summary["closed_loop"] and result["episode_steps"] == {"pick_bowl": 6}
-    assert [t["n_predicted_flow"] for t in result["trials"]] == [1, 1]  # t = 0 (flow_every 16)
+    assert [t["n_predicted_flow"] for t in result["trials"]] == [1, 1]  # t = 0 (flow_every 8)
     for sub in ("demos", "flow/checkpoints", "flow/plots", "policy/checkpoints"):
         assert (run_dir / sub).is_dir(), sub
     assert (run_dir / "config.yaml").exists() and (run_dir / "policy" / "normalizer.npz").exists()
