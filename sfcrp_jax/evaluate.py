@@ -184,6 +184,72 @@ def agent_policy(config: Config, task_id: int) -> LoopPolicy:
     return LoopPolicy(init, step)
 
 
+REPLAY = 1  # demo_flow_policy's mode of an environment that replays its demo's actions
+
+
+def demo_tables(reader, config: Config) -> dict:
+    """What ``demo_flow_policy`` replays of the robot demos of ``reader`` (numpy, demos padded
+    to the longest by their last frame): actions (D, n, 4) stored; flows {flow_start (D, n, Q,
+    3), flow (D, n, Q, T, 3), flow_mask (D, n, Q)} the ground-truth flow at every frame f as
+    the policy trains on it (``data.samples.policy_sample`` at f with its rng seeded by f, so
+    every (f, t) sample of f carries this flow)."""
+    from sfcrp_jax.data.samples import policy_sample
+
+    eps = [e for e in reader.episodes if e.embodiment == "robot"]
+    n = max(e.n_frames for e in eps)
+    flows, actions = [], []
+    for info in eps:
+        rows = [policy_sample(reader, info, f, np.random.default_rng(f), config.data,
+                              config.fcrp, config.query, t=max(f, 1))
+                for f in range(info.n_frames)]
+        rows += rows[-1:] * (n - len(rows))
+        flows.append({k: np.stack([r[k] for r in rows]) for k in ("flow_start", "flow",
+                                                                   "flow_mask")})
+        act = reader.read(info, "action")
+        actions.append(np.concatenate([act, np.repeat(act[-1:], n - len(act), axis=0)]))
+    return {"actions": np.stack(actions),
+            "flows": {k: np.stack([o[k] for o in flows]) for k in flows[0]}}
+
+
+def demo_flow_policy(config: Config, plan_hook: Optional[Callable] = None) -> LoopPolicy:
+    """The SFCrP agent with ground-truth flow: the flow predicted at step t is the flow of a
+    demonstration at frame t (``demo_tables``), so from a demo's initial state the agent sees
+    the flow its training samples of that demo carried. params: policy (prepared) and norm;
+    demo (E,) int each environment's demo (also the agent's task id, which the policy does not
+    read); mode (E,) int: 0 the agent acts, ``REPLAY`` the demo's stored action at step t is
+    executed instead (the agent still observes and plans); actions, flows: ``demo_tables``.
+    Steps past a demo's length use its last frame. The environments must run in step (one
+    ``ClosedLoop``). plan_hook(t, raw): a host callback with every raw policy input the agent
+    builds (an ordered ``jax.debug.callback``), in environment order per re-plan."""
+    f = config.fcrp
+    q, horizon = config.query.max_queries, config.data.horizon
+
+    def init(params, states, obs, keys):
+        return jax.vmap(lambda o, d: init_state(o, d, q, horizon, f))(obs, params["demo"])
+
+    def step(params, carry, obs, keys):
+        t = carry.t[0]
+        i = jnp.minimum(t, params["actions"].shape[1] - 1)
+        tab = params["flows"]
+
+        def flow_fn(cloud, mask, proprio, demo, key):
+            return tab["flow_start"][demo, i], tab["flow"][demo, i], tab["flow_mask"][demo, i]
+
+        act = make_plan_fn(params["policy"], params["norm"], config)
+
+        def plan_fn(raw, key):
+            if plan_hook is not None:
+                jax.debug.callback(plan_hook, t, raw, ordered=True)  # vmap: env order
+            return act(raw, key)
+
+        carry, actions, info = make_batched_agent_step(flow_fn, plan_fn, f)(carry, obs, keys)
+        replay = params["actions"][params["demo"], i]
+        actions = jnp.where((params["mode"] == REPLAY)[:, None], replay, actions)
+        return carry, actions, info
+
+    return LoopPolicy(init, step)
+
+
 def agent_params(sfcr_params, policy_params, norm, fcrp: Optional[FCrPConfig] = None) -> dict:
     """The ``params`` of ``agent_policy`` (sfcr_params may be None without flow). With the
     policy's ``fcrp`` config its params are prepared for inference once, here

@@ -28,6 +28,7 @@ import pytest
 
 # slowest first (seconds per file with the settings above, 2 workers on 2 cores)
 SLOW_FIRST = [
+    "test_closed_loop_overfit.py",
     "test_main_job.py",
     "test_sim_env.py",
     "test_sim_cloth.py",

@@ -287,8 +287,11 @@ def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
                   dcfg: DataConfig, fcfg: FCrPConfig, qcfg: QueryConfig,
                   flow_key: Optional[str] = None,
                   tables: Optional[EpisodeTables] = None,
-                  layout: Optional[FrameLayout] = None) -> dict[str, np.ndarray]:
-    """The FCrP training sample for flow state ``f`` and a random current state t.
+                  layout: Optional[FrameLayout] = None,
+                  t: Optional[int] = None) -> dict[str, np.ndarray]:
+    """The FCrP training sample for flow state ``f`` and a random current state t (or the
+    given ``t``, e.g. to compare with what an agent observes at a re-plan; it must be one
+    training could draw).
 
     With ``fcfg.fixed_offset >= 0`` (the DP3 baseline) t = f + fixed_offset always, ``f`` being
     clamped into the episode so that t exists. ``layout``: as ``flow_sample``."""
@@ -296,10 +299,14 @@ def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
     n = info.n_frames
     if fcfg.fixed_offset >= 0:
         f = int(np.clip(f, max(0, 1 - fcfg.fixed_offset), n - 1 - fcfg.fixed_offset))
-        t = f + fcfg.fixed_offset
+        lo = hi = f + fcfg.fixed_offset
     else:
         lo, hi = max(f, 1), min(f + fcfg.max_offset - 1, n - 1)
-        t = int(rng.integers(lo, hi + 1))
+    if t is None:
+        t = lo if fcfg.fixed_offset >= 0 else int(rng.integers(lo, hi + 1))
+    elif not lo <= t <= hi:
+        raise ValueError(f"policy_sample: t={t} for f={f} of episode {info.name}: training "
+                         f"draws t in [{lo}, {hi}]")
     states = np.array([f, t - 1, t], np.int32)
     cloud = _clouds(reader, info, states, dcfg.n_points, rng, layout)
     if flow_key:
