@@ -121,18 +121,22 @@ def check_flow_run_given(policy: Config, flow_run, where: str) -> None:
 def check_overrides(trained: Config, cfg: Config) -> None:
     """``cfg`` (the policy run's config with an evaluation's overrides) keeps every field the
     policy was trained with; deploy fields (cadence, kernels, the sampler) may change. The
-    ``query`` section comes from the flow run at deployment, so overriding it has no effect."""
-    def diff(section: str, names) -> None:
+    ``query`` and ``sfcr`` sections come from the flow run at deployment, so overriding them
+    would have no effect."""
+    def diff(section: str, names, why: str) -> None:
         a, b = getattr(trained, section), getattr(cfg, section)
         for n in names:
             if getattr(a, n) != getattr(b, n):
-                raise ConfigError(f"{section}.{n}={getattr(b, n)} (override) but the policy was "
-                                  f"trained with {section}.{n}={getattr(a, n)}")
+                raise ConfigError(f"{section}.{n}={getattr(b, n)} (override) but {why} "
+                                  f"{section}.{n}={getattr(a, n)}")
 
-    diff("fcrp", TRAINED_FCRP_FIELDS)
-    diff("data", TRAINED_DATA_FIELDS)
+    trained_with = "the policy was trained with"
+    diff("fcrp", TRAINED_FCRP_FIELDS, trained_with)
+    diff("data", TRAINED_DATA_FIELDS, trained_with)
     diff("diffusion", [fl.name for fl in dataclasses.fields(trained.diffusion)
-                       if fl.name not in SAMPLER_FIELDS])
+                       if fl.name not in SAMPLER_FIELDS], trained_with)
     if trained.fcrp.use_flow:
-        diff("query", [fl.name for fl in dataclasses.fields(trained.query)])
+        for section in ("query", "sfcr"):
+            diff(section, [fl.name for fl in dataclasses.fields(getattr(trained, section))],
+                 f"the agent takes the flow run's {section} section, not the policy run's")
     check_cadence(cfg.fcrp)

@@ -6,7 +6,8 @@ import dataclasses
 import pytest
 
 from sfcrp_jax import cli
-from sfcrp_jax.config import ConfigError, FCrPConfig, list_presets, load_config, replace, save_config
+from sfcrp_jax.config import (ConfigError, FCrPConfig, list_presets, load_config, replace,
+                              save_config)
 from sfcrp_jax.eval_cli import run_config
 from sfcrp_jax.policy_train import check_policy_config
 from sfcrp_jax.run_checks import (cadence_errors, check_flow_run, check_overrides,
@@ -81,6 +82,7 @@ def test_eval_overrides_may_change_deployment_only(tmp_path, capsys):
                       ("data.horizon=4", "data.horizon=8"),
                       ("diffusion.prediction_type=epsilon", "diffusion.prediction_type=sample"),
                       ("query.max_queries=64", "query.max_queries=32"),
+                      ("sfcr.n_layers=3", "the flow run's sfcr section"),
                       ("fcrp.flow_every=32", "fcrp.max_offset=16"),
                       ("fcrp.flow_every=16", "fcrp.skip_near_grasp=true")]:
         with pytest.raises(ConfigError) as e:
