@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from sfcrp_jax.config import Config, FCrPConfig, InferConfig
+from sfcrp_jax.run_checks import check_cadence, replan_offset_max
 
 FlowFn = Callable[..., tuple[jax.Array, jax.Array]]
 PlanFn = Callable[[dict, jax.Array], jax.Array]
@@ -86,8 +87,9 @@ def flow_due(state: AgentState, cfg: FCrPConfig) -> tuple[jax.Array, jax.Array]:
     due = (t % cfg.flow_every) == 0
     near = plan_closes_gripper(state.plan, t - state.plan_step, cfg.skip_window,
                                cfg.gripper_closed_above)
-    # after a skip, re-plans until the next check use offsets up to t - f + flow_every - n_action
-    in_range = (t - state.flow_step) + cfg.flow_every - cfg.n_action < cfg.max_offset
+    # after a skip, re-plans until the next check use offsets up to t - f + flow_every - gcd
+    in_range = ((t - state.flow_step) + replan_offset_max(cfg.flow_every, cfg.n_action)
+                < cfg.max_offset)
     skip = due & (t > 0) & cfg.skip_near_grasp & near & in_range
     return due & ~skip, skip
 
@@ -124,6 +126,7 @@ def make_batched_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -
     use_flow = cfg.use_flow
     if cfg.flow_chunk < 0:
         raise ValueError(f"FCrPConfig.flow_chunk={cfg.flow_chunk}: expected >= 0")
+    check_cadence(cfg)  # re-plans only at offsets t - f the policy trained on
 
     def new_flow(s: AgentState, obs: AgentObs, key):
         start, flow, fmask = flow_fn(obs.cloud, obs.mask, obs.proprio, s.task_id, key)

@@ -154,6 +154,11 @@ class FCrPConfig:
     use_exec_mask: bool = True  # execution-mask input channel (off for DP3)
     fixed_offset: int = -1  # t - f; -1 = uniform in [0, max_offset); DP3 baseline: 1 (f = t-1)
     crop_method: str = "random"  # subsampling inside the box: random | fps | first
+    # training: actions past a demo's end repeat its last one (hold still, the gripper command
+    # kept) and are learned, as diffusion_policy / DP3 pad their sequences, so that a policy
+    # evaluated for a whole episode stays put after the task; true: left out of the loss
+    # (before: the policy never learned what to do once the demo ended)
+    mask_past_end: bool = False
     flow_every: int = 16  # deploy: re-predict the flow every this many steps
     skip_near_grasp: bool = True  # deploy: keep the old flow when the plan closes the gripper
     skip_window: int = 8  # ... within this many next steps
@@ -399,6 +404,13 @@ class EvalConfig:
     settings: Tuple[int, ...] = ()  # empty = every setting of each task
     record: bool = False  # keep per-step actions and proprio of every trial in the output
     workdir: str = "runs/eval"  # output directory of eval.json
+    # when a trial succeeds: "any_step" = the task is solved at some control step (the paper's
+    # real-world trials end once the task is done, so what a policy does after it does not
+    # count) | "episode_end" = solved after the last step
+    success: str = "any_step"
+    # m: the effector within this distance of the object's grasp point (Task.grasp_point) is
+    # the "reached" phase of the per-phase failure breakdown
+    reach_radius: float = 0.02
 
 
 @dataclass(frozen=True)

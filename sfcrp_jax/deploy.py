@@ -18,6 +18,7 @@ import jax
 from sfcrp_jax.agent import (AgentObs, AgentState, FlowFn, PlanFn, init_state, make_agent_step,
                              make_flow_fn, make_plan_fn)
 from sfcrp_jax.config import Config, FCrPConfig, InferConfig
+from sfcrp_jax.run_checks import SAMPLER_FIELDS, check_flow_run, check_flow_run_given
 
 
 def _jitted_step(models: Callable, cfg: FCrPConfig,
@@ -34,10 +35,9 @@ def _jitted_step(models: Callable, cfg: FCrPConfig,
 
 
 PARAMS_AS = ("constants", "arguments")  # SFCrPAgent.from_params: how the step gets weights
-# the DiffusionConfig fields a deployed policy may change (SFCrPAgent.from_runs(sampler=)):
-# how the trained denoiser is sampled, never the schedule or prediction it was trained for
-SAMPLER_FIELDS = ("num_inference_steps", "sampler", "eta", "timestep_spacing", "scan_unroll",
-                  "step_inputs", "solver", "picard_tol", "picard_iters")
+# SAMPLER_FIELDS (run_checks): the DiffusionConfig fields a deployed policy may change
+# (SFCrPAgent.from_runs(sampler=)): how the trained denoiser is sampled, never the schedule
+# or prediction it was trained for
 
 
 def _trained_models(p, config: Config) -> tuple[Optional[FlowFn], PlanFn]:
@@ -116,7 +116,9 @@ class SFCrPAgent:
                   sampler: Optional[dict] = None,
                   infer: Optional[dict] = None) -> "SFCrPAgent":
         """Load a ``sfcrp train-flow`` and a ``sfcrp train-policy`` run directory (EMA params
-        where kept); the flow model's ``sfcr``/``query`` sections join the policy's config.
+        where kept); the flow model's ``sfcr``/``query`` sections join the policy's config
+        (``run_checks.check_flow_run``: they must give the flows the policy trained on;
+        flow_run may be None for a policy without flow).
         params_as: as ``from_params``. sampler: ``DiffusionConfig`` fields to change for
         deployment (``SAMPLER_FIELDS``), e.g. ``dict(solver="picard", picard_iters=4)`` for
         the batch-1 latency of the Picard solver (docs/design.md); the schedule the policy was
@@ -129,13 +131,18 @@ class SFCrPAgent:
         if bad:
             raise ValueError(f"SFCrPAgent.from_runs: sampler may set {SAMPLER_FIELDS}, not "
                              f"{bad} (the trained schedule and prediction type stay)")
-        flow = load_params(flow_run, flow_step, kind="flow")
         policy = load_params(policy_run, policy_step, kind="policy")
-        flow_cfg, sfcr_params = flow.config, flow.params
         policy_cfg, policy_params, norm = policy.config, policy.params, policy.norm
-        config = replace(policy_cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query,
-                         **{f"diffusion.{k}": v for k, v in (sampler or {}).items()},
-                         **{f"infer.{k}": v for k, v in (infer or {}).items()})
+        check_flow_run_given(policy_cfg, flow_run, f"SFCrPAgent.from_runs({policy_run})")
+        changes = {f"diffusion.{k}": v for k, v in (sampler or {}).items()}
+        changes.update({f"infer.{k}": v for k, v in (infer or {}).items()})
+        sfcr_params = None
+        if policy_cfg.fcrp.use_flow:
+            flow = load_params(flow_run, flow_step, kind="flow")
+            check_flow_run(policy_cfg, flow.config, flow_run, flow.step)
+            sfcr_params = flow.params
+            changes.update(sfcr=flow.config.sfcr, query=flow.config.query)
+        config = replace(policy_cfg, **changes)
         return cls.from_params(sfcr_params, policy_params, norm, config, seed, params_as)
 
     def reset(self, obs: AgentObs, task_id: int = 0) -> None:

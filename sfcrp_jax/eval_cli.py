@@ -5,7 +5,10 @@ trials of every (task, setting), ``eval.batch_size`` environments per jitted cal
 the paper's Table II (successes, first stage reached but failed, seen / unseen averages) printed
 and written with every trial's row and the resolved config to ``OUT/eval.json`` (atomically).
 Tasks that count attempts (Open Drawer) add Table III: first-stage first-try and retry successes
-per setting and per task (``table.first_stage_tries``), attempts per trial.
+per setting and per task (``table.first_stage_tries``), attempts per trial. Every row and trial
+says how far it got through the task's phases (``Task.phase_names``, e.g. Pick Bowl: reached,
+grasped, lifted, released, succeeded): per setting the trials per phase reached and the failures
+per furthest phase, per trial its furthest phase and the step each phase was first reached.
 The config is the policy run's ``config.yaml`` plus the overrides (e.g. ``eval.trials=5``); with
 flow, the flow run's ``sfcr``/``query`` sections join it as in ``SFCrPAgent.from_runs``.
 """
@@ -77,12 +80,18 @@ def seen_settings(cfg: Config, task: str, episodes) -> tuple[int, ...]:
 
 
 def run_config(policy_run: str | Path, overrides: Sequence[str] = ()) -> Config:
-    """The policy run's ``config.yaml`` with ``overrides``."""
+    """The policy run's ``config.yaml`` with ``overrides``, which may change how the policy is
+    deployed and evaluated but nothing it was trained with (``run_checks.check_overrides``)."""
+    from sfcrp_jax.run_checks import check_overrides
+
     policy_run = Path(policy_run)
     if not (policy_run / "config.yaml").exists():
         raise FileNotFoundError(f"{policy_run}: not a policy run directory (no config.yaml); "
                                 "pass the workdir of `sfcrp train-policy`")
-    return load_config(str(policy_run / "config.yaml"), overrides)
+    trained = load_config(str(policy_run / "config.yaml"))
+    cfg = load_config(str(policy_run / "config.yaml"), overrides)
+    check_overrides(trained, cfg)
+    return cfg
 
 
 class EvalTask(NamedTuple):
@@ -115,15 +124,14 @@ def load_agent(policy_run: str | Path, flow_run: Optional[str | Path], cfg: Conf
 
     policy_run = Path(policy_run)
     require_checkpoint(policy_run)
+    from sfcrp_jax.run_checks import check_flow_run, check_flow_run_given
+
     sfcr_params = flow_cfg = None
+    check_flow_run_given(cfg, flow_run, str(policy_run))
     if cfg.fcrp.use_flow:
-        if flow_run is None:
-            raise ConfigError(f"{policy_run}: the policy uses flow (fcrp.use_flow=true); pass the "
-                              "SFCr run with --flow-run")
-        flow_cfg, sfcr_params = load_params(flow_run, kind="flow")[:2]
-        if flow_cfg.sfcr.horizon != cfg.data.horizon:
-            raise ConfigError(f"{flow_run}: sfcr.horizon={flow_cfg.sfcr.horizon} but the policy "
-                              f"{policy_run} was trained on flows of data.horizon={cfg.data.horizon}")
+        flow = load_params(flow_run, kind="flow")
+        flow_cfg, sfcr_params = flow.config, flow.params
+        check_flow_run(cfg, flow_cfg, flow_run, flow.step)
     policy = load_params(policy_run, kind="policy")
     policy_params, norm = policy.params, policy.norm
     if flow_cfg is not None:
@@ -156,8 +164,13 @@ def evaluate_agent(cfg: Config, params, plan=None, progress: bool = True) -> dic
                   if np.asarray(v).dtype == bool}
         for i in range(len(s)):
             row = {"task": task, "setting": int(s[i]), "trial": int(j[i])}
-            row.update({k: res[k][i].item() for k in ("success", "ever_success", "first_stage",
-                                                       "success_step", "first_stage_step")})
+            row.update({k: res[k][i].item() for k in ("success", "ever_success", "final_success",
+                                                       "first_stage", "success_step",
+                                                       "first_stage_step")})
+            names = get_task(task).phase_names
+            reached = int(ev.furthest_phase(res["phases"][i]))
+            row.update(furthest_phase=(["none"] + list(names))[reached],
+                       phase_steps={n: int(v) for n, v in zip(names, res["phase_step"][i])})
             if res.get("attempts") is not None:  # tasks with attempts (Table III)
                 row.update(attempts=int(res["attempts"][i]),
                            first_stage_attempt=int(res["first_stage_attempt"][i]))

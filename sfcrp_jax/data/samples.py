@@ -22,6 +22,11 @@ Policy sample at flow state f and current state t, 0 <= t - f < FCrPConfig.max_o
   flow_start (Q,3) f32, flow (Q,T,3) f32,            the flow at s_f as start points and
   flow_mask (Q,) bool                                  displacements F_i - F_0 (SFCr's output)
   action (H,A) f32, action_mask (H,) bool            stored actions f..f+H-1, the last repeated
+                                                     past the demo's end (hold still, keep the
+                                                     gripper command: the policy learns to stay
+                                                     put, as diffusion_policy / DP3 pad); the
+                                                     mask (the loss's) all True, or with
+                                                     FCrPConfig.mask_past_end only inside it
   offset, task_id, episode: () int32; frames (3,) int32 = (f, t-1, t)
 The ground-truth flow takes the tracks visible at f that start inside the box of half extent
 QueryConfig.box_half_extent around the s_f gripper (a random subset of at most Q), frames past
@@ -300,8 +305,11 @@ def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
                   dcfg: DataConfig, fcfg: FCrPConfig, qcfg: QueryConfig,
                   flow_key: Optional[str] = None,
                   tables: Optional[EpisodeTables] = None,
-                  layout: Optional[FrameLayout] = None) -> dict[str, np.ndarray]:
-    """The FCrP training sample for flow state ``f`` and a random current state t.
+                  layout: Optional[FrameLayout] = None,
+                  t: Optional[int] = None) -> dict[str, np.ndarray]:
+    """The FCrP training sample for flow state ``f`` and a random current state t (or the
+    given ``t``, e.g. to compare with what an agent observes at a re-plan; it must be one
+    training could draw).
 
     With ``fcfg.fixed_offset >= 0`` (the DP3 baseline) t = f + fixed_offset always, ``f`` being
     clamped into the episode so that t exists. ``layout``: as ``flow_sample``."""
@@ -309,10 +317,14 @@ def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
     n = info.n_frames
     if fcfg.fixed_offset >= 0:
         f = int(np.clip(f, max(0, 1 - fcfg.fixed_offset), n - 1 - fcfg.fixed_offset))
-        t = f + fcfg.fixed_offset
+        lo = hi = f + fcfg.fixed_offset
     else:
         lo, hi = max(f, 1), min(f + fcfg.max_offset - 1, n - 1)
-        t = int(rng.integers(lo, hi + 1))
+    if t is None:
+        t = lo if fcfg.fixed_offset >= 0 else int(rng.integers(lo, hi + 1))
+    elif not lo <= t <= hi:
+        raise ValueError(f"policy_sample: t={t} for f={f} of episode {info.name}: training "
+                         f"draws t in [{lo}, {hi}]")
     states = np.array([f, t - 1, t], np.int32)
     cloud = _clouds(reader, info, states, dcfg.n_points, rng, layout)
     if flow_key:
@@ -325,7 +337,8 @@ def policy_sample(reader: DatasetReader, info: EpisodeInfo, f: int, rng: np.rand
         **cloud, "proprio": tab.proprio[states],
         "flow_start": start.astype(np.float32), "flow": flow.astype(np.float32),
         "flow_mask": fmask,
-        "action": tab.action[np.minimum(act_frames, n - 1)], "action_mask": act_frames <= n - 1,
+        "action": tab.action[np.minimum(act_frames, n - 1)],
+        "action_mask": (act_frames <= n - 1) | (not fcfg.mask_past_end),
         "offset": np.int32(t - f), "frames": states,
         "task_id": np.int32(info.task_id), "episode": np.int32(info.index),
     }
