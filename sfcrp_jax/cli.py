@@ -1,9 +1,10 @@
 """The ``sfcrp`` command.
 
-Each command lives next to the code it drives: a module listed in ``COMMAND_MODULES`` defines
-``register(subparsers)``, adding its sub-commands with ``set_defaults(func=...)``; ``func(args)``
-returns an exit code. Modules are imported lazily only for the command that runs, so
-``sfcrp data info`` never pays for importing jax.
+Each command's arguments live in ``sfcrp_jax.commands``: a module listed in ``COMMAND_MODULES``
+defines ``register(subparsers)``, adding its sub-commands with ``set_defaults(func=...)``;
+``func(args)`` returns an exit code and calls the library code the command drives. Modules are
+imported lazily only for the command that runs, so ``sfcrp data info`` never pays for importing
+jax.
 
 Errors a user can cause (a bad config, a missing or damaged dataset or run directory, a refused
 resume) end the command with one line on stderr, ``sfcrp COMMAND: ...``, and a non-zero exit
@@ -20,16 +21,16 @@ from typing import Optional, Sequence
 
 # (command name, module defining register()). Add a line here for a new command.
 COMMAND_MODULES: list[tuple[str, str]] = [
-    ("config", "sfcrp_jax.config_cli"),
-    ("data", "sfcrp_jax.data.commands"),
-    ("preprocess", "data_pipeline.commands"),
-    ("train-flow", "sfcrp_jax.flow_train"),
-    ("train-policy", "sfcrp_jax.policy_cli"),
-    ("predict-flows", "sfcrp_jax.predict_flows"),
-    ("gen-demos", "sfcrp_jax.sim.demos"),
-    ("main", "sfcrp_jax.main_job"),
-    ("eval-policy", "sfcrp_jax.eval_cli"),
-    ("check-solver", "sfcrp_jax.solver_check"),
+    ("config", "sfcrp_jax.commands.config"),
+    ("data", "sfcrp_jax.commands.data"),
+    ("preprocess", "sfcrp_jax.commands.preprocess"),
+    ("train-flow", "sfcrp_jax.commands.flow"),
+    ("train-policy", "sfcrp_jax.commands.policy"),
+    ("predict-flows", "sfcrp_jax.commands.predict"),
+    ("gen-demos", "sfcrp_jax.commands.demos"),
+    ("main", "sfcrp_jax.commands.main"),
+    ("eval-policy", "sfcrp_jax.commands.eval"),
+    ("check-solver", "sfcrp_jax.commands.solver"),
 ]
 
 EXIT_ERROR, EXIT_CONFIG, EXIT_NONFINITE, EXIT_PIPE, EXIT_INTERRUPT = 1, 2, 3, 141, 130

@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
-from sfcrp_jax.config import Config, load_config, save_config
+from sfcrp_jax.config import Config, save_config
 
 
 def _log(msg: str) -> None:
@@ -197,24 +197,3 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
     tmp.write_text(json.dumps(summary, indent=1))
     os.replace(tmp, run_dir / "summary.json")
     return summary
-
-
-def _run(args) -> int:
-    from sfcrp_jax.config import replace
-
-    cfg = load_config(args.preset, args.overrides)
-    if args.workdir:
-        cfg = replace(cfg, **{"main.workdir": args.workdir})
-    summary = run_main(cfg)
-    print(json.dumps(summary, indent=1))
-    return 0
-
-
-def register(sub) -> None:
-    from sfcrp_jax.config_cli import add_config_args
-
-    p = sub.add_parser("main", help="demos -> SFCr -> predicted flows -> FCrP -> closed-loop "
-                                   "evaluation, on simulated data")
-    add_config_args(p)
-    p.add_argument("--workdir", default=None, help="run directory (default main.workdir)")
-    p.set_defaults(func=_run)

@@ -1,6 +1,6 @@
 """FCrP training: limits-normaliser fitting, the train state/step, held-out action evaluation,
-and ``train_policy`` on the shared machinery of ``sfcrp_jax.train`` (sharding, orbax resume,
-metrics, NaN guard, progress bar).
+the loaders of a run (``policy_data``) and ``train_policy`` on the shared machinery of
+``sfcrp_jax.train`` (sharding, orbax resume, metrics, NaN guard, progress bar).
 
 Batches are the store's policy samples (``sfcrp_jax.data.samples``; layout in
 ``sfcrp_jax.policy``). The normaliser is fitted once per run and written to
@@ -213,3 +213,35 @@ def load_policy(workdir: str | Path, step: Optional[int] = None):
 
     run = load_params(workdir, step, kind="policy")
     return run.config, run.params, run.norm
+
+
+def policy_data(cfg):
+    """(training batch iterator, normaliser-fitting iterator, held-out samples or None, reader,
+    training episodes, device frame table or None) for ``cfg`` from the dataset store at
+    ``cfg.data.path``. Only the training iterator uses the frame table (``data.device_frames``).
+    """
+    from sfcrp_jax.data.loader import policy_loader, training_frame_table
+    from sfcrp_jax.data.selection import select_episodes
+    from sfcrp_jax.data.store import DatasetReader
+
+    reader = DatasetReader(cfg.data.path)
+    key = flow_key(cfg)
+    args = (reader, cfg.data, cfg.fcrp, cfg.query)
+    layout, table = training_frame_table(reader, cfg.data, "policy", flow_key=key,
+                                         command="sfcrp train-policy")
+    train = iter(policy_loader(*args, flow_key=key, layout=layout))
+    fit = iter(policy_loader(*args, flow_key=key, seed=cfg.data.seed + 1, num_epochs=1,
+                             num_workers=0))
+    split = select_episodes(reader, cfg.data)
+    held = None
+    robot_held = [e for e in split.heldout if e.embodiment == "robot"]
+    if robot_held and cfg.policy_train.eval_samples > 0:
+        it = iter(policy_loader(*args, flow_key=key, episodes=robot_held, seed=cfg.data.seed + 2,
+                                num_epochs=1, num_workers=0, shard=(0, 1),
+                                batch_size=cfg.policy_train.eval_samples))
+        try:
+            held = {k: np.asarray(v) for k, v in next(it).items()}
+        except StopIteration:  # fewer held-out samples than one evaluation batch
+            held = None
+    return (train, fit, held, reader, [e for e in split.train if e.embodiment == "robot"],
+            table)

@@ -296,6 +296,7 @@ def test_select_episodes(tmp_path):
 
 
 def test_store_does_not_import_jax():
-    code = "import sys, sfcrp_jax.data, sfcrp_jax.data.commands; print('jax' in sys.modules)"
+    code = ("import sys, sfcrp_jax.data, sfcrp_jax.data.info, sfcrp_jax.commands.data; "
+            "print('jax' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

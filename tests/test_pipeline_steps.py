@@ -41,7 +41,7 @@ def _iou(a, b):
 def test_data_pipeline_never_imports_jax():
     code = ("import sys, data_pipeline, data_pipeline.recording, data_pipeline.backproject, "
             "data_pipeline.voxel, data_pipeline.segment, data_pipeline.track, data_pipeline.preprocess, "
-            "data_pipeline.commands; assert 'jax' not in sys.modules, sorted(m for m in sys.modules "
+            "sfcrp_jax.commands.preprocess; assert 'jax' not in sys.modules, sorted(m for m in sys.modules "
             "if m.startswith('jax'))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr

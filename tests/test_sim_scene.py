@@ -137,7 +137,7 @@ def test_demo_jobs_parse():
 def test_gen_demos_command_line_selects_jobs():
     import argparse
 
-    from sfcrp_jax.sim.demos import jobs_from_args, register
+    from sfcrp_jax.commands.demos import jobs_from_args, register
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())

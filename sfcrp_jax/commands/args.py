@@ -1,6 +1,13 @@
-"""Command-line arguments every training command shares (``--resume``, ``--workdir``,
-``--allow-config-change``)."""
+"""Command-line arguments several commands share: ``PRESET [key=value ...]`` and, for the
+training commands, ``--resume``, ``--workdir``, ``--allow-config-change``."""
 from __future__ import annotations
+
+
+def add_config_args(p, preset_required: bool = True) -> None:
+    """The ``PRESET [key=value ...]`` arguments every config-driven command takes."""
+    p.add_argument("preset", nargs=None if preset_required else "?", default=None,
+                   help="preset name in configs/ or a YAML path")
+    p.add_argument("overrides", nargs="*", metavar="key.sub=value", help="config overrides")
 
 
 def add_run_args(p, section: str) -> None:

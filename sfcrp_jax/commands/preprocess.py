@@ -4,8 +4,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from sfcrp_jax.commands.args import add_config_args
 from sfcrp_jax.config import load_config
-from sfcrp_jax.config_cli import add_config_args
 
 
 def _run(args) -> int:

@@ -1,6 +1,7 @@
 """``sfcrp config show PRESET [key=value ...]`` and ``sfcrp config list``."""
 from __future__ import annotations
 
+from sfcrp_jax.commands.args import add_config_args
 from sfcrp_jax.config import list_presets, load_config, to_yaml
 
 
@@ -13,13 +14,6 @@ def _list(args) -> int:
     for name in list_presets():
         print(name)
     return 0
-
-
-def add_config_args(p, preset_required: bool = True) -> None:
-    """The ``PRESET [key=value ...]`` arguments every config-driven command takes."""
-    p.add_argument("preset", nargs=None if preset_required else "?", default=None,
-                   help="preset name in configs/ or a YAML path")
-    p.add_argument("overrides", nargs="*", metavar="key.sub=value", help="config overrides")
 
 
 def register(sub) -> None:
