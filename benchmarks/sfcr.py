@@ -3,7 +3,7 @@
 One JSON line per case (each with ``device_kind``, ``knn_method`` and ``compile_s``):
   matmul_peak    measured bf16 (and fp32) dense matmul TFLOP/s of the card (the anchor)
   sfcr_tokens    FPS + kNN + grouping alone (the non-matmul front end) at the train batch
-  sfcr_train     the jitted train step (``flow_train.build_flow_training``: loss, grads, clip,
+  sfcr_train     the jitted train step (``flow_loss.build_flow_training``: loss, grads, clip,
                  AdamW, EMA, data-parallel mesh, donated state): steps/s, samples/s,
                  FLOP/sample (analytic and XLA's), achieved TFLOP/s, fraction of bf16 peak
   sfcr_ablation  the train step taken apart at one batch and dtype, each part its own jitted
@@ -50,7 +50,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from common import emit, time_fn  # noqa: E402
 
 from sfcrp_jax import flow, geometry  # noqa: E402
-from sfcrp_jax import flow_train as ft  # noqa: E402
+from sfcrp_jax import flow_loss as fl  # noqa: E402
 from sfcrp_jax.config import load_config, replace  # noqa: E402
 from sfcrp_jax.nn.sfcr import (group_cloud, group_indices, init_sfcr, knn_method,  # noqa: E402
                                sfcr_apply, sfcr_offsets)
@@ -139,9 +139,9 @@ def bench_train(cfg, batch_size: int, bf16: bool, iters: int, peak: float,
     frames = None
     if pregrouped:
         frames = DeviceFrames(jnp.asarray(host.pop("points")), jnp.asarray(host.pop("points_mask")))
-        frames = frames._replace(groups=ft.frame_groups(frames, cfg.sfcr))
+        frames = frames._replace(groups=fl.frame_groups(frames, cfg.sfcr))
         host[ROWS_KEY] = np.arange(batch_size, dtype=np.int32)
-    state, step = ft.build_flow_training(cfg, mesh, frames)
+    state, step = fl.build_flow_training(cfg, mesh, frames)
     state = sharding.replicate(state, mesh)
     batch = sharding.shard_batch(host, mesh)
     compiled, compile_s = compile_once(step, state, batch)
@@ -208,7 +208,7 @@ def bench_tokens(cfg, batch_size: int, iters: int):
 
 
 def loss_with_indices(params, batch, key, indices, *, config):
-    """``flow_train.flow_loss`` with the group indices given (FPS + kNN done outside)."""
+    """``flow_loss.flow_loss`` with the group indices given (FPS + kNN done outside)."""
     keys = jax.random.split(key, batch["points"].shape[0])
     fn = partial(sfcr_offsets, config=config, train=True)
     pred = jax.vmap(lambda c, m, q, qm, t, k, ix: fn(params, c, m, q, qm, t, key=k, indices=ix))(
@@ -262,7 +262,7 @@ def bench_ablation(cfg, batch_size: int, dtypes: list[str], iters: int, peak: fl
         if indices is None:
             indices = jax.jit(jax.vmap(partial(group_indices, config=cfg.sfcr)))(*pm)
         params = init_sfcr(jax.random.PRNGKey(0), c.sfcr, c.data.n_points, c.data.n_queries)
-        emit_part("forward", measure(partial(ft.flow_loss, config=c.sfcr), params, batch, key),
+        emit_part("forward", measure(partial(fl.flow_loss, config=c.sfcr), params, batch, key),
                   fwd)
         grad_fn = jax.value_and_grad(partial(loss_with_indices, config=c.sfcr), has_aux=True)
         emit_part("fwd_bwd_pre", measure(grad_fn, params, batch, key, indices), 3 * fwd)

@@ -35,7 +35,8 @@ def run_kind(run_dir: str | Path) -> str:
 
 
 def flow_params_shape(cfg: Config):
-    """ShapeDtypeStructs of the SFCr params of ``cfg`` (as ``flow_train`` initialises them)."""
+    """ShapeDtypeStructs of the SFCr params of ``cfg`` (as ``flow_loss.build_flow_training``
+    initialises them)."""
     from sfcrp_jax.nn.sfcr import init_sfcr
 
     return jax.eval_shape(lambda k: init_sfcr(k, cfg.sfcr, cfg.data.n_points,

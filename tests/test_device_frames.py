@@ -124,7 +124,7 @@ def test_training_on_frame_rows_is_identical(store, mesh):
     """The shared jitted step with the table as an argument (here SFCr's, the cheapest to
     compile; FCrP's goes through the same ``jit_step_with_frames``, end to end in
     test_policy_train) gives the plain path's losses and parameters exactly."""
-    from sfcrp_jax.flow_train import build_flow_training, frame_groups
+    from sfcrp_jax.flow_loss import build_flow_training, frame_groups
     from sfcrp_jax.nn.sfcr import group_indices
 
     cfg = load_config("default", [

@@ -60,6 +60,6 @@ def test_without_segmentation_presets():
 
 
 def test_tiny_preset_is_consistent():
-    from sfcrp_jax.flow_train import check_flow_config
+    from sfcrp_jax.flow_loss import check_flow_config
 
     check_flow_config(load_config("flow_tiny"))

@@ -2,11 +2,14 @@
 import numpy as np
 import pytest
 
-from sfcrp_jax import flow_train as ft
 from sfcrp_jax.cli import main
 from sfcrp_jax.config import ConfigError, load_config
 from sfcrp_jax.data.store import DatasetWriter
 from sfcrp_jax.data.synthetic import synthetic_episode
+from sfcrp_jax.data.synthetic_flow import grain_batches, synthetic_flow_scenes, training_samples
+from sfcrp_jax.flow_eval import _subset_sums
+from sfcrp_jax.flow_loss import check_flow_config
+from sfcrp_jax.flow_train import train_flow
 from sfcrp_jax.train.metrics import read_metrics
 
 OVERFIT = ["sfcr.n_groups=16", "sfcr.group_size=8", "sfcr.pointnet_dims=[32,64]",
@@ -21,10 +24,10 @@ OVERFIT = ["sfcr.n_groups=16", "sfcr.group_size=8", "sfcr.pointnet_dims=[32,64]"
 @pytest.fixture(scope="module")
 def overfit(tmp_path_factory):
     cfg = load_config(None, OVERFIT)
-    scenes = ft.synthetic_flow_scenes(16, 256, 4, 2, seed=0)
-    samples = ft.training_samples(scenes, 16, cfg.data.static_threshold, seed=0)
+    scenes = synthetic_flow_scenes(16, 256, 4, 2, seed=0)
+    samples = training_samples(scenes, 16, cfg.data.static_threshold, seed=0)
     workdir = tmp_path_factory.mktemp("overfit")
-    ft.train_flow(cfg, ft.grain_batches(samples, 8, seed=0), scenes, workdir=workdir)
+    train_flow(cfg, grain_batches(samples, 8, seed=0), scenes, workdir=workdir)
     return scenes, workdir
 
 
@@ -35,7 +38,7 @@ def zero_motion_ade_cm(scenes):
 
 
 def test_synthetic_scenes_have_moving_and_static_parts():
-    scenes = ft.synthetic_flow_scenes(4, 128, 4, 2, seed=0)
+    scenes = synthetic_flow_scenes(4, 128, 4, 2, seed=0)
     disp = np.linalg.norm(scenes["tracks"][:, :, -1] - scenes["tracks"][:, :, 0], axis=-1)
     valid = scenes["points_mask"]
     assert (disp[valid] < 1e-6).mean() > 0.4 and (disp[valid] > 0.02).mean() > 0.3
@@ -86,7 +89,7 @@ def test_subset_sums_match_numpy_reference():
     out = {"query": rng.normal(size=(s, q, 3)), "pred": rng.normal(size=(s, q, t, 3)),
            "target": target, "valid": rng.random((s, q, t)) > 0.2,
            "moving": rng.random((s, q)) > 0.5, "effector": rng.random((s, q)) > 0.5}
-    sums = ft._subset_sums(out)
+    sums = _subset_sums(out)
     err = np.linalg.norm(out["pred"] - target, axis=-1)
     for sub, sel in (("moving", out["moving"]), ("static", ~out["moving"]),
                      ("effector", out["effector"])):
@@ -143,4 +146,4 @@ def test_cli_train_flow_on_a_store(tmp_path):
 
 def test_horizon_mismatch_is_a_config_error():
     with pytest.raises(ConfigError, match="data.horizon"):
-        ft.check_flow_config(load_config(None, ["sfcr.horizon=8"]))
+        check_flow_config(load_config(None, ["sfcr.horizon=8"]))

@@ -11,7 +11,7 @@ from sfcrp_jax.config import load_config, save_config
 from sfcrp_jax.data.loader import policy_loader
 from sfcrp_jax.data.store import DatasetReader, DatasetWriter
 from sfcrp_jax.data.synthetic import synthetic_episode
-from sfcrp_jax.flow_train import build_flow_training
+from sfcrp_jax.flow_loss import build_flow_training
 from sfcrp_jax.predict_flows import load_flow_model
 from sfcrp_jax.train import sharding
 from sfcrp_jax.train.checkpoint import Checkpointer
@@ -95,7 +95,7 @@ def test_pf_loader_reads_the_predicted_flows(predicted):
 def test_load_params_restores_the_saved_params_without_an_optimizer(predicted, monkeypatch):
     """Params-only loading: the EMA params of the checkpoint (flow_train keeps EMA), read into
     the model init's shapes with no optimiser and no train step built."""
-    import sfcrp_jax.flow_train as ft
+    import sfcrp_jax.flow_loss as fl
     from sfcrp_jax.runs import load_params
 
     cfg, run, _ = predicted
@@ -104,8 +104,8 @@ def test_load_params_restores_the_saved_params_without_an_optimizer(predicted, m
     def refuse(*a, **k):
         raise AssertionError("load_params built an optimiser / train step")
 
-    monkeypatch.setattr(ft, "make_optimizer", refuse)
-    monkeypatch.setattr(ft, "build_flow_training", refuse)
+    monkeypatch.setattr(fl, "make_optimizer", refuse)
+    monkeypatch.setattr(fl, "build_flow_training", refuse)
     loaded = load_params(run)
     assert loaded.step == 3 and loaded.norm is None and loaded.config == cfg
     want = state.ema_params if cfg.flow_train.ema else state.params

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sfcrp_jax.config import OptimConfig, TrainConfig
-from sfcrp_jax.flow_train import grain_batches
+from sfcrp_jax.data.synthetic_flow import grain_batches
 from sfcrp_jax.train.checkpoint import Checkpointer
 from sfcrp_jax.train.ema import ema_decay, ema_update
 from sfcrp_jax.train.loop import NonFiniteLossError, run_training

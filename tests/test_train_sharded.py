@@ -13,8 +13,9 @@ import numpy as np
 
 SCRIPT = textwrap.dedent("""
     import sys, jax, numpy as np
-    from sfcrp_jax import flow_train as ft
     from sfcrp_jax.config import load_config
+    from sfcrp_jax.data.synthetic_flow import grain_batches, synthetic_flow_scenes, training_samples
+    from sfcrp_jax.flow_loss import build_flow_training
     from sfcrp_jax.train import sharding
     assert jax.device_count() == 4, jax.devices()
     cfg = load_config(None, [
@@ -23,14 +24,14 @@ SCRIPT = textwrap.dedent("""
         "data.horizon=3", "data.n_points=64", "data.n_queries=8", "data.batch_size=8",
         "sfcr.n_tasks=2", "flow_train.steps=3", "flow_train.optim.warmup_steps=1",
         "flow_train.optim.lr=1e-3"])
-    scenes = ft.synthetic_flow_scenes(16, 64, 3, 2, seed=2)
-    samples = ft.training_samples(scenes, 8, 0.01, seed=0)
+    scenes = synthetic_flow_scenes(16, 64, 3, 2, seed=2)
+    samples = training_samples(scenes, 8, 0.01, seed=0)
     arrays = {}
     for n_dev in (1, 4):
         mesh = sharding.make_mesh(jax.devices()[:n_dev])
-        state, step = ft.build_flow_training(cfg, mesh)
+        state, step = build_flow_training(cfg, mesh)
         state = sharding.replicate(state, mesh)
-        batches = ft.grain_batches(samples, 8, seed=0)
+        batches = grain_batches(samples, 8, seed=0)
         for _ in range(3):
             batch = sharding.shard_batch(next(batches), mesh)
             assert len(batch["points"].sharding.device_set) == n_dev

@@ -8,8 +8,9 @@ def _run(args) -> int:
     import jax
 
     from sfcrp_jax.config import load_config, replace
-    from sfcrp_jax.flow_train import (dataset_inputs, grain_batches, synthetic_flow_scenes,
-                                      train_flow, training_samples)
+    from sfcrp_jax.data.synthetic_flow import (grain_batches, synthetic_flow_scenes,
+                                               training_samples)
+    from sfcrp_jax.flow_train import dataset_inputs, train_flow
     from sfcrp_jax.train.run_dir import check_run_dir
 
     cfg = load_config(args.preset, args.overrides)
