@@ -1,6 +1,6 @@
-# `sfcrp main quickstart`: the whole pipeline, small enough for a laptop CPU (~10 min on 2 cores).
-# Pick Bowl: 2 robot demos on each seen setting #0-#3 and 1 human video on each of #0-#6; a tiny
-# SFCr and FCrP trained for a few hundred steps. Same code as the full run (`sfcrp main main`).
+# `sfcrp main quickstart`: the whole pipeline, small enough for a laptop CPU (~5-8 min on 2 cores).
+# Pick Bowl: 4 robot demos on each seen setting #0-#3 and 4 human videos on each of #0-#6; a tiny
+# SFCr and FCrP trained for 4,000 steps each. Same code as the full run (`sfcrp main main`).
 _base_: default
 name: quickstart
 main:
@@ -10,13 +10,13 @@ sim:
   batch_size: 8
   n_tracks: 256
   demo_jobs:
-    - pick_bowl:robot:robot:2
-    - pick_bowl:human:all:1
+    - pick_bowl:robot:robot:4
+    - pick_bowl:human:all:4
 data:
   n_points: 1024
   n_queries: 16
   horizon: 8
-  batch_size: 8
+  batch_size: 16
   heldout_robot_episodes: 1
   read_threads: 1
 query:
@@ -49,23 +49,23 @@ fcrp:
   step_embed_dim: 16
   normalizer_samples: 64
 flow_train:
-  steps: 300
-  log_every: 50
-  eval_every: 300
-  ckpt_every: 150
-  eval_samples: 8
+  steps: 4000
+  log_every: 100
+  eval_every: 1000
+  ckpt_every: 1000
+  eval_samples: 32
   optim:
     lr: 3.0e-3
     warmup_steps: 20
 policy_train:
-  steps: 300
-  log_every: 50
-  eval_every: 300
-  ckpt_every: 150
+  steps: 4000
+  log_every: 100
+  eval_every: 1000
+  ckpt_every: 1000
   eval_samples: 8
   optim:
     lr: 2.0e-3
     warmup_steps: 20
 eval:
-  trials: 2  # per Pick Bowl setting #0-#6: 14 closed-loop trials, two jitted calls of 8
+  trials: 4  # per Pick Bowl setting #0-#6: 28 closed-loop trials, four jitted calls of 8
   batch_size: 8

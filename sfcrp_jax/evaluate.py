@@ -139,7 +139,12 @@ def latch_phases(phase_step: jax.Array, now: jax.Array, t: jax.Array) -> jax.Arr
     """One control step of the phase record. phase_step (..., P) int32 steps at which each phase
     was first reached (-1 = not yet); now (..., P) bool the phases' conditions after this step;
     t (...) steps taken. Phase p is reached at the first step where it holds and phase p - 1
-    has been reached (this step included), so a trial's phases are a prefix of the task's."""
+    has been reached (this step included), so a trial's phases are a prefix of the task's. The
+    second phase (grasped / hooked) also counts as reaching the first: "reached" is a radius
+    around the expert's grasp point, and a grasp a little off that point still reached the
+    object."""
+    if now.shape[-1] > 1:
+        now = now.at[..., 0].set(now[..., 0] | now[..., 1])
     out, before = [], jnp.ones(now.shape[:-1], bool)
     for p in range(now.shape[-1]):
         old = phase_step[..., p]

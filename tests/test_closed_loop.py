@@ -157,14 +157,16 @@ def test_phases_say_where_each_trial_stopped(scripted):
 
 
 def test_phases_latch_in_order():
-    p = jnp.full((2, 3), -1, jnp.int32)
-    # env 0: phase 1 holds before phase 0 (not counted), then both; env 1: all at once
-    p = ev.latch_phases(p, jnp.array([[False, True, True], [True, True, True]]), jnp.array([1, 1]))
-    p = ev.latch_phases(p, jnp.array([[True, False, False], [False, False, False]]),
-                        jnp.array([2, 2]))
-    p = ev.latch_phases(p, jnp.array([[False, True, False], [False, False, False]]),
-                        jnp.array([3, 3]))
-    np.testing.assert_array_equal(np.asarray(p), [[2, 3, -1], [1, 1, 1]])
+    p = jnp.full((3, 3), -1, jnp.int32)
+    # env 0: phase 2 holds before phases 0 and 1 (not counted), then 0, then 1; env 1: all at
+    # once; env 2: phase 1 (a grasp) without phase 0's radius: the grasp reached the object
+    p = ev.latch_phases(p, jnp.array([[False, False, True], [True, True, True],
+                                      [False, True, False]]), jnp.array([1, 1, 1]))
+    p = ev.latch_phases(p, jnp.array([[True, False, False], [False, False, False],
+                                      [False, False, False]]), jnp.array([2, 2, 2]))
+    p = ev.latch_phases(p, jnp.array([[False, True, False], [False, False, False],
+                                      [False, False, False]]), jnp.array([3, 3, 3]))
+    np.testing.assert_array_equal(np.asarray(p), [[2, 3, -1], [1, 1, 1], [1, 1, -1]])
 
 
 def test_padding_keeps_per_trial_results_and_counts_only_real_trials(loop, scripted):
