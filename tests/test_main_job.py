@@ -10,6 +10,7 @@ import pytest
 OVERRIDES = [
     "sim.demo_jobs=[pick_bowl:robot:0-1:1,pick_bowl:human:0:1]", "sim.batch_size=2",
     "sim.n_tracks=128", "data.n_points=512", "data.heldout_robot_episodes=1",
+    "data.batch_size=8", "flow_train.eval_samples=8",
     "flow_train.steps=10", "flow_train.log_every=5", "flow_train.eval_every=10",
     "flow_train.ckpt_every=10", "policy_train.steps=10", "policy_train.log_every=5",
     "policy_train.eval_every=10", "policy_train.ckpt_every=10", "main.progress=false",
