@@ -1,4 +1,4 @@
-"""SFCr: the cross-embodiment scene-flow Transformer (docs/design.md, "SFCr").
+"""SFCr: the cross-embodiment scene-flow Transformer (docs/design.md, "SFCr defaults").
 
 One scene cloud ``(N, 7)`` (xyz m, rgb in [0,1], seg flag) becomes ``G`` group tokens: FPS centres,
 ``K`` nearest neighbours each (xyz relative to the centre), a PointNet with a masked max-pool plus a
@@ -150,9 +150,9 @@ def fourier_features(xyz: jnp.ndarray, n_freqs: int, max_wavelength: float) -> j
 
 
 class SpatialEncoder(nn.Module):
-    """Shared encoder of group centres and query starts: an MLP of xyz (the paper's) or, with
-    ``pos_freqs > 0``, of xyz's ``fourier_features`` (a plain MLP of three coordinates in
-    metres resolves centimetre differences poorly: docs/design.md, "SFCr")."""
+    """Shared encoder of group centres and query starts with ``pos_freqs > 0``: an MLP of xyz's
+    ``fourier_features``, finer-grained than the paper's MLP of three coordinates in metres
+    (an option, off by default: docs/design.md, "SFCr defaults")."""
 
     d_model: int
     pos_freqs: int
