@@ -214,3 +214,26 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_previous_step(setup, tmp_pa
     from sfcrp_jax.train.checkpoint import CheckpointError
     with pytest.raises(CheckpointError, match="no readable checkpoint"):
         run(setup, tmp_path / "b", grain_batches(samples, 4, seed=3), resume=True)
+
+
+def test_params_only_restore_skips_a_damaged_latest_step(setup, tmp_path, capfd):
+    """``restore_params`` (evaluation, the agent, predict-flows): a damaged latest checkpoint
+    is skipped for the previous step and left in place; none readable: CheckpointError."""
+    import jax
+
+    from sfcrp_jax.train.checkpoint import CheckpointError, restore_params
+
+    samples, _, state, _ = setup
+    run(setup, tmp_path, grain_batches(samples, 4, seed=3))  # checkpoints 3 and 6
+    shape = jax.eval_shape(lambda: state.params)
+    p6, s6 = restore_params(tmp_path / "checkpoints", shape)
+    _corrupt(tmp_path / "checkpoints" / "6")
+    p3, s3 = restore_params(tmp_path / "checkpoints", shape)
+    assert (s6, s3) == (6, 3) and "step 6" in capfd.readouterr().err
+    assert (tmp_path / "checkpoints" / "6").exists()  # read-only: nothing moved
+    assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in zip(leaves(p6), leaves(p3)))
+    with pytest.raises(CheckpointError, match="step 6 is unreadable"):
+        restore_params(tmp_path / "checkpoints", shape, step=6)
+    _corrupt(tmp_path / "checkpoints" / "3")
+    with pytest.raises(CheckpointError, match="no readable checkpoint"):
+        restore_params(tmp_path / "checkpoints", shape)

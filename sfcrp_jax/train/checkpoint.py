@@ -55,22 +55,44 @@ def restore_params(directory: str | Path, shape, step: Optional[int] = None,
     ``step`` (default latest) under ``directory``, restored into ``shape`` (a pytree of arrays
     or ShapeDtypeStructs, e.g. ``jax.eval_shape`` of the model init) on the default device;
     the optimiser state and the rest of the state are not read. ``ema`` must match the run
-    (``*_train.ema``: without EMA its saved ``ema_params`` are empty)."""
+    (``*_train.ema``: without EMA its saved ``ema_params`` are empty). Without ``step`` a
+    damaged checkpoint is skipped for the next older one (left in place); CheckpointError
+    when none can be read or ``step`` is missing or damaged."""
     directory = Path(directory).absolute()
     # create=False: reading never makes the directory (a read-only manager says so in a warning)
     mngr = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(create=False))
     try:
-        step = mngr.latest_step() if step is None else step
-        if step is None:
-            raise FileNotFoundError(f"{directory}: no checkpoint")
         device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         shape = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=device),
                              shape)
         item = {"ema_params" if ema else "params": shape}
-        out = mngr.restore(int(step), args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
-            item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item),
-            partial_restore=True)))
-        return next(iter(out.state.values())), int(step)
+
+        def read(s: int):
+            out = mngr.restore(int(s), args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+                item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item),
+                partial_restore=True)))
+            return next(iter(out.state.values())), int(s)
+
+        steps = sorted(mngr.all_steps(), reverse=True)
+        if step is not None:
+            if step not in steps:
+                raise CheckpointError(f"{directory}: no checkpoint of step {step} (steps: "
+                                      f"{', '.join(map(str, sorted(steps))) or 'none'})")
+            try:
+                return read(step)
+            except Exception as e:  # orbax / tensorstore raise many types for damaged files
+                raise CheckpointError(f"{directory}: checkpoint of step {step} is unreadable "
+                                      f"({_reason(e)})") from None
+        if not steps:
+            raise FileNotFoundError(f"{directory}: no checkpoint")
+        for s in steps:  # read-only: a damaged step is skipped, never moved
+            try:
+                return read(s)
+            except Exception as e:
+                print(f"sfcrp: checkpoint of step {s} in {directory} is unreadable "
+                      f"({_reason(e)}); trying the previous one", file=sys.stderr, flush=True)
+        raise CheckpointError(f"{directory}: no readable checkpoint (steps "
+                              f"{', '.join(map(str, sorted(steps)))} are all damaged)")
     finally:
         mngr.close()
 
