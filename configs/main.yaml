@@ -2,6 +2,21 @@
 # SFCr and FCrP at the defaults of docs/design.md, FCrP with predicted flows (PF) and point-cloud masking (MP).
 _base_: gen_r10h30
 name: main
+# R10+H30 (gen_r10h30) plus 2 held-out robot demos on every setting of each task (split "test",
+# never trained on): SFCr's ADE / FDE per setting, Pick Bowl #4-#6 included
+sim:
+  demo_jobs:
+    - pick_bowl:robot:robot:10
+    - pick_bowl:human:all:30
+    - open_drawer:robot:robot:10t
+    - open_drawer:human:all:30t
+    - fold_cloth:robot:robot:10t
+    - fold_cloth:human:all:30t
+    - pick_bowl:robot:all:2:test
+    - open_drawer:robot:all:2:test
+    - fold_cloth:robot:all:2:test
+data:
+  heldout_robot_episodes: 0
 main:
   workdir: runs/main
 # Departure from the paper (README "Departures"): SFCr trains with a squared-error loss on offsets

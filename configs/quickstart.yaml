@@ -12,12 +12,13 @@ sim:
   demo_jobs:
     - pick_bowl:robot:robot:4
     - pick_bowl:human:all:4
+    - pick_bowl:robot:all:1:test  # held out: SFCr's ADE / FDE on every setting, #4-#6 included
 data:
   n_points: 1024
   n_queries: 16
   horizon: 8
   batch_size: 16
-  heldout_robot_episodes: 1
+  heldout_robot_episodes: 0  # the test-split demos above are the held-out set
   read_threads: 1
 query:
   max_queries: 32

@@ -119,3 +119,25 @@ def test_fingerprint_names_what_the_episodes_depend_on():
         assert not np.array_equal(demos.job_fingerprint(
             load_config(None, ["sim.batch_size=3", change]), job), fp), change
     assert not np.array_equal(demos.job_fingerprint(CFG, JOBS[1]), fp)
+
+
+def test_test_split_jobs_are_held_out_and_draw_their_own_initial_states(fake, tmp_path):
+    from sfcrp_jax.config import ConfigError
+    from sfcrp_jax.data.selection import select_episodes
+
+    job = demos.parse_job("pick_bowl:robot:4-6:2:test")
+    assert (job.settings, job.counts, job.split) == ((4, 5, 6), (2, 2, 2), "test")
+    assert demos.parse_job("pick_bowl:robot:0:1").split == "train"
+    with pytest.raises(ConfigError, match="split 'val'"):
+        demos.parse_job("pick_bowl:robot:0:1:val")
+    train = demos.make_job("pick_bowl", "robot", "4-6", 2)
+    assert not np.array_equal(np.asarray(demos._job_key(CFG, job)),
+                              np.asarray(demos._job_key(CFG, train)))
+    stats = demos.generate(CFG, [JOBS[0], job], str(tmp_path / "s"), progress=False)
+    assert [s["split"] for s in stats] == ["train", "test"] and all(s["complete"] for s in stats)
+    reader = DatasetReader(tmp_path / "s")
+    split = select_episodes(reader, load_config(None, ["data.heldout_robot_episodes=0"]).data)
+    assert sorted(e.setting for e in split.heldout) == [4, 4, 5, 5, 6, 6]
+    assert {e.split for e in split.heldout} == {"test"} and len(split.train) == 8
+    held = {r.read(e, "points").tobytes() for r in [reader] for e in split.heldout}
+    assert not held & {reader.read(e, "points").tobytes() for e in split.train}

@@ -39,12 +39,16 @@ from sfcrp_jax.sim.env import Env, Frame
 from sfcrp_jax.sim.tasks import episode_steps, get_task
 
 
+SPLITS = ("train", "test")
+
+
 @dataclasses.dataclass(frozen=True)
 class DemoJob:
     task: str
     embodiment: str
     settings: Tuple[int, ...]
     counts: Tuple[int, ...]  # kept episodes of each setting
+    split: str = "train"  # the stored episodes' split: "test" ones never train (held out)
 
     @property
     def episodes(self) -> int:
@@ -75,19 +79,26 @@ def parse_settings(text: str, task: str) -> Tuple[int, ...]:
 
 
 def parse_job(text: str) -> DemoJob:
-    """"TASK:EMBODIMENT:SETTINGS:EPISODES" (a ``sim.demo_jobs`` entry) -> DemoJob.
+    """"TASK:EMBODIMENT:SETTINGS:EPISODES[:SPLIT]" (a ``sim.demo_jobs`` entry) -> DemoJob.
 
-    EPISODES: "N" per setting, or "Nt" N in total spread evenly over the settings."""
+    EPISODES: "N" per setting, or "Nt" N in total spread evenly over the settings. SPLIT:
+    "train" (default) or "test": held-out episodes (evaluation only, e.g. robot demos of the
+    settings only human videos cover), drawn from their own keys."""
     parts = text.split(":")
-    if len(parts) != 4:
-        raise ConfigError(f"sim.demo_jobs entry {text!r}: expected TASK:EMBODIMENT:SETTINGS:EPISODES")
-    task, emb, settings, episodes = parts
-    return make_job(task, emb, settings, episodes, where=f"sim.demo_jobs entry {text!r}")
+    if len(parts) not in (4, 5):
+        raise ConfigError(f"sim.demo_jobs entry {text!r}: expected "
+                          "TASK:EMBODIMENT:SETTINGS:EPISODES[:SPLIT]")
+    task, emb, settings, episodes = parts[:4]
+    return make_job(task, emb, settings, episodes, where=f"sim.demo_jobs entry {text!r}",
+                    split=parts[4] if len(parts) == 5 else "train")
 
 
-def make_job(task: str, embodiment: str, settings, episodes, where: str = "gen-demos") -> DemoJob:
+def make_job(task: str, embodiment: str, settings, episodes, where: str = "gen-demos",
+             split: str = "train") -> DemoJob:
     """settings: a ``parse_settings`` string or indices; episodes: int or str, per setting
-    ("10") or in total ("10t")."""
+    ("10") or in total ("10t"); split: "train" | "test"."""
+    if split not in SPLITS:
+        raise ConfigError(f"{where}: split {split!r}, expected one of {SPLITS}")
     if embodiment not in EMBODIMENTS:
         raise ConfigError(f"{where}: embodiment {embodiment!r}, expected one of {EMBODIMENTS}")
     text = str(episodes).strip()
@@ -105,7 +116,7 @@ def make_job(task: str, embodiment: str, settings, episodes, where: str = "gen-d
     k = len(chosen)
     counts = [n // k + (i < n % k) for i in range(k)] if total else [n] * k
     keep = [(s, c) for s, c in zip(chosen, counts) if c > 0]
-    return DemoJob(task, embodiment, tuple(s for s, _ in keep), tuple(c for _, c in keep))
+    return DemoJob(task, embodiment, tuple(s for s, _ in keep), tuple(c for _, c in keep), split)
 
 
 def jobs_from_config(cfg: Config) -> List[DemoJob]:
@@ -193,7 +204,9 @@ class DemoGenerator:
 def _job_key(cfg: Config, job: DemoJob) -> jax.Array:
     key = jax.random.PRNGKey(cfg.sim.seed)
     key = jax.random.fold_in(key, get_task(job.task).task_id)
-    return jax.random.fold_in(key, EMBODIMENTS.index(job.embodiment))
+    key = jax.random.fold_in(key, EMBODIMENTS.index(job.embodiment))
+    # held-out jobs draw other initial states than the training job of the same task
+    return key if job.split == "train" else jax.random.fold_in(key, 1 + SPLITS.index(job.split))
 
 
 @dataclasses.dataclass
@@ -226,7 +239,7 @@ class JobProgress:
 
     def summary(self, job: DemoJob) -> Dict:
         return {
-            "task": job.task, "embodiment": job.embodiment,
+            "task": job.task, "embodiment": job.embodiment, "split": job.split,
             "settings": {str(s): {"kept": c - self.need[s], "rollouts": self.tries[s],
                                   "success_rate": self.wins[s] / max(self.tries[s], 1)}
                          for s, c in zip(job.settings, job.counts)},
@@ -266,11 +279,13 @@ def stored_counts(path, job: DemoJob, tag: np.ndarray) -> Dict[int, int]:
 
 def keep_successes(gen: DemoGenerator, writer, progress: JobProgress, keys: jax.Array,
                    settings: Sequence[int], frames: Frame, plans, bar=None,
-                   skip: Dict[int, int] | None = None, tag: np.ndarray | None = None) -> int:
+                   skip: Dict[int, int] | None = None, tag: np.ndarray | None = None,
+                   split: str = "train") -> int:
     """Count a batch of rollouts into ``progress`` and append the successful episodes a setting
     still needs to ``writer`` (cut to their demo length). ``skip``: per setting, successes
     already stored by an earlier run of the job (counted, not written; decremented); ``tag``:
-    the job's ``extras["demo_job"]``. Returns the number written."""
+    the job's ``extras["demo_job"]``; ``split``: the episodes' stored split. Returns the number
+    written."""
     lengths = gen.demo_length(jax.device_get(plans.duration))
     ok = np.asarray(frames.success)[np.arange(len(settings)), lengths - 1]
     written = 0
@@ -288,6 +303,7 @@ def keep_successes(gen: DemoGenerator, writer, progress: JobProgress, keys: jax.
                              jax.tree.map(lambda x: x[i, : lengths[i]], frames), s)
             if tag is not None:
                 ep.extras = {**ep.extras, "demo_job": tag}
+            ep.split = split
             writer.append(ep)
             written += 1
     return written
@@ -321,7 +337,8 @@ def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True,
             keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(counter, counter + batch))
             counter += batch
             _, frames, plans = gen.rollouts(keys, jnp.asarray(chunk, jnp.int32))
-            keep_successes(gen, writer, state, keys, chunk, frames, plans, bar, stored, tag)
+            keep_successes(gen, writer, state, keys, chunk, frames, plans, bar, stored, tag,
+                           job.split)
     bar.close()
     return state.summary(job)
 
