@@ -59,9 +59,10 @@ def _robot_episodes(cfg: Config):
 
 
 def seen_settings(cfg: Config, task: str, episodes) -> tuple[int, ...]:
-    """Settings of ``task`` the policy saw robot demonstrations of (from its store; the task's
-    robot-demo settings when the store is gone). Raises ConfigError when it saw none: the policy
-    was trained on another task."""
+    """Settings of ``task`` the policy saw robot demonstrations of (its store's "train" split;
+    held-out "test" demos of other settings do not make them seen; the task's robot-demo
+    settings when the store is gone). Raises ConfigError when it saw none: the policy was
+    trained on another task."""
     from sfcrp_jax.sim.tasks import get_task
 
     if cfg.data.tasks and task not in cfg.data.tasks:
@@ -69,7 +70,7 @@ def seen_settings(cfg: Config, task: str, episodes) -> tuple[int, ...]:
                           f"{list(cfg.data.tasks)}")
     if episodes is None:
         return tuple(get_task(task).robot_settings)
-    seen = {e.setting for e in episodes if e.task_name == task}
+    seen = {e.setting for e in episodes if e.task_name == task and e.split == "train"}
     if cfg.data.robot_settings:
         seen &= set(cfg.data.robot_settings)
     if not seen:

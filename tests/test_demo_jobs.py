@@ -141,3 +141,11 @@ def test_test_split_jobs_are_held_out_and_draw_their_own_initial_states(fake, tm
     assert {e.split for e in split.heldout} == {"test"} and len(split.train) == 8
     held = {r.read(e, "points").tobytes() for r in [reader] for e in split.heldout}
     assert not held & {reader.read(e, "points").tobytes() for e in split.train}
+
+
+def test_held_out_test_demos_do_not_make_a_setting_seen():
+    from sfcrp_jax.eval_cli import seen_settings
+
+    ep = lambda s, split: SimpleNamespace(task_name="pick_bowl", setting=s, split=split)  # noqa: E731
+    episodes = [ep(0, "train"), ep(1, "train"), ep(4, "test"), ep(1, "test")]
+    assert seen_settings(load_config(None), "pick_bowl", episodes) == (0, 1)
