@@ -17,7 +17,7 @@ import shutil
 import sys
 import uuid
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Callable, Optional, Sequence
 
 import jax
 import orbax.checkpoint as ocp
@@ -49,6 +49,36 @@ def _reason(e: BaseException) -> str:
     return f"{type(e).__name__}: {line[:300]}"
 
 
+def _restore_readable(directory: Path, steps: Sequence[int], step: Optional[int],
+                     read: Callable[[int], Any],
+                     move_aside: Optional[Callable[[int], Path]] = None):
+    """``read(step)``; without ``step``, ``read`` of the newest of ``steps`` that can be read,
+    a damaged one skipped with a line on stderr (and moved by ``move_aside(step)`` -> its new
+    path, when given). FileNotFoundError without checkpoints; CheckpointError when ``step`` is
+    missing or damaged, or no step is readable."""
+    listed = ", ".join(map(str, sorted(steps)))
+    if step is not None:
+        if step not in steps:
+            raise CheckpointError(f"{directory}: no checkpoint of step {step} (steps: "
+                                  f"{listed or 'none'})")
+        try:
+            return read(step)
+        except Exception as e:  # orbax / tensorstore raise many types for damaged files
+            raise CheckpointError(f"{directory}: checkpoint of step {step} is unreadable "
+                                  f"({_reason(e)})") from None
+    if not steps:
+        raise FileNotFoundError(f"no checkpoint in {directory}")
+    for s in sorted(steps, reverse=True):
+        try:
+            return read(s)
+        except Exception as e:  # orbax / tensorstore raise many types for damaged files
+            where = f"moved to {move_aside(s)}, " if move_aside else ""
+            print(f"sfcrp: checkpoint of step {s} in {directory} is unreadable "
+                  f"({_reason(e)}); {where}trying the previous one", file=sys.stderr, flush=True)
+    raise CheckpointError(f"{directory}: no readable checkpoint (steps {listed} are all "
+                          "damaged)")
+
+
 def restore_params(directory: str | Path, shape, step: Optional[int] = None,
                    ema: bool = False):
     """(params, step): only the params (``ema``: the EMA params) of the TrainState saved at
@@ -73,26 +103,7 @@ def restore_params(directory: str | Path, shape, step: Optional[int] = None,
                 partial_restore=True)))
             return next(iter(out.state.values())), int(s)
 
-        steps = sorted(mngr.all_steps(), reverse=True)
-        if step is not None:
-            if step not in steps:
-                raise CheckpointError(f"{directory}: no checkpoint of step {step} (steps: "
-                                      f"{', '.join(map(str, sorted(steps))) or 'none'})")
-            try:
-                return read(step)
-            except Exception as e:  # orbax / tensorstore raise many types for damaged files
-                raise CheckpointError(f"{directory}: checkpoint of step {step} is unreadable "
-                                      f"({_reason(e)})") from None
-        if not steps:
-            raise FileNotFoundError(f"{directory}: no checkpoint")
-        for s in steps:  # read-only: a damaged step is skipped, never moved
-            try:
-                return read(s)
-            except Exception as e:
-                print(f"sfcrp: checkpoint of step {s} in {directory} is unreadable "
-                      f"({_reason(e)}); trying the previous one", file=sys.stderr, flush=True)
-        raise CheckpointError(f"{directory}: no readable checkpoint (steps "
-                              f"{', '.join(map(str, sorted(steps)))} are all damaged)")
+        return _restore_readable(directory, list(mngr.all_steps()), step, read)
     finally:
         mngr.close()
 
@@ -125,28 +136,9 @@ class Checkpointer:
         like ``template``. Without ``step``, an unreadable checkpoint is skipped for the next
         older one (and moved out of the directory when ``move_aside``); raises
         CheckpointError when none is left."""
-        if step is not None:
-            if step not in self.all_steps():
-                raise CheckpointError(f"{self.directory}: no checkpoint of step {step} (steps: "
-                                      f"{', '.join(map(str, self.all_steps())) or 'none'})")
-            try:
-                return self._restore(template, step)
-            except Exception as e:  # orbax / tensorstore raise many types for damaged files
-                raise CheckpointError(f"{self.directory}: checkpoint of step {step} is "
-                                      f"unreadable ({_reason(e)})") from None
-        steps = sorted(self.all_steps(), reverse=True)
-        if not steps:
-            raise FileNotFoundError(f"no checkpoint in {self.directory}")
-        for s in steps:
-            try:
-                return self._restore(template, s)
-            except Exception as e:  # orbax / tensorstore raise many types for damaged files
-                where = f"moved to {self._move_aside(s)}, " if move_aside else ""
-                print(f"sfcrp: checkpoint of step {s} in {self.directory} is unreadable "
-                      f"({_reason(e)}); {where}trying the previous one", file=sys.stderr,
-                      flush=True)
-        raise CheckpointError(f"{self.directory}: no readable checkpoint (steps "
-                              f"{', '.join(map(str, sorted(steps)))} are all damaged)")
+        return _restore_readable(self.directory, self.all_steps(), step,
+                                lambda s: self._restore(template, s),
+                                self._move_aside if move_aside else None)
 
     def _restore(self, template, step: int):
         out = self._mngr.restore(step, args=ocp.args.Composite(
