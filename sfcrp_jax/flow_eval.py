@@ -29,15 +29,35 @@ from sfcrp_jax.train.state import TrainState
 SUBSETS = ("all", "moving", "static", "effector")
 
 
+# subsets also reported per (task, setting)
+PER_SETTING = ("all", "moving", "effector")
+
+
+def subset_sums(out: dict) -> dict:
+    """{subset: ``flow.displacement_sums`` per sample, each (S,)} of one kind's predictions
+    (``eval_predictions``: query (S,Q,3), pred / target (S,Q,T,3), valid (S,Q,T), moving /
+    effector (S,Q)) for ``SUBSETS``, plus "still": predicting no motion for the moving
+    queries."""
+    valid, moving = out["valid"], out["moving"][..., None]
+    masks = {"all": valid, "moving": valid & moving, "static": valid & ~moving,
+             "effector": valid & out["effector"][..., None]}
+    per_sample = jax.vmap(flow.displacement_sums)
+    sums = {k: per_sample(out["pred"], out["target"], m) for k, m in masks.items()}
+    still = jnp.broadcast_to(out["query"][:, :, None], out["target"].shape)
+    sums["still"] = per_sample(still, out["target"], masks["moving"])
+    return sums
+
+
 @partial(jax.jit, static_argnames=("config", "qcfg", "n_random", "threshold"))
 def eval_predictions(params, samples, key, *, config: SFCrConfig, qcfg, n_random: int,
                      threshold: float = 0.01):
     """Random and in-box query predictions for a chunk of evaluation samples.
 
     Returns {"random"|"box": {"query" (S,Q,3), "qmask" (S,Q), "pred" (S,Q,T,3) abs, "target"
-    (S,Q,T,3) abs, "valid" (S,Q,T), "moving" (S,Q), "effector" (S,Q)}}: moving = the true
-    trajectory's width over the horizon is at least ``threshold`` m; effector = the query
-    starts on the robot / hand (``samples["track_effector"]``, all False when absent).
+    (S,Q,T,3) abs, "valid" (S,Q,T), "moving" (S,Q), "effector" (S,Q), "sums" (``subset_sums``)}}:
+    moving = the true trajectory's width over the horizon is at least ``threshold`` m;
+    effector = the query starts on the robot / hand (``samples["track_effector"]``, all False
+    when absent).
     """
     s = samples["points"].shape[0]
     usable = samples["track_mask"] & jnp.any(samples["track_visible"][:, :, 1:], -1)
@@ -58,41 +78,12 @@ def eval_predictions(params, samples, key, *, config: SFCrConfig, qcfg, n_random
         off = batched_offsets(params, batch, config)
         valid = vis & qmask[..., None]
         moving = jax.vmap(partial(flow.moving_tracks, threshold=threshold))(tracks, valid)
-        return {"query": batch["query_points"], "qmask": qmask, "pred": tracks[:, :, :1] + off,
-                "target": tracks[:, :, 1:], "valid": valid[:, :, 1:],
-                "moving": moving & qmask, "effector": take(effector, idx) & qmask}
+        out = {"query": batch["query_points"], "qmask": qmask, "pred": tracks[:, :, :1] + off,
+               "target": tracks[:, :, 1:], "valid": valid[:, :, 1:],
+               "moving": moving & qmask, "effector": take(effector, idx) & qmask}
+        return {**out, "sums": subset_sums(out)}
 
     return {"random": run(idx_r, qm_r), "box": run(idx_b, qm_b)}
-
-
-def _subset_sums(out: dict) -> dict:
-    """{subset: displacement sums (as ``flow.displacement_sums``, numpy)} of one kind's host
-    predictions (``eval_predictions``), plus "still": predicting no motion for the moving
-    queries."""
-    valid, moving = out["valid"], out["moving"][..., None]
-    masks = {"all": valid, "moving": valid & moving, "static": valid & ~moving,
-             "effector": valid & out["effector"][..., None]}
-    err = np.linalg.norm(out["pred"] - out["target"], axis=-1)
-    still = np.linalg.norm(out["query"][:, :, None] - out["target"], axis=-1)
-
-    def sums(e, m):
-        return {"ade_sum": float(np.sum(e[m])), "ade_count": float(np.sum(m)),
-                "fde_sum": float(np.sum(e[..., -1][m[..., -1]])),
-                "fde_count": float(np.sum(m[..., -1]))}
-
-    out_sums = {k: sums(err, m) for k, m in masks.items()}
-    out_sums["still"] = sums(still, masks["moving"])
-    return out_sums
-
-
-def _add(acc: dict, sums: dict) -> None:
-    for k, v in sums.items():
-        acc[k] = acc.get(k, 0.0) + float(v)
-
-
-def _means(sums: dict) -> dict:
-    return {k: float(v) for k, v in flow.ade_fde({k: jnp.asarray(v) for k, v in sums.items()}
-                                                 ).items() if k.endswith("_cm")}
 
 
 def make_flow_eval(cfg: Config, samples: dict, workdir: Path | str,
@@ -108,7 +99,8 @@ def make_flow_eval(cfg: Config, samples: dict, workdir: Path | str,
     chunk = cfg.data.batch_size
     names = task_names or {}
     settings = samples.get("setting", np.zeros(n, np.int32))
-    label = [f"{names.get(int(t), int(t))}#{int(s)}" for t, s in zip(samples["task_id"], settings)]
+    label = np.array([f"{names.get(int(t), int(t))}#{int(s)}"
+                      for t, s in zip(samples["task_id"], settings)])
 
     def eval_fn(state: TrainState, step: int) -> dict:
         params = state.ema_params if tc.ema else state.params
@@ -122,24 +114,25 @@ def make_flow_eval(cfg: Config, samples: dict, workdir: Path | str,
                                    threshold=cfg.data.static_threshold)
             out = jax.device_get(out)
             first = out if first is None else first
+            groups = label[lo:lo + chunk]
             for kind, o in out.items():
-                for i in range(len(o["qmask"])):  # per sample: settings differ within a chunk
-                    one = {k: v[i:i + 1] for k, v in o.items()}
-                    for sub, sums in _subset_sums(one).items():
-                        _add(totals.setdefault((None, kind, sub), {}), sums)
-                        _add(totals.setdefault((label[lo + i], kind, sub), {}), sums)
+                for sub, sums in o["sums"].items():
+                    for group in (None, *np.unique(groups)):
+                        pick = slice(None) if group is None else groups == group
+                        acc = totals.setdefault((group, kind, sub), {})
+                        for k, v in sums.items():
+                            acc[k] = acc.get(k, 0.0) + float(np.sum(v[pick]))
         metrics = {}
-        for (group, kind, sub), sums in sorted(totals.items(), key=lambda kv: str(kv[0])):
-            if group is not None and sub not in ("all", "moving", "effector"):
+        for (group, kind, sub), sums in totals.items():
+            if group is not None and sub not in PER_SETTING:
                 continue
             if sub != "all" and sums["ade_count"] == 0:  # no such query: no number, not 0
                 continue
-            for k, v in _means(sums).items():
-                name = f"{kind}_{k}" if sub == "all" else f"{kind}_{sub}_{k}"
-                metrics[name if group is None else f"{group}/{name}"] = v
-            if group is None and sub == "all":
-                metrics.update({f"{kind}_{k}": float(v) for k, v in flow.ade_fde(
-                    {k: jnp.asarray(v) for k, v in sums.items()}).items() if k.endswith("_m")})
+            name = kind if sub == "all" else f"{kind}_{sub}"
+            units = ("_m", "_cm") if group is None and sub == "all" else ("_cm",)
+            for k, v in flow.ade_fde({k: jnp.asarray(v) for k, v in sums.items()}).items():
+                if k.endswith(units):
+                    metrics[f"{name}_{k}" if group is None else f"{group}/{name}_{k}"] = float(v)
         if tc.plot_samples > 0 and jax.process_index() == 0:
             from sfcrp_jax.viz import plot_flows
 

@@ -7,7 +7,7 @@ from sfcrp_jax.config import ConfigError, load_config
 from sfcrp_jax.data.store import DatasetWriter
 from sfcrp_jax.data.synthetic import synthetic_episode
 from sfcrp_jax.data.synthetic_flow import grain_batches, synthetic_flow_scenes, training_samples
-from sfcrp_jax.flow_eval import _subset_sums
+from sfcrp_jax.flow_eval import subset_sums
 from sfcrp_jax import flow_loss as flow_loss_mod
 from sfcrp_jax.flow_loss import check_flow_config
 from sfcrp_jax.flow_train import train_flow
@@ -84,26 +84,29 @@ def test_eval_splits_moving_static_effector_and_settings(overfit):
 
 
 def test_subset_sums_match_numpy_reference():
+    import jax
+
     rng = np.random.default_rng(0)
     s, q, t = 2, 5, 3
     target = rng.normal(size=(s, q, t, 3))
     out = {"query": rng.normal(size=(s, q, 3)), "pred": rng.normal(size=(s, q, t, 3)),
            "target": target, "valid": rng.random((s, q, t)) > 0.2,
            "moving": rng.random((s, q)) > 0.5, "effector": rng.random((s, q)) > 0.5}
-    sums = _subset_sums(out)
+    with jax.enable_x64(True):  # the float64 reference's precision
+        sums = jax.device_get(subset_sums(out))
     err = np.linalg.norm(out["pred"] - target, axis=-1)
-    for sub, sel in (("moving", out["moving"]), ("static", ~out["moving"]),
-                     ("effector", out["effector"])):
-        ref = [err[i, j, k] for i in range(s) for j in range(q) for k in range(t)
-               if sel[i, j] and out["valid"][i, j, k]]
-        np.testing.assert_allclose(sums[sub]["ade_sum"], np.sum(ref))
-        assert sums[sub]["ade_count"] == len(ref)
-        last = [err[i, j, -1] for i in range(s) for j in range(q)
-                if sel[i, j] and out["valid"][i, j, -1]]
-        np.testing.assert_allclose(sums[sub]["fde_sum"], np.sum(last))
-    still = [np.linalg.norm(out["query"][i, j] - target[i, j, k]) for i in range(s)
-             for j in range(q) for k in range(t) if out["moving"][i, j] and out["valid"][i, j, k]]
-    np.testing.assert_allclose(sums["still"]["ade_sum"], np.sum(still))
+    for i in range(s):  # one sum per sample
+        for sub, sel in (("moving", out["moving"]), ("static", ~out["moving"]),
+                         ("effector", out["effector"])):
+            ref = [err[i, j, k] for j in range(q) for k in range(t)
+                   if sel[i, j] and out["valid"][i, j, k]]
+            np.testing.assert_allclose(sums[sub]["ade_sum"][i], np.sum(ref))
+            assert sums[sub]["ade_count"][i] == len(ref)
+            last = [err[i, j, -1] for j in range(q) if sel[i, j] and out["valid"][i, j, -1]]
+            np.testing.assert_allclose(sums[sub]["fde_sum"][i], np.sum(last))
+        still = [np.linalg.norm(out["query"][i, j] - target[i, j, k]) for j in range(q)
+                 for k in range(t) if out["moving"][i, j] and out["valid"][i, j, k]]
+        np.testing.assert_allclose(sums["still"]["ade_sum"][i], np.sum(still))
 
 
 def test_run_directory_has_plot_config_tensorboard(overfit):
