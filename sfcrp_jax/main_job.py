@@ -30,6 +30,13 @@ def _log(msg: str) -> None:
     print(f"[sfcrp main] {msg}", file=sys.stderr, flush=True)
 
 
+def _write_json(path: Path, obj) -> None:
+    """``path`` holds ``obj`` as JSON or is left as it was (temporary file, then rename)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
 @contextmanager
 def _timed(run_dir: Path, stage: str):
     """Adds the wall seconds of the block to ``RUN_DIR/stage_seconds.json`` under ``stage``
@@ -42,9 +49,7 @@ def _timed(run_dir: Path, stage: str):
         dt = time.perf_counter() - t0
         times = json.loads(path.read_text()) if path.exists() else {}
         times[stage] = round(times.get(stage, 0.0) + dt, 1)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(times, indent=1))
-        os.replace(tmp, path)
+        _write_json(path, times)
         _log(f"{stage}: {dt:.1f} s this call, {times[stage]:.1f} s in all")
 
 
@@ -114,9 +119,7 @@ def _stage_demos(cfg: Config, run_dir: Path) -> Path:
     stats = generate(cfg, jobs, str(out), progress=cfg.main.progress)
     if not all(s["complete"] for s in stats):
         raise SystemExit(f"sfcrp main: demonstration generation incomplete: {stats}")
-    tmp = done.with_suffix(".tmp")
-    tmp.write_text(json.dumps(stats, indent=1))
-    os.replace(tmp, done)
+    _write_json(done, stats)
     return out
 
 
@@ -195,7 +198,5 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
         "closed_loop": eval_table,
         "stage_seconds": json.loads((run_dir / "stage_seconds.json").read_text()),
     }
-    tmp = run_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1))
-    os.replace(tmp, run_dir / "summary.json")
+    _write_json(run_dir / "summary.json", summary)
     return summary

@@ -49,6 +49,21 @@ JOBS = [demos.make_job("pick_bowl", "robot", "0-1", 4), demos.make_job("pick_bow
                                                                      "0", 3)]
 
 
+def _die_after_appends(monkeypatch, n):
+    """DatasetWriter.append raises KeyboardInterrupt (a kill) once ``n`` episodes are in;
+    returns the function that puts the real append back."""
+    real, seen = store_mod.DatasetWriter.append, []
+
+    def killed(self, ep):
+        if len(seen) == n:
+            raise KeyboardInterrupt
+        seen.append(1)
+        return real(self, ep)
+
+    monkeypatch.setattr(store_mod.DatasetWriter, "append", killed)
+    return lambda: monkeypatch.setattr(store_mod.DatasetWriter, "append", real)
+
+
 def _points(path):
     r = DatasetReader(path)
     return [(e.embodiment, e.setting, r.read(e, "points").tobytes()) for e in r.episodes]
@@ -60,18 +75,10 @@ def test_rerun_after_interruption_writes_only_the_missing_episodes(fake, tmp_pat
     want = _points(tmp_path / "a")
     assert len(want) == 11 and len(set(w[2] for w in want)) == 11
 
-    real, seen = store_mod.DatasetWriter.append, []
-
-    def killed_after_5(self, ep):
-        if len(seen) == 5:
-            raise KeyboardInterrupt
-        seen.append(1)
-        return real(self, ep)
-
-    monkeypatch.setattr(store_mod.DatasetWriter, "append", killed_after_5)
+    restore = _die_after_appends(monkeypatch, 5)
     with pytest.raises(KeyboardInterrupt):
         demos.generate(CFG, JOBS, str(tmp_path / "b"), progress=False)
-    monkeypatch.setattr(store_mod.DatasetWriter, "append", real)
+    restore()
     assert len(DatasetReader(tmp_path / "b")) == 5
     again = demos.generate(CFG, JOBS, str(tmp_path / "b"), progress=False)
     assert _points(tmp_path / "b") == want  # as if never interrupted: no duplicates
@@ -90,18 +97,10 @@ def test_main_demos_stage_continues_and_refuses_other_jobs(fake, tmp_path, monke
 
     cfg = load_config(None, ["sim.batch_size=3", "sim.demo_jobs=[pick_bowl:robot:0-1:4]"])
     demos.generate(cfg, demos.jobs_from_config(cfg)[:1], str(tmp_path / "a"), progress=False)
-    real, seen = store_mod.DatasetWriter.append, []
-
-    def killed_after_3(self, ep):
-        if len(seen) == 3:
-            raise KeyboardInterrupt
-        seen.append(1)
-        return real(self, ep)
-
-    monkeypatch.setattr(store_mod.DatasetWriter, "append", killed_after_3)
+    restore = _die_after_appends(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
         _stage_demos(cfg, tmp_path / "run")
-    monkeypatch.setattr(store_mod.DatasetWriter, "append", real)
+    restore()
     assert _points(_stage_demos(cfg, tmp_path / "run")) == _points(tmp_path / "a")
     assert (tmp_path / "run" / "demos.done.json").exists()
     with store_mod.DatasetWriter(tmp_path / "run2" / "demos") as w:
