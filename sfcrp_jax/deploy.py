@@ -18,7 +18,7 @@ import jax
 from sfcrp_jax.agent import (AgentObs, AgentState, FlowFn, PlanFn, init_state, make_agent_step,
                              make_flow_fn, make_plan_fn)
 from sfcrp_jax.config import Config, FCrPConfig, InferConfig
-from sfcrp_jax.run_checks import SAMPLER_FIELDS, check_flow_run, check_flow_run_given
+from sfcrp_jax.run_checks import SAMPLER_FIELDS
 
 
 def _jitted_step(models: Callable, cfg: FCrPConfig,
@@ -125,24 +125,18 @@ class SFCrPAgent:
         trained with stays. infer: ``InferConfig`` fields to change (how the policy is
         computed, e.g. ``dict(unet="module")``); by default the run's ``infer`` section."""
         from sfcrp_jax.config import replace
-        from sfcrp_jax.runs import load_params
+        from sfcrp_jax.runs import join_flow_run, load_params
 
         bad = sorted(set(sampler or ()) - set(SAMPLER_FIELDS))
         if bad:
             raise ValueError(f"SFCrPAgent.from_runs: sampler may set {SAMPLER_FIELDS}, not "
                              f"{bad} (the trained schedule and prediction type stay)")
         policy = load_params(policy_run, policy_step, kind="policy")
-        policy_cfg, policy_params, norm = policy.config, policy.params, policy.norm
-        check_flow_run_given(policy_cfg, flow_run, f"SFCrPAgent.from_runs({policy_run})")
-        changes = {f"diffusion.{k}": v for k, v in (sampler or {}).items()}
-        changes.update({f"infer.{k}": v for k, v in (infer or {}).items()})
-        sfcr_params = None
-        if policy_cfg.fcrp.use_flow:
-            flow = load_params(flow_run, flow_step, kind="flow")
-            check_flow_run(policy_cfg, flow.config, flow_run, flow.step)
-            sfcr_params = flow.params
-            changes.update(sfcr=flow.config.sfcr, query=flow.config.query)
-        config = replace(policy_cfg, **changes)
+        config, sfcr_params = join_flow_run(policy.config, flow_run,
+                                            f"SFCrPAgent.from_runs({policy_run})", flow_step)
+        config = replace(config, **{f"diffusion.{k}": v for k, v in (sampler or {}).items()},
+                         **{f"infer.{k}": v for k, v in (infer or {}).items()})
+        policy_params, norm = policy.params, policy.norm
         return cls.from_params(sfcr_params, policy_params, norm, config, seed, params_as)
 
     def reset(self, obs: AgentObs, task_id: int = 0) -> None:

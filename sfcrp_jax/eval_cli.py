@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import NamedTuple, Optional, Sequence
 
-from sfcrp_jax.config import Config, ConfigError, load_config, replace, to_dict
+from sfcrp_jax.config import Config, ConfigError, load_config, to_dict
 
 
 def eval_tasks(cfg: Config) -> list[str]:
@@ -121,22 +121,13 @@ def load_agent(policy_run: str | Path, flow_run: Optional[str | Path], cfg: Conf
     run (+ the ``train-flow`` run when the policy uses flow); ``cfg``: ``run_config(...)``."""
     from sfcrp_jax.evaluate import agent_params
     from sfcrp_jax.policy_train import require_checkpoint
-    from sfcrp_jax.runs import load_params
+    from sfcrp_jax.runs import join_flow_run, load_params
 
     policy_run = Path(policy_run)
     require_checkpoint(policy_run)
-    from sfcrp_jax.run_checks import check_flow_run, check_flow_run_given
-
-    sfcr_params = flow_cfg = None
-    check_flow_run_given(cfg, flow_run, str(policy_run))
-    if cfg.fcrp.use_flow:
-        flow = load_params(flow_run, kind="flow")
-        flow_cfg, sfcr_params = flow.config, flow.params
-        check_flow_run(cfg, flow_cfg, flow_run, flow.step)
+    cfg, sfcr_params = join_flow_run(cfg, flow_run, str(policy_run))
     policy = load_params(policy_run, kind="policy")
     policy_params, norm = policy.params, policy.norm
-    if flow_cfg is not None:
-        cfg = replace(cfg, sfcr=flow_cfg.sfcr, query=flow_cfg.query)
     return cfg, agent_params(sfcr_params, policy_params, norm, cfg.fcrp)
 
 

@@ -84,3 +84,21 @@ def load_params(run_dir: str | Path, step: Optional[int] = None,
         shape, ema = policy_params_shape(cfg, norm), cfg.policy_train.ema
     params, step = restore_params(run_dir / "checkpoints", shape, step, ema)
     return RunParams(cfg, params, step, norm)
+
+
+def join_flow_run(policy_cfg: Config, flow_run: Optional[str | Path], where: str,
+                  step: Optional[int] = None) -> tuple[Config, Any]:
+    """(``policy_cfg`` with the flow run's ``sfcr`` / ``query`` sections, SFCr params) for
+    deploying a policy: the flow run is checked against the policy first
+    (``run_checks.check_flow_run_given`` / ``check_flow_run``: it must give the flows the
+    policy trained on); ``(policy_cfg, None)`` for a policy without flow. ``where`` names the
+    caller in errors."""
+    from sfcrp_jax.config import replace
+    from sfcrp_jax.run_checks import check_flow_run, check_flow_run_given
+
+    check_flow_run_given(policy_cfg, flow_run, where)
+    if not policy_cfg.fcrp.use_flow:
+        return policy_cfg, None
+    flow = load_params(flow_run, step, kind="flow")
+    check_flow_run(policy_cfg, flow.config, flow_run, flow.step)
+    return replace(policy_cfg, sfcr=flow.config.sfcr, query=flow.config.query), flow.params
