@@ -389,6 +389,10 @@ class MainConfig:
     workdir: str = "runs/main"
     progress: bool = True
     predict_batch_size: int = 256  # frames per vmapped SFCr call in predict-flows
+    # policies trained on the same demonstrations and SFCr, then evaluated, in this order
+    # (sfcrp_jax.methods: ours | dp3 | wo_pc | wo_pf_mp); report.md holds Table II of them
+    methods: Tuple[str, ...] = ("ours",)
+    dp3_down_dims: Tuple[int, ...] = (512, 1024, 2048)  # DP3's UNet; empty = fcrp.down_dims
 
 
 @dataclass(frozen=True)
@@ -617,7 +621,7 @@ _RANGES: dict[str, dict[str, str]] = {
                        "n_points": ">=1", "track_grid_stride": ">=1", "query_frames": ">=0",
                        "lk_window": ">=1", "lk_levels": ">=1", "fb_threshold": ">0",
                        "max_gap": ">=0", "workers": ">=1"},
-    "MainConfig": {"predict_batch_size": ">=1"},
+    "MainConfig": {"predict_batch_size": ">=1", "dp3_down_dims": ">=1"},
     "EvalConfig": {"trials": ">=1", "batch_size": ">=1", "episode_steps": ">=-1",
                    "settings": ">=0"},
 }

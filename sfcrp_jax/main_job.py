@@ -9,6 +9,13 @@ Stages, each the same code path as its own command and each with its own run dir
 4. ``policy/``  FCrP trained on the robot episodes with those flows (``train-policy``)
 5. ``eval/``    closed-loop success rates of the trained agent in MJX (``eval-policy``)
 
+Stages 4-5 run once per method of ``main.methods`` (``sfcrp_jax.methods``: Ours, the DP3
+baseline, the ablations w/o PC and w/o PF&MP), on the same demonstrations and SFCr, in
+``policy_<method>/`` and ``eval_<method>/`` (Ours: ``policy/`` and ``eval/``). After each
+method's evaluation ``report.md`` (``sfcrp_jax.report``: Table II / III of the methods so far,
+Figure 3's flow errors, the demonstrations' success rates) and ``table2_<card>.json`` are
+rewritten, so an interrupted job already reports what it finished.
+
 A stage whose output is already complete is skipped, so an interrupted run continues where it
 stopped (training stages resume from their last checkpoint). ``RUN_DIR/summary.json`` collects
 the last evaluation metrics of every stage and the closed-loop success table.
@@ -138,28 +145,44 @@ def _stage_predict(cfg: Config, flow_run: Path, demos: Path) -> str:
                          progress=cfg.main.progress)
 
 
-def _stage_eval(cfg: Config, run_dir: Path, flow_run: Path, policy_run: Path) -> dict:
-    """Closed-loop evaluation of the trained agent (``cfg.eval``); skipped once eval.json exists."""
+def _stage_eval(cfg: Config, out: Path, flow_run: Optional[Path], policy_run: Path,
+                label: str) -> dict:
+    """Closed-loop evaluation of one trained agent (``cfg.eval``) into ``out/eval.json``;
+    skipped once that exists."""
     from sfcrp_jax.eval_cli import evaluate_runs
     from sfcrp_jax.evaluate import format_table
 
-    out = run_dir / "eval"
     if (out / "eval.json").exists():
-        _log(f"eval: {out / 'eval.json'} exists, skipping")
+        _log(f"eval {label}: {out / 'eval.json'} exists, skipping")
         table = json.loads((out / "eval.json").read_text())["table"]
     else:
-        table = evaluate_runs(policy_run, flow_run if cfg.fcrp.use_flow else None, out,
-                              progress=cfg.main.progress)["table"]
-    _log("closed-loop success\n" + format_table(table))
+        table = evaluate_runs(policy_run, flow_run, out, progress=cfg.main.progress)["table"]
+    _log(f"closed-loop success, {label}\n" + format_table(table))
     return table
+
+
+def _report(run_dir: Path, flow_run: Path, tables: dict) -> dict:
+    import jax
+
+    from sfcrp_jax.report import write_report
+    from sfcrp_jax.train.metrics import read_metrics
+
+    return write_report(run_dir, tables, _last(read_metrics(flow_run), "eval"),
+                        json.loads((run_dir / "demos.done.json").read_text()),
+                        json.loads((run_dir / "stage_seconds.json").read_text()),
+                        jax.devices()[0].device_kind)
 
 
 def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
     """Run every stage for ``cfg`` under ``run_dir``; returns (and writes) the summary."""
+    from sfcrp_jax.methods import (check_methods, method_config, method_overrides, run_names,
+                                   uses_flow, uses_predicted_flow)
     from sfcrp_jax.policy_train import check_policy_config
     from sfcrp_jax.train.metrics import read_metrics
 
-    check_policy_config(cfg)  # before the demonstrations, not after the flow model
+    check_methods(cfg)
+    for method in cfg.main.methods:  # before the demonstrations, not after the flow model
+        check_policy_config(method_config(cfg, method))
     run_dir = Path(run_dir or cfg.main.workdir)
     run_dir.mkdir(parents=True, exist_ok=True)
     config_path = save_config(cfg, run_dir)
@@ -172,30 +195,51 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
         flow_run = _stage_train("train-flow", "flow_train", cfg, config_path, run_dir / "flow",
                                 [f"data.path={demos}"])
     flow_id = ""
-    if cfg.fcrp.use_flow and cfg.fcrp.use_predicted_flow:
+    if any(uses_predicted_flow(m, cfg) for m in cfg.main.methods):
         _log("stage 3/5: predicted flows")
         with _timed(run_dir, "predict_flows"):
             flow_id = _stage_predict(cfg, flow_run, demos)
     else:
         _log("stage 3/5: skipped (policy trains on ground-truth flow)")
-    _log("stage 4/5: FCrP policy")
-    with _timed(run_dir, "policy"):
-        policy_run = _stage_train("train-policy", "policy_train", cfg, config_path,
-                                  run_dir / "policy",
-                                  [f"data.path={demos}", f"fcrp.flow_id={flow_id}"])
-    _log("stage 5/5: closed-loop evaluation")
-    with _timed(run_dir, "eval"):
-        eval_table = _stage_eval(cfg, run_dir, flow_run, policy_run)
+    tables, runs = {}, {}
+    for n, method in enumerate(cfg.main.methods, 1):
+        label = f"{method} ({n}/{len(cfg.main.methods)})"
+        policy_dir, eval_dir = run_names(method)
+        overrides = [f"data.path={demos}",
+                     # '' = an empty string (a bare "key=" reads as null)
+                     f"fcrp.flow_id={flow_id if uses_predicted_flow(method, cfg) else repr('')}",
+                     *method_overrides(cfg, method)]
+        _log(f"stage 4/5: FCrP policy, {label}")
+        with _timed(run_dir, policy_dir):
+            runs[method] = _stage_train("train-policy", "policy_train", cfg, config_path,
+                                        run_dir / policy_dir, overrides)
+        _log(f"stage 5/5: closed-loop evaluation, {label}")
+        with _timed(run_dir, eval_dir):
+            tables[method] = _stage_eval(cfg, run_dir / eval_dir,
+                                         flow_run if uses_flow(method) else None, runs[method],
+                                         label)
+        paths = _report(run_dir, flow_run, tables)
+        _log(f"report: {paths['report']}")
 
     demo_stats = json.loads((run_dir / "demos.done.json").read_text())
-    flow_m, pol_m = read_metrics(flow_run), read_metrics(policy_run)
+    flow_m = read_metrics(flow_run)
+    per_method = {}
+    for method, run in runs.items():
+        pol_m = read_metrics(run)
+        per_method[method] = {"policy": {"train": _last(pol_m, "train"),
+                                         "eval": _last(pol_m, "eval")},
+                              "closed_loop": tables[method]}
+    first = cfg.main.methods[0]
     summary = {
         "run_dir": str(run_dir),
         "demos": demo_stats,
         "flow": {"train": _last(flow_m, "train"), "eval": _last(flow_m, "eval")},
         "flow_id": flow_id,
-        "policy": {"train": _last(pol_m, "train"), "eval": _last(pol_m, "eval")},
-        "closed_loop": eval_table,
+        # the first method's policy and table (the job's own policy: ours by default)
+        "policy": per_method[first]["policy"],
+        "closed_loop": per_method[first]["closed_loop"],
+        "methods": per_method,
+        "report": paths,
         "stage_seconds": json.loads((run_dir / "stage_seconds.json").read_text()),
     }
     _write_json(run_dir / "summary.json", summary)
