@@ -7,7 +7,7 @@ the device frame table, ``build_*_training``) on an existing store and times eac
 step rate means the step is the bound; near the loader rate, the host is.
 
     python benchmarks/train_rates.py STORE --preset main [key=value ...]
-    python benchmarks/train_rates.py STORE --preset main --kinds flow data.num_workers=4
+    python benchmarks/train_rates.py STORE --preset main --kinds flow --workers 0,4
 
 The policy stage trains on ground-truth flow here (``fcrp.use_predicted_flow=false``): the
 stored predicted flows change which frames are flow states, not the cost of a step.
@@ -36,14 +36,15 @@ def _rate(fn, seconds: float) -> tuple[float, int]:
     return n / (time.perf_counter() - t0), n
 
 
-def _time_stage(kind: str, state, step, batches, mesh, seconds: float) -> dict:
+def _time_stage(kind: str, state, step, make_batches, workers, mesh, seconds: float) -> list:
+    """Rows per worker count: loader alone, step alone (one batch reused), loader + step."""
     from sfcrp_jax.train.sharding import replicate, shard_batch
 
-    t0 = time.perf_counter()
-    first = next(batches)
-    first_batch_s = time.perf_counter() - t0
     state = replicate(state, mesh)
-    fixed = shard_batch(first, mesh)
+    batches = make_batches(workers[0])
+    t0 = time.perf_counter()
+    fixed = shard_batch(next(batches), mesh)
+    first_batch_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     state, m = step(state, fixed)
     jax.block_until_ready(m)
@@ -54,48 +55,70 @@ def _time_stage(kind: str, state, step, batches, mesh, seconds: float) -> dict:
         box["state"], metrics = step(box["state"], fixed)
         return metrics
 
-    def loop():
-        box["state"], metrics = step(box["state"], shard_batch(next(batches), mesh))
-        return metrics
-
-    loader_rate, _ = _rate(lambda: next(batches), seconds)
     step_rate, _ = _rate(step_only, seconds)
-    loop_rate, n = _rate(loop, seconds)
-    return {"kind": kind, "first_batch_s": round(first_batch_s, 2),
-            "compile_s": round(compile_s, 1), "loader_batches_per_s": round(loader_rate, 1),
-            "step_only_per_s": round(step_rate, 1), "loop_steps_per_s": round(loop_rate, 1),
-            "loop_steps": n}
+    rows = []
+    for w in workers:
+        if w != workers[0]:
+            batches = make_batches(w)
+            t0 = time.perf_counter()
+            next(batches)
+            first_batch_s = time.perf_counter() - t0
+
+        def loop():
+            box["state"], metrics = step(box["state"], shard_batch(next(batches), mesh))
+            return metrics
+
+        loader_rate, _ = _rate(lambda: next(batches), seconds)
+        loop_rate, n = _rate(loop, seconds)
+        rows.append({"kind": kind, "num_workers": w, "first_batch_s": round(first_batch_s, 2),
+                     "compile_s": round(compile_s, 1),
+                     "loader_batches_per_s": round(loader_rate, 1),
+                     "step_only_per_s": round(step_rate, 1),
+                     "loop_steps_per_s": round(loop_rate, 1), "loop_steps": n})
+    return rows
 
 
-def flow_rates(cfg, seconds: float) -> dict:
+def flow_rates(cfg, workers, seconds: float) -> list:
+    from sfcrp_jax.config import replace
+    from sfcrp_jax.data.loader import flow_loader, training_frame_table
+    from sfcrp_jax.data.store import DatasetReader
     from sfcrp_jax.flow_loss import build_flow_training, frame_groups
-    from sfcrp_jax.flow_train import dataset_inputs
     from sfcrp_jax.train import sharding
     from sfcrp_jax.train.device_frames import put_frames
 
     mesh = sharding.make_mesh()
-    batches, _, table = dataset_inputs(cfg)
+    reader = DatasetReader(cfg.data.path)
+    layout, table = training_frame_table(reader, cfg.data, "flow", command="train_rates")
     frames = put_frames(table, mesh) if table is not None else None
     if frames is not None and cfg.sfcr.precompute_groups:
         frames = frames._replace(groups=frame_groups(frames, cfg.sfcr))
     state, step = build_flow_training(cfg, mesh, frames)
-    return _time_stage("flow", state, step, batches, mesh, seconds)
+    make = lambda w: iter(flow_loader(reader, replace(cfg.data, num_workers=w),  # noqa: E731
+                                      layout=layout))
+    return _time_stage("flow", state, step, make, workers, mesh, seconds)
 
 
-def policy_rates(cfg, seconds: float) -> dict:
+def policy_rates(cfg, workers, seconds: float) -> list:
     from sfcrp_jax.config import replace
+    from sfcrp_jax.data.loader import policy_loader
     from sfcrp_jax.policy_train import build_policy_training, fit_normalizer, policy_data
     from sfcrp_jax.train import sharding
     from sfcrp_jax.train.device_frames import put_frames
 
     cfg = replace(cfg, **{"fcrp.use_predicted_flow": False, "fcrp.flow_id": ""})
     mesh = sharding.make_mesh()
-    train, fit, _, reader, episodes, table = policy_data(cfg)
+    _, fit, _, reader, episodes, table = policy_data(cfg)
     example = next(fit)
     norm = fit_normalizer(iter([example]), len(example["offset"]), cfg, reader, episodes)
     frames = put_frames(table, mesh) if table is not None else None
     _, state, step = build_policy_training(cfg, mesh, example, norm, frames)
-    return _time_stage("policy", state, step, train, mesh, seconds)
+    layout = None
+    if table is not None:
+        from sfcrp_jax.data.loader import frame_layout
+        layout = frame_layout(reader, cfg.data, "policy", flow_key="")
+    make = lambda w: iter(policy_loader(reader, replace(cfg.data, num_workers=w),  # noqa: E731
+                                        cfg.fcrp, cfg.query, flow_key="", layout=layout))
+    return _time_stage("policy", state, step, make, workers, mesh, seconds)
 
 
 def main() -> None:
@@ -107,13 +130,15 @@ def main() -> None:
     p.add_argument("--preset", default="main")
     p.add_argument("--kinds", default="flow,policy")
     p.add_argument("--seconds", type=float, default=10.0, help="timed seconds per part")
+    p.add_argument("--workers", default="0", help="grain worker processes to time, e.g. 0,4")
     a = p.parse_intermixed_args()
     cfg = load_config(a.preset, [*a.overrides, f"data.path={a.store}"])
     for kind in a.kinds.split(","):
         fn = {"flow": flow_rates, "policy": policy_rates}[kind]
-        row = fn(cfg, a.seconds)
-        emit(bench="train_rates", preset=a.preset, overrides=a.overrides,
-             batch=cfg.data.batch_size, jax=jax.__version__, cpu_count=os.cpu_count(), **row)
+        for row in fn(cfg, [int(w) for w in a.workers.split(",")], a.seconds):
+            emit(bench="train_rates", preset=a.preset, overrides=a.overrides,
+                 batch=cfg.data.batch_size, jax=jax.__version__, cpu_count=os.cpu_count(),
+                 **row)
 
 
 if __name__ == "__main__":
