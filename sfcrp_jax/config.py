@@ -320,7 +320,7 @@ class SimConfig:
     # length, sim.<task>.episode_time (sim.tasks.episode_steps resolves it)
     episode_steps: int = 0
     end_margin: int = 5  # control steps kept after the expert's last waypoint
-    length_bucket: int = 10  # demo lengths are rounded up to a multiple of this (few compiles)
+    length_bucket: int = 10  # demo lengths are rounded up to a multiple of this
     # gen-demos job list, each "TASK:EMBODIMENT:SETTINGS:EPISODES" with SETTINGS "0-3", "0,2",
     # "all" or "robot" (the task's robot-demo settings) and EPISODES "10" per setting or "10t"
     # in total over the settings; empty = one job from task/embodiment/settings/episodes

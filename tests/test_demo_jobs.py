@@ -34,9 +34,9 @@ class FakeGenerator:
     def demo_length(self, duration):
         return np.full(np.shape(duration), 4)
 
-    def episode(self, key, frames, setting):
-        rng = np.random.default_rng(int(frames.seed[0]))
-        return synthetic_episode(rng, 4, 8, 4, self.embodiment, setting=int(setting))
+    def episodes(self, keys, frames, lengths, settings, rows):
+        return [synthetic_episode(np.random.default_rng(int(frames.seed[i, 0])), 4, 8, 4,
+                                  self.embodiment, setting=int(settings[i])) for i in rows]
 
 
 @pytest.fixture

@@ -161,9 +161,12 @@ def test_gen_demos_keeps_successes_into_store(robot, tmp_path):
     pick = np.flatnonzero(np.isin(robot.settings, (0, 6)))
     pick = np.concatenate([pick[robot.n_good > pick], pick[robot.n_good <= pick]])  # + failures
     sub = lambda x: jax.tree.map(lambda a: a[pick], x)  # noqa: E731
+    lengths = gen.demo_length(np.asarray(robot.plans.duration)[pick])
+    assert len(set(lengths.tolist())) > 1  # several length buckets ...
     with DatasetWriter(tmp_path / "demos") as w:
         n = keep_successes(gen, w, progress, keys[pick], robot.settings[pick].tolist(),
                            sub(robot.frames), sub(robot.plans))
+    assert gen.observe_batch._cache_size() == 1  # ... one compiled observation
     stats = progress.summary(job)
     assert n == 2 and stats["complete"] and stats["settings"]["0"]["rollouts"] == 17
     assert stats["settings"]["0"]["success_rate"] == pytest.approx(16 / 17)  # 1 closes too high
@@ -184,3 +187,34 @@ def test_gen_demos_keeps_successes_into_store(robot, tmp_path):
     # actions are the expert's targets: the gripper closes once and opens once
     cmd = ep.action[:, 3] > 0.5
     assert np.count_nonzero(np.diff(cmd.astype(int))) == 2
+
+
+def test_observe_batch_cuts_each_episode_to_its_length(robot):
+    from sfcrp_jax.sim import tracks
+    from sfcrp_jax.sim.demos import DemoGenerator
+
+    small = ["sim.camera.width=16", "sim.camera.height=12", "data.n_points=64", "sim.n_tracks=10"]
+    cfg = load_config(None, STEPS + small)
+    gen = DemoGenerator(cfg, "pick_bowl", "robot", env=robot.env)
+    rows, lengths = [0, 20, 40], [3, 25, 90]  # fewer frames than query frames .. all of them
+    frames = jax.tree.map(lambda x: x[np.asarray(rows)], robot.frames)
+    settings = robot.settings[rows].tolist()
+    keys = jax.random.split(jax.random.PRNGKey(3), len(rows))
+    order = [2, 0, 1]
+    batch = gen.episodes(keys, frames, lengths, settings, order)
+    nq = cfg.sim.camera.n_query_frames
+    for i, ep in zip(order, batch):
+        n = lengths[i]
+        assert ep.points.shape == (n, 64, 7) and ep.points_mask.shape == (n, 64)
+        assert ep.tracks.shape == (10, n, 3) and ep.track_visible.shape == (10, n)
+        assert ep.proprio.shape == (n, 3, 3) and ep.extras["first_stage"].shape == (n,)
+        assert ep.setting == settings[i] and ep.track_query_frame.dtype == np.int32
+        assert np.all(ep.track_query_frame < n)
+        assert set(ep.track_query_frame.tolist()) == set(tracks.query_frames(n, nq).tolist())
+        np.testing.assert_array_equal(ep.action, np.asarray(robot.frames.action)[rows[i], :n])
+        # alone (a batch of 1, its frames cut to its length): the same episode
+        alone = gen.episode(keys[i], jax.tree.map(lambda x: x[i, :n], frames), settings[i])
+        for k in ("points", "points_mask", "tracks", "track_visible", "track_query_frame",
+                  "proprio", "action"):
+            np.testing.assert_allclose(getattr(ep, k), getattr(alone, k), atol=1e-6, err_msg=k)
+    assert gen.observe_batch._cache_size() == 2  # B = 3 and B = 1, whatever the lengths

@@ -104,6 +104,45 @@ def test_query_frames_and_sampling(episode):
         assert len({tuple(x) for x in p.round(7)}) == len(p)
 
 
+def test_query_frames_jnp_equals_numpy_for_every_length():
+    lengths = np.arange(1, 201)
+    for nq in (1, 3, 4, 7, 16):
+        q, count = jax.jit(jax.vmap(lambda n: tr.query_frames_jnp(n, nq)))(jnp.asarray(lengths))
+        q, count = np.asarray(q), np.asarray(count)
+        assert q.shape == (len(lengths), nq) and q.dtype == np.int32
+        for n, row, c in zip(lengths, q, count):
+            want = tr.query_frames(int(n), nq)
+            assert c == len(want)
+            np.testing.assert_array_equal(row[:c], want)
+            assert np.all(row[c:] == 0)
+        np.testing.assert_array_equal(np.asarray(tr.query_frames_jnp(7, nq)[0])[: min(nq, 7)],
+                                      tr.query_frames(7, nq))  # a static length too
+
+
+def test_tracks_of_a_traced_length_use_only_its_frames(episode):
+    out, args, cam = episode["out"], episode["args"], episode["cam"]
+    m = mjx.put_model(episode["m"], impl="jax")
+    d0 = mjx.make_data(episode["m"], impl="jax")
+
+    @jax.jit
+    def run(key, length):
+        gx, gm, xp, xq = args
+        clouds = episode_clouds(cam, m, d0, gx, gm, xp, xq, N_POINTS)
+        return tr.episode_tracks(key, cam, m, d0, clouds, xp, xq, gx, gm, N_TRACKS,
+                                 CFG.n_query_frames, CFG.visibility_tol, n_frames=length)
+
+    for n in (1, 2, 5, T):
+        got = jax.tree.map(np.asarray, run(jax.random.key(0), jnp.int32(n)))
+        q = tr.query_frames(n, CFG.n_query_frames)
+        per = -(-N_TRACKS // len(q))
+        np.testing.assert_array_equal(got.query_frame, np.repeat(q, per)[:N_TRACKS])
+        assert got.tracks.shape == (N_TRACKS, T, 3) and np.all(got.body >= 0)
+        if n == T:  # the whole episode: the static path's tracks
+            for x, y in zip(got, out):
+                np.testing.assert_array_equal(x, y)
+    assert run._cache_size() == 1
+
+
 def test_sampling_cycles_when_few_points_are_valid():
     mask = np.zeros((2, 10), bool)
     mask[0, [1, 4, 7]] = True
@@ -119,6 +158,11 @@ def test_sampling_cycles_when_few_points_are_valid():
     assert set(b[6:]) == {12}
     b2, _, _ = sample(jax.random.key(1), clouds, 12, 2)
     np.testing.assert_array_equal(b, np.asarray(b2))
+    # an episode of 1 frame (the rest padding): every track starts there, its first query frame
+    b1, _, qf1 = jax.jit(tr.sample_tracks, static_argnums=(2, 3))(
+        jax.random.key(1), clouds, 12, 2, jnp.int32(1))
+    np.testing.assert_array_equal(np.asarray(qf1), np.zeros(12))
+    assert sorted(set(np.asarray(b1))) == [1, 4, 7]
 
 
 def test_carry_matches_numpy_rigid_transform(episode):

@@ -3,10 +3,12 @@
 For one job (task, embodiment, settings, episodes per setting): batched expert rollouts in one
 jitted vmap (``Env.expert_episode``), kept only where the demo's last frame shows success; each
 kept episode is cut where its expert ends (+ ``end_margin``, rounded up to ``length_bucket``;
-at most the task's ``tasks.episode_steps``, the length every rollout of the task runs),
-rendered by the ray camera frame by frame, turned into fixed-size clouds, given ground-truth
-tracks, and appended to the store. Failed rollouts are retried with new keys, at most
-``episodes * max_attempts`` rollouts per setting.
+at most the task's ``tasks.episode_steps``, the length every rollout of the task runs) and
+appended to the store. A batch with kept episodes is observed in one call of a function
+compiled once (``DemoGenerator.observe_batch``): the ray camera renders every frame of the whole
+rollout, the frames become fixed-size clouds, and ground-truth tracks start at query frames
+within each episode's own length; the host then cuts each episode to its length. Failed
+rollouts are retried with new keys, at most ``episodes * max_attempts`` rollouts per setting.
 
 A job is deterministic (its keys derive from ``sim.seed``), and every episode it writes carries
 ``extras["demo_job"]``, the job's fingerprint (``job_fingerprint``). Run again over the same
@@ -139,7 +141,8 @@ class DemoGenerator:
                              f"expected {task}/{embodiment}")
         self.cam = camera.make_camera(cfg.sim.camera, self.env.mj_model, self.env.seg)
         self.episode_steps = episode_steps(cfg.sim, self.env.task)  # control steps per rollout
-        self.observe = jax.jit(self._observe)  # one compile per length bucket
+        # one compile per batch size: every episode is observed on the whole rollout length
+        self.observe_batch = jax.jit(self._observe_batch)
 
     def rollouts(self, keys: jax.Array, settings: jax.Array):
         """Expert episodes of a batch: (final States, Frames (B, episode_steps), Plans)."""
@@ -155,16 +158,34 @@ class DemoGenerator:
                                     frames.geom_xmat, frames.xpos, frames.xquat,
                                     self.cfg.data.n_points, key)
 
-    def _observe(self, key: jax.Array, frames: Frame):
-        """Clouds (T, N, ...) and Tracks of one episode's frames (leading axis T)."""
+    def _observe(self, key: jax.Array, frames: Frame, length: jax.Array):
+        """Clouds (T, N, ...) and Tracks (M, T, ...) of one episode whose first ``length``
+        (() int, traced, in [1, T]) of the T frames (leading axis) are its own: the tracks'
+        query frames lie in [0, length); everything past it is padding for the caller to cut."""
         cam, m, ccfg = self.cam, self.env.model, self.cfg.sim.camera
         d0 = self.env.reset(key, 0).data  # any data of the model: the poses are replaced
         k_cloud, k_tracks = jax.random.split(key)
         clouds = self.clouds(k_cloud, frames, d0)
         tr = tracks.episode_tracks(k_tracks, cam, m, d0, clouds, frames.xpos, frames.xquat,
                                    frames.geom_xpos, frames.geom_xmat, self.cfg.sim.n_tracks,
-                                   ccfg.n_query_frames, ccfg.visibility_tol)
+                                   ccfg.n_query_frames, ccfg.visibility_tol, n_frames=length)
         return clouds, tr
+
+    def _observe_batch(self, keys: jax.Array, frames: Frame, lengths: jax.Array):
+        """Observations of a rollout batch (``observe_batch``, jitted once per batch size B).
+
+        keys (B,) the episodes' keys (``fold_in(rollout key, 1)``); frames: Frames
+        (B, episode_steps, ...) as ``rollouts`` records them; lengths (B,) int, each episode's
+        demo length L in [1, episode_steps] (``demo_length``). Returns Clouds
+        (B, episode_steps, N, ...) and Tracks (tracks (B, M, episode_steps, 3), visible
+        (B, M, episode_steps), query_frame (B, M) < L, body (B, M), local (B, M, 3)); frames
+        past an episode's L are padding (the tracks never start there), cut on the host."""
+        t = frames.xpos.shape[1]
+        if t != self.episode_steps:
+            raise ValueError(f"observe_batch: frames of {t} steps, expected the rollout length "
+                             f"{self.episode_steps} (pad shorter episodes; see ``episode``)")
+        lengths = jnp.clip(jnp.asarray(lengths, jnp.int32), 1, t)  # ``episodes`` checks them
+        return jax.vmap(self._observe)(keys, frames, lengths)
 
     def demo_length(self, duration: np.ndarray) -> np.ndarray:
         """Frames kept per episode: expert duration + margin, bucketed, at most the rollout
@@ -174,31 +195,66 @@ class DemoGenerator:
         n = -(-n // sim.length_bucket) * sim.length_bucket
         return np.minimum(n, self.episode_steps)
 
-    def episode(self, key: jax.Array, frames: Frame, setting: int):
-        """A store ``Episode`` from one episode's frames (already cut to its length)."""
+    def episodes(self, keys: jax.Array, frames: Frame, lengths: Sequence[int],
+                 settings: Sequence[int], rows: Sequence[int] | None = None) -> list:
+        """Store ``Episode``s of a rollout batch, observed in one ``observe_batch`` call.
+
+        keys (B,): each episode's key (``fold_in(rollout key, 1)``); frames: Frames
+        (B, episode_steps, ...); lengths (B,) int demo lengths L; settings (B,) int; rows: the
+        batch rows to return episodes of (default all), in that order. Episode i holds the
+        first L_i frames: points (L, N, 7), points_mask (L, N), tracks (M, L, 3), track_visible
+        (M, L), track_query_frame (M,), proprio (L, 3, 3), action (L, 4) (robot only),
+        extras["first_stage"] (L,)."""
         from sfcrp_jax.data.store import Episode
 
-        clouds, tr = jax.device_get(self.observe(key, frames))
-        f = jax.device_get(frames)
+        lengths = np.asarray(lengths, np.int64)
+        rows = range(len(lengths)) if rows is None else rows
+        if not len(rows):
+            return []
+        if np.any(lengths < 1) or np.any(lengths > self.episode_steps):
+            raise ValueError(f"demo lengths {lengths.tolist()}: expected 1..{self.episode_steps}")
+        clouds, tr = self.observe_batch(keys, frames, jnp.asarray(lengths, jnp.int32))
         robot = self.env.embodiment.name == "robot"
-        return Episode(
-            points=np.asarray(clouds.points, np.float32),
-            points_mask=np.asarray(clouds.mask, bool),
-            tracks=np.asarray(tr.tracks, np.float32),
-            track_visible=np.asarray(tr.visible, bool),
-            track_query_frame=np.asarray(tr.query_frame, np.int32),
-            embodiment=self.env.embodiment.name,
-            task_id=self.env.task.task_id,
-            task_name=self.env.task.name,
-            setting=int(setting),
-            intrinsics=np.asarray(self.cam.intrinsics, np.float64),
-            extrinsics=np.asarray(self.cam.extrinsics, np.float64),
-            fps=float(self.env.fps),
-            proprio=np.asarray(f.proprio, np.float32),
-            action=np.asarray(f.action, np.float32) if robot else None,
-            success=True,
-            extras={"first_stage": np.asarray(f.lifted, bool)},
-        )
+        got = jax.device_get({
+            "points": clouds.points, "mask": clouds.mask, "tracks": tr.tracks,
+            "visible": tr.visible, "query_frame": tr.query_frame, "proprio": frames.proprio,
+            "lifted": frames.lifted, **({"action": frames.action} if robot else {})})
+        out = []
+        for i in rows:
+            n = int(lengths[i])
+            out.append(Episode(
+                points=np.asarray(got["points"][i, :n], np.float32),
+                points_mask=np.asarray(got["mask"][i, :n], bool),
+                tracks=np.asarray(got["tracks"][i, :, :n], np.float32),
+                track_visible=np.asarray(got["visible"][i, :, :n], bool),
+                track_query_frame=np.asarray(got["query_frame"][i], np.int32),
+                embodiment=self.env.embodiment.name,
+                task_id=self.env.task.task_id,
+                task_name=self.env.task.name,
+                setting=int(settings[i]),
+                intrinsics=np.asarray(self.cam.intrinsics, np.float64),
+                extrinsics=np.asarray(self.cam.extrinsics, np.float64),
+                fps=float(self.env.fps),
+                proprio=np.asarray(got["proprio"][i, :n], np.float32),
+                action=np.asarray(got["action"][i, :n], np.float32) if robot else None,
+                success=True,
+                extras={"first_stage": np.asarray(got["lifted"][i, :n], bool)},
+            ))
+        return out
+
+    def episode(self, key: jax.Array, frames: Frame, setting: int):
+        """A store ``Episode`` from one episode's frames (leading axis T <= episode_steps,
+        already cut to its length): ``episodes`` of a batch of 1, the frames padded to the
+        rollout length by repeating the last one."""
+        n = int(frames.xpos.shape[0])
+        if not 1 <= n <= self.episode_steps:
+            raise ValueError(f"episode of {n} frames; expected 1..{self.episode_steps}")
+        pad = self.episode_steps - n
+        # on the host: no device op (and compile) per distinct length
+        batch = jax.tree.map(
+            lambda x: np.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1), mode="edge")[None],
+            jax.device_get(frames))
+        return self.episodes(jnp.asarray(key)[None], batch, [n], [setting])[0]
 
 
 def _job_key(cfg: Config, job: DemoJob) -> jax.Array:
@@ -284,11 +340,12 @@ def keep_successes(gen: DemoGenerator, writer, progress: JobProgress, keys: jax.
     """Count a batch of rollouts into ``progress`` and append the successful episodes a setting
     still needs to ``writer`` (cut to their demo length). ``skip``: per setting, successes
     already stored by an earlier run of the job (counted, not written; decremented); ``tag``:
-    the job's ``extras["demo_job"]``; ``split``: the episodes' stored split. Returns the number
-    written."""
+    the job's ``extras["demo_job"]``; ``split``: the episodes' stored split. The whole batch is
+    observed in one ``DemoGenerator.episodes`` call (none when nothing is written), episode i
+    from the key ``fold_in(keys[i], 1)``. Returns the number written."""
     lengths = gen.demo_length(jax.device_get(plans.duration))
     ok = np.asarray(frames.success)[np.arange(len(settings)), lengths - 1]
-    written = 0
+    rows = []  # batch rows to write, in order
     for i, s in enumerate(settings):
         progress.tries[s] += 1
         progress.wins[s] += int(ok[i])
@@ -299,14 +356,17 @@ def keep_successes(gen: DemoGenerator, writer, progress: JobProgress, keys: jax.
             if skip and skip.get(s, 0) > 0:
                 skip[s] -= 1
                 continue
-            ep = gen.episode(jax.random.fold_in(keys[i], 1),
-                             jax.tree.map(lambda x: x[i, : lengths[i]], frames), s)
-            if tag is not None:
-                ep.extras = {**ep.extras, "demo_job": tag}
-            ep.split = split
-            writer.append(ep)
-            written += 1
-    return written
+            rows.append(i)
+    if not rows:
+        return 0
+    # the whole batch in one call (one compile whatever the lengths); episode i: fold_in(key, 1)
+    ep_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+    for ep in gen.episodes(ep_keys, frames, lengths, settings, rows):
+        if tag is not None:
+            ep.extras = {**ep.extras, "demo_job": tag}
+        ep.split = split
+        writer.append(ep)
+    return len(rows)
 
 
 def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True,

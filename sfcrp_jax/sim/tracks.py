@@ -46,11 +46,30 @@ def carry(body: jax.Array, local: jax.Array, xpos: jax.Array, xmat: jax.Array) -
 
 
 def query_frames(n_frames: int, n_query: int) -> np.ndarray:
-    """(n_query,) int32 query frames spread evenly over ``[0, n_frames)``, starting at 0."""
+    """(n_query,) int32 query frames spread evenly over ``[0, n_frames)``, starting at 0
+    (min(n_query, n_frames) of them). Numpy; ``query_frames_jnp`` is its traced twin."""
     if n_frames <= 0 or n_query <= 0:
         raise ValueError(f"need n_frames > 0 and n_query > 0, got {n_frames} and {n_query}")
     n_query = min(n_query, n_frames)
     return (np.arange(n_query) * n_frames // n_query).astype(np.int32)
+
+
+def query_frames_jnp(n_frames, n_query: int):
+    """``query_frames`` for a length that may be traced: n_frames () int >= 1 (a Python int or
+    a traced array), n_query a static int >= 1.
+
+    Returns (frames (n_query,) int32, count () int32): count = min(n_query, n_frames), the
+    first count entries of frames equal ``query_frames(n_frames, n_query)`` and the rest are 0
+    (padding, a valid frame)."""
+    if n_query <= 0:
+        raise ValueError(f"need n_query > 0, got {n_query}")
+    if isinstance(n_frames, (int, np.integer)) and n_frames <= 0:
+        raise ValueError(f"need n_frames > 0, got {n_frames}")
+    length = jnp.asarray(n_frames, jnp.int32)
+    count = jnp.minimum(jnp.int32(n_query), length)
+    i = jnp.arange(n_query, dtype=jnp.int32)
+    frames = jnp.where(i < count, i * length // jnp.maximum(count, 1), 0)
+    return frames.astype(jnp.int32), count
 
 
 def _sample_frame(key: jax.Array, mask: jax.Array, n: int) -> jax.Array:
@@ -62,20 +81,26 @@ def _sample_frame(key: jax.Array, mask: jax.Array, n: int) -> jax.Array:
     return order[jnp.arange(n) % n_valid]
 
 
-def sample_tracks(key: jax.Array, clouds: Cloud, n_tracks: int, n_query: int):
+def sample_tracks(key: jax.Array, clouds: Cloud, n_tracks: int, n_query: int,
+                  n_frames=None):
     """Sample ``n_tracks`` points of an episode's clouds (leading axis T) at ``n_query`` frames.
 
-    The tracks are split evenly over the query frames (the last gets fewer when M is not a
-    multiple of their number) and drawn uniformly among that frame's valid points. Returns body (M,) int32, local (M, 3),
-    query_frame (M,) int32.
+    The query frames are ``query_frames(L, n_query)`` of the episode's length L: ``n_frames``,
+    an int or a traced () int in [1, T] (the clouds past it are padding and are never
+    sampled), or T when None. The tracks are split evenly over the query frames (the last gets
+    fewer when M is not a multiple of their number) and drawn uniformly among that frame's
+    valid points. Returns body (M,) int32, local (M, 3), query_frame (M,) int32.
     """
-    n_frames = clouds.mask.shape[0]
-    q = query_frames(n_frames, n_query)
-    per = -(-n_tracks // len(q))
-    idx = jax.vmap(lambda k, t: _sample_frame(k, clouds.mask[t], per))(
-        jax.random.split(key, len(q)), jnp.asarray(q))  # (Q, per)
-    rows = jnp.repeat(jnp.asarray(q), per)[:n_tracks]
-    cols = idx.reshape(-1)[:n_tracks]
+    q, count = query_frames_jnp(clouds.mask.shape[0] if n_frames is None else n_frames,
+                                n_query)
+    per = (n_tracks + count - 1) // count  # tracks per query frame (traced)
+    # each query frame draws as many points as the most it can get (n_tracks, one query frame)
+    idx = jax.vmap(lambda k, t: _sample_frame(k, clouds.mask[t], n_tracks))(
+        jax.random.split(key, n_query), q)  # (n_query, M)
+    j = jnp.arange(n_tracks)
+    slot = j // per  # < count
+    rows = q[slot]
+    cols = idx[slot, j - slot * per]
     ok = clouds.mask[rows, cols]
     body = jnp.where(ok, clouds.body[rows, cols], -1)
     local = jnp.where(ok[:, None], clouds.local[rows, cols], 0.0)
@@ -114,14 +139,17 @@ def visibility(cam: Camera, m: mjx.Model, d: mjx.Data, geom_xpos: jax.Array,
 
 def episode_tracks(key: jax.Array, cam: Camera, m: mjx.Model, d: mjx.Data, clouds: Cloud,
                    xpos: jax.Array, xquat: jax.Array, geom_xpos: jax.Array, geom_xmat: jax.Array,
-                   n_tracks: int, n_query: int, tol: float) -> Tracks:
+                   n_tracks: int, n_query: int, tol: float, n_frames=None) -> Tracks:
     """Ground-truth tracks of one episode: sample at query frames, carry, check visibility.
 
     clouds: the episode's clouds (leading axis T); xpos (T, nbody, 3), xquat (T, nbody, 4) body
     poses and geom_xpos (T, ngeom, 3), geom_xmat (T, ngeom, 3, 3) geom poses at the same frames
-    (what ``env.Frame`` records). Batch episodes with ``jax.vmap``.
+    (what ``env.Frame`` records). n_frames: the episode's length L when only its first L of the
+    T frames belong to it (an int or a traced () int in [1, T]; None: T): the query frames
+    are spread over [0, L) (``sample_tracks``); tracks and visibility still cover all T frames,
+    the caller cuts them to L. Batch episodes with ``jax.vmap``.
     """
-    body, local, qf = sample_tracks(key, clouds, n_tracks, n_query)
+    body, local, qf = sample_tracks(key, clouds, n_tracks, n_query, n_frames)
     pts = carry(body, local, xpos, quat_to_mat(xquat))
     vis = visibility(cam, m, d, geom_xpos, geom_xmat, body, pts, tol)
     return Tracks(tracks=pts, visible=vis, query_frame=qf, body=body, local=local)
