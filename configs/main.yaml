@@ -17,6 +17,11 @@ sim:
     - fold_cloth:robot:all:2:test
 data:
   heldout_robot_episodes: 0
+  # grain worker processes: on an H200 host (16 cores) SFCr trained at 17 steps/s with the
+  # in-process loader and 41 with 4 workers, against 93 for the step alone
+  # (benchmarks/train_rates.py; benchmarks/RESULTS.md, "Main job")
+  num_workers: 4
+  device_frames_max_mib: 12000  # all three tasks' clouds (~2.5 GiB) stay on the device
 main:
   workdir: runs/main
 # Departure from the paper (README "Departures"): SFCr trains with a squared-error loss on offsets

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import NamedTuple, Optional, Sequence
 
@@ -146,7 +147,9 @@ def evaluate_agent(cfg: Config, params, plan=None, progress: bool = True) -> dic
     rows, trials = [], []
     bar = tqdm(total=sum(len(p.settings) for p in plan) * e.trials, desc="eval-policy",
                disable=not progress, file=sys.stderr)
+    task_seconds = {}
     for task, settings, seen, n_steps in plan:
+        t_task = time.perf_counter()
         task_id = get_task(task).task_id
         loop = ev.ClosedLoop(DemoGenerator(cfg, task, "robot"), ev.agent_policy(cfg, task_id))
         keys, s, j = ev.trial_keys(e.seed, task_id, settings, e.trials)
@@ -172,9 +175,12 @@ def evaluate_agent(cfg: Config, params, plan=None, progress: bool = True) -> dic
                 if res.get("engaging") is not None:
                     row.update(engaging=res["engaging"][i].tolist())
             trials.append(row)
+        task_seconds[task] = round(time.perf_counter() - t_task, 1)  # compiles included
+        print(f"eval-policy {task}: {len(s)} trials of {n_steps} steps in "
+              f"{task_seconds[task]:.1f} s", file=sys.stderr, flush=True)
     bar.close()
     return {"table": ev.summarize(rows), "trials": trials,
-            "episode_steps": {p.task: p.n_steps for p in plan}}
+            "episode_steps": {p.task: p.n_steps for p in plan}, "task_seconds": task_seconds}
 
 
 def evaluate_runs(policy_run, flow_run, out: Optional[str | Path] = None,

@@ -155,14 +155,17 @@ def table3_markdown(tables: dict[str, dict]) -> str:
 
 
 def demos_markdown(demo_stats: list[dict]) -> str:
-    """The scripted demonstrations' success rate per job and setting (kept / rollouts)."""
-    lines = ["| task | embodiment | split | setting | kept | rollouts | success % |",
-             "| --- | --- | --- | ---: | ---: | ---: | ---: |"]
+    """The scripted demonstrations' success rate per job and setting (kept / rollouts), and
+    each job's wall seconds (compiles included; blank for a job an earlier call finished)."""
+    lines = ["| task | embodiment | split | setting | kept | rollouts | success % | job s |",
+             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
     for job in demo_stats:
-        for s, v in job["settings"].items():
+        for n, (s, v) in enumerate(job["settings"].items()):
+            secs = job.get("seconds", {}).get("total") if n == 0 else None
             lines.append(f"| {job['task']} | {job['embodiment']} | {job.get('split', 'train')} "
                          f"| {s} | {v['kept']} | {v['rollouts']} | "
-                         f"{100 * v['success_rate']:.1f} |")
+                         f"{100 * v['success_rate']:.1f} | "
+                         + ("" if secs is None else f"{secs:.1f}") + " |")
     return "\n".join(lines)
 
 

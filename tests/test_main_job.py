@@ -44,6 +44,7 @@ def test_every_stage_writes_its_outputs(run):
     assert summary == _summary(proc.stdout)
     assert [(d["task"], d["embodiment"], d["complete"]) for d in summary["demos"]] == [
         ("pick_bowl", "robot", True), ("pick_bowl", "human", True)]
+    assert all(d["seconds"]["total"] >= d["seconds"]["rollouts"] > 0 for d in summary["demos"])
     assert summary["flow"]["eval"]["step"] == 10 and summary["flow"]["eval"]["random_ade_cm"] > 0
     assert summary["policy"]["train"]["step"] == 10 and summary["policy"]["eval"]["pos_err_cm"] > 0
     assert summary["flow_id"] == "flow.step10"
@@ -53,6 +54,7 @@ def test_every_stage_writes_its_outputs(run):
     assert [(r["setting"], r["seen"], r["trials"]) for r in rows] == [(0, True, 1), (4, False, 1)]
     result = json.loads((run_dir / "eval" / "eval.json").read_text())
     assert result["table"] == summary["closed_loop"] and result["episode_steps"] == {"pick_bowl": 6}
+    assert set(result["task_seconds"]) == {"pick_bowl"} and result["task_seconds"]["pick_bowl"] > 0
     assert [t["n_predicted_flow"] for t in result["trials"]] == [1, 1]  # t = 0 (flow_every 8)
     for sub in ("demos", "flow/checkpoints", "flow/plots", "policy/checkpoints"):
         assert (run_dir / sub).is_dir(), sub

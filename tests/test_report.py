@@ -54,7 +54,8 @@ def test_table3_and_raw_rows(tmp_path):
     flow = {"step": 5, "random_ade_cm": 1.0, "random_fde_cm": 2.0, "box_ade_cm": 3.0,
             "box_fde_cm": 6.0, "pick_bowl#4/box_ade_cm": 4.0}
     demos = [{"task": "pick_bowl", "embodiment": "robot", "split": "train",
-              "settings": {"0": {"kept": 2, "rollouts": 3, "success_rate": 2 / 3}}}]
+              "settings": {"0": {"kept": 2, "rollouts": 3, "success_rate": 2 / 3}},
+              "seconds": {"total": 12.5}}]
     paths = write_report(tmp_path, {"ours": TABLE}, flow, demos, {"demos": 1.0},
                          "NVIDIA H100 80GB HBM3")
     raw = json.loads((tmp_path / "table2_h100.json").read_text())
@@ -63,7 +64,7 @@ def test_table3_and_raw_rows(tmp_path):
                               "trials": 20, "successes": 15, "first_stage_failures": 1,
                               "first_try_successes": 12, "retry_successes": 4}
     report = (tmp_path / "report.md").read_text()
-    assert "| pick_bowl#4 | - | - | 4.00 |" in report and "| 0 | 2 | 3 | 66.7 |" in report
+    assert "| pick_bowl#4 | - | - | 4.00 |" in report and "| 0 | 2 | 3 | 66.7 | 12.5 |" in report
     assert (tmp_path / "fig3_flow_error.png").exists()
     assert not list(tmp_path.glob("*.tmp*"))
 

@@ -27,6 +27,7 @@ import hashlib
 import json
 import math
 import sys
+import time
 from typing import Dict, List, Sequence, Tuple
 
 import jax
@@ -388,19 +389,31 @@ def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True,
     if all(stored.get(s, 0) >= c for s, c in zip(job.settings, job.counts)):
         state.need = {s: 0 for s in state.need}
         return dict(state.summary(job), already_stored=True)
+    t_start = time.perf_counter()
     gen = DemoGenerator(cfg, job.task, job.embodiment, env=env)
     batch = max(1, min(cfg.sim.batch_size, job.episodes))
     base, counter = _job_key(cfg, job), 0
     bar = tqdm(total=job.episodes, desc=name, disable=not progress, file=sys.stderr)
+    t_roll, calls = 0.0, 0
     while rounds := state.next_round(batch):
         for chunk in rounds:
             keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(counter, counter + batch))
             counter += batch
-            _, frames, plans = gen.rollouts(keys, jnp.asarray(chunk, jnp.int32))
+            t0 = time.perf_counter()
+            _, frames, plans = jax.block_until_ready(
+                gen.rollouts(keys, jnp.asarray(chunk, jnp.int32)))
+            t_roll += time.perf_counter() - t0
+            calls += 1
             keep_successes(gen, writer, state, keys, chunk, frames, plans, bar, stored, tag,
                            job.split)
     bar.close()
-    return state.summary(job)
+    total = time.perf_counter() - t_start
+    # where a job's time goes (compiles included): the expert rollouts vs observing + writing
+    seconds = {"total": round(total, 1), "rollouts": round(t_roll, 1),
+               "observe_write": round(total - t_roll, 1), "rollout_calls": calls}
+    print(f"{name}: {job.episodes} episodes in {total:.1f} s ({calls} rollout calls of {batch}: "
+          f"{t_roll:.1f} s; observe + write {total - t_roll:.1f} s)", file=sys.stderr, flush=True)
+    return dict(state.summary(job), seconds=seconds)
 
 
 def generate(cfg: Config, jobs: Sequence[DemoJob], out: str, progress: bool = True) -> List[Dict]:
