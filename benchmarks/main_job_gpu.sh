@@ -5,8 +5,9 @@
 # runs the main job in RUN_DIR (default /tmp/sfcrp_main: outside the carried folders, which every
 # call replaces) for at most LIMIT seconds (default 560: a call may run 600). Stopped there, it
 # continues where it stopped when the same command is sent again while the machine is warm. The
-# log (each line stamped with the wall clock), summary.json, stage_seconds.json and every stage's
-# metrics.jsonl come back under $OUT. EXTRA="cmd ..." runs after the job, in the same call.
+# log (each line stamped with the wall clock), summary.json, stage_seconds.json, report.md (with
+# its figure and table2_<card>.json) and every stage's metrics.jsonl come back under $OUT.
+# EXTRA="cmd ..." runs after the job, in the same call.
 set -o pipefail
 . benchmarks/gpu_env.sh
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
@@ -20,8 +21,11 @@ timeout -s INT "${LIMIT:-560}" python3 -m sfcrp_jax.cli main "$@" main.progress=
   > "$OUT/summary_stdout.json" 2> >(stamp >> "$OUT/main.log")
 rc=$?
 echo "main job exit $rc" | stamp >> "$OUT/main.log"
-for f in summary.json stage_seconds.json; do [ -f "$RUN_DIR/$f" ] && cp "$RUN_DIR/$f" "$OUT/"; done
-for s in flow policy; do
+for f in summary.json stage_seconds.json report.md fig3_flow_error.png demos.done.json \
+         "$RUN_DIR"/table2_*.json; do
+  f=$(basename "$f"); [ -f "$RUN_DIR/$f" ] && cp "$RUN_DIR/$f" "$OUT/"
+done
+for s in flow policy policy_dp3 policy_wo_pc policy_wo_pf_mp; do
   [ -f "$RUN_DIR/$s/metrics.jsonl" ] && cp "$RUN_DIR/$s/metrics.jsonl" "$OUT/${s}_metrics.jsonl"
 done
 [ -n "$EXTRA" ] && eval "$EXTRA"
