@@ -9,6 +9,9 @@ compiled once (``DemoGenerator.observe_batch``): the ray camera renders every fr
 rollout, the frames become fixed-size clouds, and ground-truth tracks start at query frames
 within each episode's own length; the host then cuts each episode to its length. Failed
 rollouts are retried with new keys, at most ``episodes * max_attempts`` rollouts per setting.
+Every rollout call runs ``sim.batch_size`` environments, and the jobs of one ``generate`` call
+share one ``DemoGenerator`` per (task, embodiment), so a task's held-out job reuses the
+compiled rollouts and observation of its training job.
 
 A job is deterministic (its keys derive from ``sim.seed``), and every episode it writes carries
 ``extras["demo_job"]``, the job's fingerprint (``job_fingerprint``). Run again over the same
@@ -371,11 +374,15 @@ def keep_successes(gen: DemoGenerator, writer, progress: JobProgress, keys: jax.
 
 
 def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True,
-            env: Env | None = None) -> Dict:
+            generators: Dict[Tuple[str, str], "DemoGenerator"] | None = None) -> Dict:
     """Generate ``job`` into ``writer`` (a ``DatasetWriter``); returns per-setting statistics.
 
     Episodes an earlier run of the same job wrote to the store are not written again (module
-    doc). env: reuse this Env (and its compiled rollouts) instead of building one.
+    doc). ``generators``: (task, embodiment) -> DemoGenerator, shared by the jobs of one
+    ``generate`` call (filled here), so a held-out job reuses the compiled rollouts and
+    observation of the training job of its task and embodiment. Every rollout call runs
+    ``sim.batch_size`` environments (a job needing fewer gets spare tries), one shape per
+    generator.
     """
     tag = job_fingerprint(cfg, job)
     stored = stored_counts(writer.root, job, tag)
@@ -390,8 +397,11 @@ def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True,
         state.need = {s: 0 for s in state.need}
         return dict(state.summary(job), already_stored=True)
     t_start = time.perf_counter()
-    gen = DemoGenerator(cfg, job.task, job.embodiment, env=env)
-    batch = max(1, min(cfg.sim.batch_size, job.episodes))
+    generators = {} if generators is None else generators
+    gen = generators.get((job.task, job.embodiment))
+    if gen is None:
+        gen = generators[(job.task, job.embodiment)] = DemoGenerator(cfg, job.task, job.embodiment)
+    batch = cfg.sim.batch_size
     base, counter = _job_key(cfg, job), 0
     bar = tqdm(total=job.episodes, desc=name, disable=not progress, file=sys.stderr)
     t_roll, calls = 0.0, 0
@@ -420,4 +430,5 @@ def generate(cfg: Config, jobs: Sequence[DemoJob], out: str, progress: bool = Tr
     from sfcrp_jax.data.store import DatasetWriter
 
     with DatasetWriter(out) as writer:
-        return [run_job(cfg, job, writer, progress) for job in jobs]
+        generators: Dict[Tuple[str, str], DemoGenerator] = {}
+        return [run_job(cfg, job, writer, progress, generators) for job in jobs]
