@@ -169,7 +169,7 @@ def demos_markdown(demo_stats: list[dict]) -> str:
     return "\n".join(lines)
 
 
-FLOW_METRICS = ("random_ade_cm", "random_fde_cm", "box_ade_cm", "box_fde_cm")
+FLOW_METRICS = ("random_ade_cm", "random_fde_cm", "box_ade_cm", "box_fde_cm")  # Figure 3's
 # the report's flow table adds the in-box queries that move (what the policy needs) and the
 # error of predicting no motion for them
 FLOW_TABLE = FLOW_METRICS + ("box_moving_ade_cm", "box_still_ade_cm")
@@ -186,35 +186,13 @@ def flow_groups(record: dict) -> list[tuple[str, dict]]:
 
 def plot_flow_errors(record: dict, path: Path) -> Optional[Path]:
     """Figure 3's shape: SFCr's held-out ADE / FDE of random and in-box queries (log scale),
-    overall and per setting; written atomically. None when the record has no such metric."""
+    overall and per setting (``viz.plot_flow_errors``). None when the record has none."""
     groups = flow_groups(record)
     if not groups:
         return None
-    import matplotlib
+    from sfcrp_jax.viz import plot_flow_errors as plot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(groups) + 2), 3.6))
-    width = 0.8 / len(FLOW_METRICS)
-    x = np.arange(len(groups))
-    for i, k in enumerate(FLOW_METRICS):
-        vals = [m.get(k, np.nan) for _, m in groups]
-        ax.bar(x + (i - (len(FLOW_METRICS) - 1) / 2) * width, vals, width,
-               label=k.replace("_cm", "").replace("box", "in-box").replace("_", " "))
-    ax.set_yscale("log")
-    ax.set_xticks(x)
-    ax.set_xticklabels([g for g, _ in groups], rotation=30, ha="right", fontsize=8)
-    ax.set_ylabel("cm (log scale)")
-    ax.set_title(f"SFCr held-out flow error, step {record.get('step', '?')}", fontsize=9)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return plot(path, groups, f"SFCr held-out flow error, step {record.get('step', '?')}")
 
 
 def _write(path: Path, text: str) -> None:

@@ -53,9 +53,38 @@ def plot_flows(path: str | os.PathLike, clouds: np.ndarray, cloud_masks: np.ndar
                      qmasks[i].astype(bool), max_points)
         if titles is not None:
             ax.set_title(titles[i], fontsize=9)
+    return save_figure(fig, path, dpi=90)
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = 100) -> Path:
+    """Write ``fig`` to ``path`` (PNG) atomically (tmp + rename) and close it."""
+    path = Path(path)
     fig.tight_layout()
     tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=90)
+    fig.savefig(tmp, dpi=dpi)
     plt.close(fig)
     os.replace(tmp, path)
     return path
+
+
+FLOW_ERROR_METRICS = ("random_ade_cm", "random_fde_cm", "box_ade_cm", "box_fde_cm")
+
+
+def plot_flow_errors(path: str | os.PathLike, groups: Sequence[tuple[str, dict]],
+                     title: str = "") -> Path:
+    """Figure 3's shape: grouped bars (log scale) of ``FLOW_ERROR_METRICS`` (cm) per group
+    (("all" or "task#setting", {metric: cm}), a missing metric left out)."""
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(groups) + 2), 3.6))
+    width = 0.8 / len(FLOW_ERROR_METRICS)
+    x = np.arange(len(groups))
+    for i, k in enumerate(FLOW_ERROR_METRICS):
+        vals = [m.get(k, np.nan) for _, m in groups]
+        ax.bar(x + (i - (len(FLOW_ERROR_METRICS) - 1) / 2) * width, vals, width,
+               label=k.replace("_cm", "").replace("box", "in-box").replace("_", " "))
+    ax.set_yscale("log")
+    ax.set_xticks(x)
+    ax.set_xticklabels([g for g, _ in groups], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("cm (log scale)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    return save_figure(fig, path)
