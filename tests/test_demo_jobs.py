@@ -148,3 +148,30 @@ def test_held_out_test_demos_do_not_make_a_setting_seen():
     ep = lambda s, split: SimpleNamespace(task_name="pick_bowl", setting=s, split=split)  # noqa: E731
     episodes = [ep(0, "train"), ep(1, "train"), ep(4, "test"), ep(1, "test")]
     assert seen_settings(load_config(None), "pick_bowl", episodes) == (0, 1)
+
+
+def test_jobs_of_a_task_and_embodiment_share_one_generator_and_batch(fake, monkeypatch,
+                                                                      tmp_path):
+    """A held-out job reuses its training job's generator (its compiled rollouts and
+    observation) and rolls out the same batch shape; other embodiments get their own."""
+    built, shapes = [], []
+
+    class Counting(FakeGenerator):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            built.append(self.embodiment)
+
+        def rollouts(self, keys, settings):
+            shapes.append((self.embodiment, len(settings)))
+            return super().rollouts(keys, settings)
+
+    monkeypatch.setattr(demos, "DemoGenerator", Counting)
+    cfg = load_config(None, ["sim.batch_size=8"])
+    test = demos.parse_job("pick_bowl:robot:4-6:1:test")  # 3 episodes
+    stats = demos.generate(cfg, [JOBS[0], JOBS[1], test], str(tmp_path / "g"), progress=False)
+    assert all(s["complete"] for s in stats)
+    assert built == ["robot", "human"]
+    # robot jobs: 8 and 3 episodes -> batch min(8, 8) for both; human: 3 episodes -> 3
+    assert {b for e, b in shapes if e == "robot"} == {8}
+    assert {b for e, b in shapes if e == "human"} == {3}
+    assert all(s["seconds"]["rollout_calls"] >= 1 for s in stats)

@@ -21,7 +21,11 @@ def _run(args) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser("main", help="demos -> SFCr -> predicted flows -> FCrP -> closed-loop "
-                                   "evaluation, on simulated data")
+                                   "evaluation, on simulated data",
+                       description="The whole pipeline on simulated data. Stages 4-5 run once "
+                                   "per method of main.methods (ours, dp3, wo_pc, wo_pf_mp; "
+                                   "preset 'reproduce': all four, 20 trials a setting); "
+                                   "RUN_DIR/report.md holds Table II / III and Figure 3.")
     add_config_args(p)
     p.add_argument("--workdir", default=None, help="run directory (default main.workdir)")
     p.set_defaults(func=_run)

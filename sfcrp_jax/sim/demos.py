@@ -9,9 +9,9 @@ compiled once (``DemoGenerator.observe_batch``): the ray camera renders every fr
 rollout, the frames become fixed-size clouds, and ground-truth tracks start at query frames
 within each episode's own length; the host then cuts each episode to its length. Failed
 rollouts are retried with new keys, at most ``episodes * max_attempts`` rollouts per setting.
-Every rollout call runs ``sim.batch_size`` environments, and the jobs of one ``generate`` call
-share one ``DemoGenerator`` per (task, embodiment), so a task's held-out job reuses the
-compiled rollouts and observation of its training job.
+The jobs of one ``generate`` call share one ``DemoGenerator`` per (task, embodiment) and one
+rollout batch size (``sim.batch_size``, or the largest of those jobs when smaller), so a task's
+held-out job reuses the compiled rollouts and observation of its training job.
 
 A job is deterministic (its keys derive from ``sim.seed``), and every episode it writes carries
 ``extras["demo_job"]``, the job's fingerprint (``job_fingerprint``). Run again over the same
@@ -374,15 +374,16 @@ def keep_successes(gen: DemoGenerator, writer, progress: JobProgress, keys: jax.
 
 
 def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True,
-            generators: Dict[Tuple[str, str], "DemoGenerator"] | None = None) -> Dict:
+            generators: Dict[Tuple[str, str], "DemoGenerator"] | None = None,
+            batch: int | None = None) -> Dict:
     """Generate ``job`` into ``writer`` (a ``DatasetWriter``); returns per-setting statistics.
 
     Episodes an earlier run of the same job wrote to the store are not written again (module
     doc). ``generators``: (task, embodiment) -> DemoGenerator, shared by the jobs of one
     ``generate`` call (filled here), so a held-out job reuses the compiled rollouts and
-    observation of the training job of its task and embodiment. Every rollout call runs
-    ``sim.batch_size`` environments (a job needing fewer gets spare tries), one shape per
-    generator.
+    observation of the training job of its task and embodiment. ``batch``: environments per
+    rollout call (default ``min(sim.batch_size, job.episodes)``); ``generate`` gives every job
+    of a generator the same one (a job needing fewer gets spare tries): one compiled shape.
     """
     tag = job_fingerprint(cfg, job)
     stored = stored_counts(writer.root, job, tag)
@@ -401,7 +402,7 @@ def run_job(cfg: Config, job: DemoJob, writer, progress: bool = True,
     gen = generators.get((job.task, job.embodiment))
     if gen is None:
         gen = generators[(job.task, job.embodiment)] = DemoGenerator(cfg, job.task, job.embodiment)
-    batch = cfg.sim.batch_size
+    batch = batch or max(1, min(cfg.sim.batch_size, job.episodes))
     base, counter = _job_key(cfg, job), 0
     bar = tqdm(total=job.episodes, desc=name, disable=not progress, file=sys.stderr)
     t_roll, calls = 0.0, 0
@@ -431,4 +432,10 @@ def generate(cfg: Config, jobs: Sequence[DemoJob], out: str, progress: bool = Tr
 
     with DatasetWriter(out) as writer:
         generators: Dict[Tuple[str, str], DemoGenerator] = {}
-        return [run_job(cfg, job, writer, progress, generators) for job in jobs]
+        largest: Dict[Tuple[str, str], int] = {}
+        for job in jobs:
+            k = (job.task, job.embodiment)
+            largest[k] = max(largest.get(k, 0), job.episodes)
+        return [run_job(cfg, job, writer, progress, generators,
+                        max(1, min(cfg.sim.batch_size, largest[(job.task, job.embodiment)])))
+                for job in jobs]
