@@ -82,17 +82,13 @@ def flow_rates(cfg, workers, seconds: float) -> list:
     from sfcrp_jax.config import replace
     from sfcrp_jax.data.loader import flow_loader, training_frame_table
     from sfcrp_jax.data.store import DatasetReader
-    from sfcrp_jax.flow_loss import build_flow_training, frame_groups
+    from sfcrp_jax.flow_train import build_flow_stage
     from sfcrp_jax.train import sharding
-    from sfcrp_jax.train.device_frames import put_frames
 
     mesh = sharding.make_mesh()
     reader = DatasetReader(cfg.data.path)
     layout, table = training_frame_table(reader, cfg.data, "flow", command="train_rates")
-    frames = put_frames(table, mesh) if table is not None else None
-    if frames is not None and cfg.sfcr.precompute_groups:
-        frames = frames._replace(groups=frame_groups(frames, cfg.sfcr))
-    state, step = build_flow_training(cfg, mesh, frames)
+    state, step = build_flow_stage(cfg, mesh, table)
     make = lambda w: iter(flow_loader(reader, replace(cfg.data, num_workers=w),  # noqa: E731
                                       layout=layout))
     return _time_stage("flow", state, step, make, workers, mesh, seconds)

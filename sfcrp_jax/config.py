@@ -22,6 +22,7 @@ import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from sfcrp_jax.atomic import write_text
 from sfcrp_jax.sim.task_configs import FoldClothConfig, OpenDrawerConfig, PickBowlConfig
 
 
@@ -684,11 +685,7 @@ def save_config(cfg: Any, run_dir: str | os.PathLike) -> Path:
     """Write the resolved config to ``run_dir/config.yaml`` atomically."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    out = run_dir / "config.yaml"
-    tmp = out.with_suffix(".yaml.tmp")
-    tmp.write_text(to_yaml(cfg))
-    os.replace(tmp, out)
-    return out
+    return write_text(run_dir / "config.yaml", to_yaml(cfg))
 
 
 def replace(cfg: Any, **changes: Any) -> Any:

@@ -15,12 +15,12 @@ flow, the flow run's ``sfcr``/``query`` sections join it as in ``SFCrPAgent.from
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from pathlib import Path
 from typing import NamedTuple, Optional, Sequence
 
+from sfcrp_jax.atomic import write_text
 from sfcrp_jax.config import Config, ConfigError, load_config, to_dict
 
 
@@ -195,7 +195,5 @@ def evaluate_runs(policy_run, flow_run, out: Optional[str | Path] = None,
                   config=to_dict(cfg))
     out = Path(out or cfg.eval.workdir)
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "eval.json.tmp"
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, out / "eval.json")
+    write_text(out / "eval.json", json.dumps(result, indent=1))
     return {**result, "path": str(out / "eval.json")}

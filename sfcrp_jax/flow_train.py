@@ -32,16 +32,23 @@ def train_flow(cfg: Config, batches: Iterator, eval_samples: Optional[dict] = No
     workdir = Path(workdir or cfg.flow_train.workdir)
     # fail before compiling anything when the run directory is taken
     check_run_dir(workdir, cfg, "flow_train", resume, allow_config_change, "sfcrp train-flow")
-    frames = put_frames(frame_table, mesh) if frame_table is not None else None
-    if frames is not None and cfg.sfcr.precompute_groups:
-        frames = frames._replace(groups=frame_groups(frames, cfg.sfcr))
-    state, step = build_flow_training(cfg, mesh, frames)
+    state, step = build_flow_stage(cfg, mesh, frame_table)
     eval_fn = (make_flow_eval(cfg, eval_samples, workdir, task_names)
                if eval_samples is not None else None)
     return run_training(cfg=cfg.flow_train, workdir=workdir, state=state, step_fn=step,
                         batches=batches, mesh=mesh, resume=resume, eval_fn=eval_fn, config=cfg,
                         desc="train-flow", section="flow_train",
                         allow_config_change=allow_config_change)
+
+
+def build_flow_stage(cfg: Config, mesh, frame_table=None):
+    """(initial TrainState, jitted step) as ``train_flow`` trains: the host ``frame_table``
+    (or None: plain batches) put on the mesh, with SFCr's group indices of every frame
+    precomputed on the device when ``sfcr.precompute_groups``."""
+    frames = put_frames(frame_table, mesh) if frame_table is not None else None
+    if frames is not None and cfg.sfcr.precompute_groups:
+        frames = frames._replace(groups=frame_groups(frames, cfg.sfcr))
+    return build_flow_training(cfg, mesh, frames)
 
 
 def dataset_inputs(cfg: Config):

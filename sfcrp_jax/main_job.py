@@ -23,13 +23,13 @@ the last evaluation metrics of every stage and the closed-loop success table.
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
+from sfcrp_jax.atomic import write_text
 from sfcrp_jax.config import Config, save_config
 
 
@@ -38,10 +38,8 @@ def _log(msg: str) -> None:
 
 
 def _write_json(path: Path, obj) -> None:
-    """``path`` holds ``obj`` as JSON or is left as it was (temporary file, then rename)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    """``path`` holds ``obj`` as JSON or is left as it was (``atomic.write_text``)."""
+    write_text(path, json.dumps(obj, indent=1))
 
 
 @contextmanager
@@ -195,7 +193,7 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
         flow_run = _stage_train("train-flow", "flow_train", cfg, config_path, run_dir / "flow",
                                 [f"data.path={demos}"])
     flow_id = ""
-    if any(uses_predicted_flow(m, cfg) for m in cfg.main.methods):
+    if any(uses_predicted_flow(cfg, m) for m in cfg.main.methods):
         _log("stage 3/5: predicted flows")
         with _timed(run_dir, "predict_flows"):
             flow_id = _stage_predict(cfg, flow_run, demos)
@@ -207,7 +205,7 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
         policy_dir, eval_dir = run_names(method)
         overrides = [f"data.path={demos}",
                      # '' = an empty string (a bare "key=" reads as null)
-                     f"fcrp.flow_id={flow_id if uses_predicted_flow(method, cfg) else repr('')}",
+                     f"fcrp.flow_id={flow_id if uses_predicted_flow(cfg, method) else repr('')}",
                      *method_overrides(cfg, method)]
         _log(f"stage 4/5: FCrP policy, {label}")
         with _timed(run_dir, policy_dir):
@@ -216,7 +214,7 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
         _log(f"stage 5/5: closed-loop evaluation, {label}")
         with _timed(run_dir, eval_dir):
             tables[method] = _stage_eval(cfg, run_dir / eval_dir,
-                                         flow_run if uses_flow(method) else None, runs[method],
+                                         flow_run if uses_flow(cfg, method) else None, runs[method],
                                          label)
         paths = _report(run_dir, flow_run, tables)
         _log(f"report: {paths['report']}")

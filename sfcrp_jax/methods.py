@@ -72,16 +72,15 @@ def method_config(cfg: Config, name: str) -> Config:
     return replace(cfg, **{f"fcrp.{k}": v for k, v in _fields(cfg, name).items()})
 
 
-def uses_flow(name: str) -> bool:
-    """Whether the method's agent runs SFCr (every method but DP3)."""
-    return METHODS[name].fcrp.get("use_flow", True)
+def uses_flow(cfg: Config, name: str) -> bool:
+    """Whether method ``name``'s agent runs SFCr (its ``fcrp.use_flow`` on the job's config)."""
+    return method_config(cfg, name).fcrp.use_flow
 
 
-def uses_predicted_flow(name: str, cfg: Config) -> bool:
-    """Whether the method trains on the stored predicted flows (PF)."""
-    f = METHODS[name].fcrp
-    return (f.get("use_flow", cfg.fcrp.use_flow)
-            and f.get("use_predicted_flow", cfg.fcrp.use_predicted_flow))
+def uses_predicted_flow(cfg: Config, name: str) -> bool:
+    """Whether method ``name`` trains on the stored predicted flows (PF)."""
+    f = method_config(cfg, name).fcrp
+    return f.use_flow and f.use_predicted_flow
 
 
 def run_names(name: str) -> tuple[str, str]:

@@ -18,6 +18,7 @@ import subprocess
 from pathlib import Path
 from typing import Optional
 
+from sfcrp_jax.atomic import write_text
 from sfcrp_jax.methods import METHODS
 
 # the paper's Table II (real robot, R10+H30): seen %, Fold Cloth, Open Drawer, Pick Bowl #0-#6
@@ -192,13 +193,8 @@ def plot_flow_errors(record: dict, path: Path) -> Optional[Path]:
         return None
     from sfcrp_jax.viz import plot_flow_errors as plot
 
-    return plot(path, groups, f"SFCr held-out flow error, step {record.get('step', '?')}")
-
-
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    return plot(path, groups, FLOW_METRICS,
+                f"SFCr held-out flow error, step {record.get('step', '?')}")
 
 
 def write_report(run_dir: Path, tables: dict[str, dict], flow_record: dict,
@@ -213,7 +209,7 @@ def write_report(run_dir: Path, tables: dict[str, dict], flow_record: dict,
     meta = {"card": card, "device_kind": device_kind, "commit": source_commit(),
             "date": datetime.date.today().isoformat()}
     rows_path = run_dir / f"table2_{card}.json"
-    _write(rows_path, json.dumps({**meta, "rows": rows}, indent=1))
+    write_text(rows_path, json.dumps({**meta, "rows": rows}, indent=1))
     figure = plot_flow_errors(flow_record, run_dir / "fig3_flow_error.png")
     parts = [f"# SFCrP main job: {run_dir.name}", "",
              f"Card {device_kind}, commit {meta['commit']}, {meta['date']}. Raw rows: "
@@ -239,6 +235,6 @@ def write_report(run_dir: Path, tables: dict[str, dict], flow_record: dict,
               "## Wall seconds per stage", "",
               "| stage | s |", "| --- | ---: |",
               *[f"| {k} | {v:.1f} |" for k, v in stage_seconds.items()], ""]
-    _write(run_dir / "report.md", "\n".join(parts))
+    write_text(run_dir / "report.md", "\n".join(parts))
     return {"report": str(run_dir / "report.md"), "figure": None if figure is None
             else str(figure), "rows": str(rows_path)}

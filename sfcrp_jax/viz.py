@@ -67,19 +67,16 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 100) -> Path:
     return path
 
 
-FLOW_ERROR_METRICS = ("random_ade_cm", "random_fde_cm", "box_ade_cm", "box_fde_cm")
-
-
 def plot_flow_errors(path: str | os.PathLike, groups: Sequence[tuple[str, dict]],
-                     title: str = "") -> Path:
-    """Figure 3's shape: grouped bars (log scale) of ``FLOW_ERROR_METRICS`` (cm) per group
-    (("all" or "task#setting", {metric: cm}), a missing metric left out)."""
+                     metrics: Sequence[str], title: str = "") -> Path:
+    """Figure 3's shape: grouped bars (log scale) of ``metrics`` (names ending in _cm) per
+    group (("all" or "task#setting", {metric: cm}), a missing metric left out)."""
     fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(groups) + 2), 3.6))
-    width = 0.8 / len(FLOW_ERROR_METRICS)
+    width = 0.8 / len(metrics)
     x = np.arange(len(groups))
-    for i, k in enumerate(FLOW_ERROR_METRICS):
+    for i, k in enumerate(metrics):
         vals = [m.get(k, np.nan) for _, m in groups]
-        ax.bar(x + (i - (len(FLOW_ERROR_METRICS) - 1) / 2) * width, vals, width,
+        ax.bar(x + (i - (len(metrics) - 1) / 2) * width, vals, width,
                label=k.replace("_cm", "").replace("box", "in-box").replace("_", " "))
     ax.set_yscale("log")
     ax.set_xticks(x)

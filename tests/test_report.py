@@ -95,3 +95,16 @@ def test_bad_methods_are_refused():
         with pytest.raises(ConfigError, match="main.methods"):
             check_methods(replace(cfg, **{"main.methods": methods}))
     assert set(METHODS) == {"ours", "dp3", "wo_pc", "wo_pf_mp"}
+
+
+def test_flow_use_follows_the_methods_config():
+    from sfcrp_jax.methods import uses_flow, uses_predicted_flow
+
+    cfg = load_config("default")
+    assert [uses_flow(cfg, m) for m in ("ours", "dp3", "wo_pc", "wo_pf_mp")] == [
+        True, False, True, True]
+    assert [uses_predicted_flow(cfg, m) for m in ("ours", "dp3", "wo_pc", "wo_pf_mp")] == [
+        True, False, True, False]
+    # a job whose own policy uses no flow deploys "ours" without SFCr
+    no_flow = load_config("default", ["fcrp.use_flow=false"])
+    assert not uses_flow(no_flow, "ours") and not uses_predicted_flow(no_flow, "ours")

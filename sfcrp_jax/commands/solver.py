@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
+from sfcrp_jax.atomic import write_text
 from sfcrp_jax.config import ConfigError
 
 
@@ -51,11 +51,9 @@ def _check(args) -> int:
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(json.dumps({"policy_run": str(args.policy_run), "source": source,
-                                   "samples": args.samples, "tol_mm": args.tol_mm,
-                                   "recommended_sweeps": best, "rows": rows}, indent=1))
-        os.replace(tmp, out)
+        write_text(out, json.dumps({"policy_run": str(args.policy_run), "source": source,
+                                    "samples": args.samples, "tol_mm": args.tol_mm,
+                                    "recommended_sweeps": best, "rows": rows}, indent=1))
     return 0
 
 

@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Mapping
 
 import jax
 import numpy as np
+
+from sfcrp_jax.atomic import write_text
 
 
 def to_scalars(metrics: Mapping) -> dict:
@@ -45,9 +46,7 @@ class MetricsWriter:
 
     def _truncate(self, step: int) -> None:
         keep = [line for line, rec in _records(self.path) if rec["step"] <= step]
-        tmp = self.path.with_suffix(".jsonl.tmp")
-        tmp.write_text("".join(line + "\n" for line in keep))
-        os.replace(tmp, self.path)
+        write_text(self.path, "".join(line + "\n" for line in keep))
 
     def write(self, step: int, metrics: Mapping[str, float], prefix: str = "train") -> None:
         if not self.enabled:
