@@ -7,7 +7,9 @@ compiles once.
 """
 from __future__ import annotations
 
+import hashlib
 import re
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -24,6 +26,28 @@ ID_CHARS = re.compile(r"[^A-Za-z0-9_.-]")
 def flow_model_id(run_dir: str | Path, step: int) -> str:
     """Derived-array key of a flow checkpoint: ``RUNDIR.stepSTEP`` (store-safe characters)."""
     return ID_CHARS.sub("_", f"{Path(run_dir).absolute().name}.step{int(step)}")
+
+
+DIGEST = "model_digest"  # derived array beside the flows: which params computed them
+
+
+def params_digest(params) -> np.ndarray:
+    """(8,) uint8 fingerprint of a params pytree (sha1 of its leaves' bytes in tree order).
+    Two runs in directories of the same name, at the same step, share a ``flow_model_id``; the
+    digest tells their flows apart."""
+    h = hashlib.sha1()
+    for leaf in jax.tree_util.tree_leaves(params):
+        h.update(np.ascontiguousarray(jax.device_get(leaf)).tobytes())
+    return np.frombuffer(h.digest()[:8], np.uint8).copy()
+
+
+def _stored_digest(reader, info, key: str) -> Optional[np.ndarray]:
+    from sfcrp_jax.data.store import StoreError
+
+    try:
+        return reader.read_derived(info, key, DIGEST)
+    except StoreError:  # written before digests were stored
+        return None
 
 
 def load_flow_model(run_dir: str | Path, step: Optional[int] = None):
@@ -76,7 +100,9 @@ def predict_flows(flow_run: str | Path, dataset: str | Path, batch_size: int = 2
                   step: Optional[int] = None, overwrite: bool = False,
                   progress: bool = True) -> str:
     """Write predicted flows of every policy-usable robot episode of ``dataset``; returns the id
-    (pass it as ``fcrp.flow_id``)."""
+    (pass it as ``fcrp.flow_id``). An episode that already has flows under the id keeps them
+    when they came from these params (an interrupted call resumes) and is recomputed when they
+    did not (another run of the same directory name and step)."""
     from sfcrp_jax.data.samples import policy_frames
     from sfcrp_jax.data.store import DatasetReader, StoreError
 
@@ -87,10 +113,20 @@ def predict_flows(flow_run: str | Path, dataset: str | Path, batch_size: int = 2
     cfg, params, step = load_flow_model(flow_run, step)
     key = flow_model_id(flow_run, step)
     predict = make_batched_flow_fn(params, cfg)
+    digest = params_digest(params)
     rng = np.random.default_rng(cfg.data.seed)
+    stale = 0
     for info in tqdm(episodes, desc=f"predict-flows {key}", disable=not progress):
-        if not overwrite and key in reader.derived_keys(info):
-            continue  # written by an earlier, interrupted call: resume after it
+        have = key in reader.derived_keys(info)
+        if have and not overwrite:
+            stored = _stored_digest(reader, info, key)
+            if stored is not None and np.array_equal(stored, digest):
+                continue  # written by an earlier, interrupted call: resume after it
+            stale += 1
         arrays = episode_flows(reader, info, predict, batch_size, cfg.data.n_points, rng)
-        reader.write_derived(info, key, arrays, overwrite=overwrite)
+        arrays[DIGEST] = digest
+        reader.write_derived(info, key, arrays, overwrite=have)
+    if stale:
+        print(f"predict-flows: {stale} episode(s) had flows under {key!r} from other params "
+              "(another run of that name and step): recomputed", file=sys.stderr)
     return key

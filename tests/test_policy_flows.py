@@ -112,3 +112,43 @@ def test_load_params_restores_the_saved_params_without_an_optimizer(predicted, m
     jax.tree.map(np.testing.assert_array_equal, loaded.params, want)
     with pytest.raises(FileNotFoundError, match="not a flow run directory"):
         load_params(run / "nowhere", kind="flow")
+
+
+def test_flows_of_another_run_under_the_same_id_are_recomputed_not_reused(predicted, tmp_path,
+                                                                           capsys):
+    """A second SFCr run in a directory of the same name, at the same step, has the same flow id:
+    its flows replace the first run's (the params digest differs); the same run again keeps
+    them (an interrupted call resumes)."""
+    import shutil
+
+    from dataclasses import replace as dc_replace
+
+    from sfcrp_jax.predict_flows import DIGEST, params_digest, predict_flows
+
+    cfg, run, store = predicted
+    store2 = tmp_path / "store"
+    shutil.copytree(store, store2)
+    reader = DatasetReader(store2)
+    info = next(e for e in reader.episodes if e.embodiment == "robot")
+    before = reader.load_derived(info, "sfcr_run.step3")
+    _, params, _ = load_flow_model(run)
+    np.testing.assert_array_equal(before[DIGEST], params_digest(params))
+
+    assert predict_flows(run, store2, batch_size=4, progress=False) == "sfcr_run.step3"
+    np.testing.assert_array_equal(DatasetReader(store2).load_derived(info, "sfcr_run.step3")["flow"],
+                                  before["flow"])
+    assert "recomputed" not in capsys.readouterr().err
+
+    other = tmp_path / "elsewhere" / "sfcr_run"  # same name, same step, other seed
+    cfg2 = dc_replace(cfg, flow_train=dc_replace(cfg.flow_train, seed=cfg.flow_train.seed + 1))
+    state, _ = build_flow_training(cfg2, sharding.make_mesh(jax.local_devices()))
+    save_config(cfg2, other)
+    ckpt = Checkpointer(other / "checkpoints", 1, async_save=False)
+    ckpt.save(3, state, {"note": "untrained, other seed"})
+    ckpt.close()
+    assert predict_flows(other, store2, batch_size=4, progress=False) == "sfcr_run.step3"
+    assert "recomputed" in capsys.readouterr().err
+    after = DatasetReader(store2).load_derived(info, "sfcr_run.step3")
+    _, params2, _ = load_flow_model(other)
+    np.testing.assert_array_equal(after[DIGEST], params_digest(params2))
+    assert not np.allclose(after["flow"], before["flow"])

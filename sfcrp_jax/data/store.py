@@ -62,6 +62,7 @@ PREDICTED_FLOW_LAYOUT = {
     "flow_start": "(F, Q, 3) float32 query start points F_0, world metres",
     "flow": "(F, Q, T, 3) float32 predicted displacements F_i - F_0, i = 1..T",
     "flow_mask": "(F, Q) bool valid queries",
+    "model_digest": "(8,) uint8 fingerprint of the params that computed them (predict_flows)",
 }
 
 
