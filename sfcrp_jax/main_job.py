@@ -137,8 +137,8 @@ def _stage_predict(cfg: Config, flow_run: Path, demos: Path) -> str:
     reader = DatasetReader(demos)
     usable = [e for e in reader.episodes if len(policy_frames(reader, e))]
     if usable and all(key in reader.derived_keys(e) for e in usable):
-        _log(f"predict-flows: {key} already stored, skipping")
-        return key
+        # stored: predict_flows keeps each episode whose flows came from these params
+        _log(f"predict-flows: {key} stored, checking it came from this SFCr")
     return predict_flows(flow_run, demos, batch_size=cfg.main.predict_batch_size,
                          progress=cfg.main.progress)
 
