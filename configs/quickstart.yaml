@@ -16,7 +16,10 @@ sim:
 data:
   n_points: 1024
   n_queries: 16
-  horizon: 8
+  # flow horizon: half the paper's 32 like the policy's lengths below. At 8 (a quarter) the
+  # flow showed too little of the motion ahead: 9-11/32 seen over two seeds against 22-25/32
+  # at 16 (README, "Quickstart")
+  horizon: 16
   batch_size: 16
   heldout_robot_episodes: 0  # the test-split demos above are the held-out set
   read_threads: 1
@@ -32,7 +35,7 @@ sfcr:
   n_heads: 4
   n_layers: 2
   mlp_ratio: 2
-  horizon: 8
+  horizon: 16
 fcrp:
   n_crop_points: 128
   # the paper's cadence at half its lengths (H 48, offsets < 32, flow every 16, 8 actions):
@@ -68,5 +71,5 @@ policy_train:
     lr: 2.0e-3
     warmup_steps: 20
 eval:
-  trials: 4  # per Pick Bowl setting #0-#6: 28 closed-loop trials, four jitted calls of 8
+  trials: 8  # per Pick Bowl setting #0-#6: 56 closed-loop trials, seven jitted calls of 8
   batch_size: 8
