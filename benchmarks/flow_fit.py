@@ -61,7 +61,8 @@ def sfcr_errors(params, cfg, reader, episodes, every: int) -> np.ndarray:
 
 
 def state_table(reader, episodes, horizon: int, every: int):
-    """Per sampled frame: state (9 + 3,), gripper future (T, 3, 3) relative to now, episode, frame."""
+    """Per sampled frame: state (9 + 3,), gripper future (T, 3, 3) relative to now (m),
+    episode, frame."""
     xs, ys, eps, frames = [], [], [], []
     for e in episodes:
         ep = reader.load(e)

@@ -50,6 +50,17 @@ def _stored_digest(reader, info, key: str) -> Optional[np.ndarray]:
         return None
 
 
+def stale_episodes(reader, episodes, key: str, digest: np.ndarray) -> list:
+    """The ``episodes`` without flows under ``key`` computed by the params of ``digest``."""
+    def fresh(info) -> bool:
+        if key not in reader.derived_keys(info):
+            return False
+        stored = _stored_digest(reader, info, key)
+        return stored is not None and np.array_equal(stored, digest)
+
+    return [e for e in episodes if not fresh(e)]
+
+
 def load_flow_model(run_dir: str | Path, step: Optional[int] = None):
     """(config, evaluation params, step) of an SFCr run directory (config.yaml + checkpoints/;
     params only: ``runs.load_params``)."""
@@ -115,14 +126,11 @@ def predict_flows(flow_run: str | Path, dataset: str | Path, batch_size: int = 2
     predict = make_batched_flow_fn(params, cfg)
     digest = params_digest(params)
     rng = np.random.default_rng(cfg.data.seed)
-    stale = 0
-    for info in tqdm(episodes, desc=f"predict-flows {key}", disable=not progress):
+    # fresh ones were written by an earlier, interrupted call: resume after them
+    todo = episodes if overwrite else stale_episodes(reader, episodes, key, digest)
+    stale = sum(key in reader.derived_keys(e) for e in todo) if not overwrite else 0
+    for info in tqdm(todo, desc=f"predict-flows {key}", disable=not progress):
         have = key in reader.derived_keys(info)
-        if have and not overwrite:
-            stored = _stored_digest(reader, info, key)
-            if stored is not None and np.array_equal(stored, digest):
-                continue  # written by an earlier, interrupted call: resume after it
-            stale += 1
         arrays = episode_flows(reader, info, predict, batch_size, cfg.data.n_points, rng)
         arrays[DIGEST] = digest
         reader.write_derived(info, key, arrays, overwrite=have)

@@ -9,7 +9,8 @@ import numpy as np
 
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(_ROOT / "benchmarks"))
-_spec = importlib.util.spec_from_file_location("bench_flow_fit", _ROOT / "benchmarks" / "flow_fit.py")
+_spec = importlib.util.spec_from_file_location("bench_flow_fit",
+                                               _ROOT / "benchmarks" / "flow_fit.py")
 fit = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(fit)
 

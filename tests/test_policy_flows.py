@@ -135,8 +135,8 @@ def test_flows_of_another_run_under_the_same_id_are_recomputed_not_reused(predic
     np.testing.assert_array_equal(before[DIGEST], params_digest(params))
 
     assert predict_flows(run, store2, batch_size=4, progress=False) == "sfcr_run.step3"
-    np.testing.assert_array_equal(DatasetReader(store2).load_derived(info, "sfcr_run.step3")["flow"],
-                                  before["flow"])
+    again = DatasetReader(store2).load_derived(info, "sfcr_run.step3")
+    np.testing.assert_array_equal(again["flow"], before["flow"])
     assert "recomputed" not in capsys.readouterr().err
 
     other = tmp_path / "elsewhere" / "sfcr_run"  # same name, same step, other seed

@@ -79,7 +79,7 @@ def test_eval_overrides_may_change_deployment_only(tmp_path, capsys):
     check_overrides(trained, ok)
     for ov, named in [("fcrp.local_frame=false", "fcrp.local_frame=True"),
                       ("fcrp.max_offset=8", "fcrp.max_offset=16"),
-                      ("data.horizon=4", "data.horizon=8"),
+                      ("data.horizon=4", "data.horizon=16"),
                       ("diffusion.prediction_type=epsilon", "diffusion.prediction_type=sample"),
                       ("query.max_queries=64", "query.max_queries=32"),
                       ("sfcr.n_layers=3", "the flow run's sfcr section"),
