@@ -129,20 +129,11 @@ def _stage_demos(cfg: Config, run_dir: Path) -> Path:
 
 
 def _stage_predict(cfg: Config, flow_run: Path, demos: Path) -> str:
-    from sfcrp_jax.data.store import DatasetReader
-    from sfcrp_jax.data.samples import policy_frames
-    from sfcrp_jax.predict_flows import (flow_model_id, load_flow_model, params_digest,
-                                         predict_flows, stale_episodes)
+    """Predicted flows of the latest SFCr checkpoint; ``predict_flows`` skips the episodes whose
+    flows these params already wrote."""
+    from sfcrp_jax.predict_flows import predict_flows
 
     step = _latest_checkpoint(flow_run, cfg.flow_train.keep_checkpoints)
-    key = flow_model_id(flow_run, step)
-    reader = DatasetReader(demos)
-    usable = [e for e in reader.episodes if len(policy_frames(reader, e))]
-    if usable and all(key in reader.derived_keys(e) for e in usable):
-        params = load_flow_model(flow_run, step)[1]
-        if not stale_episodes(reader, usable, key, params_digest(params)):
-            _log(f"predict-flows: {key} already stored by this SFCr, skipping")
-            return key
     return predict_flows(flow_run, demos, batch_size=cfg.main.predict_batch_size, step=step,
                          progress=cfg.main.progress)
 

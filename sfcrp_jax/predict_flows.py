@@ -36,8 +36,8 @@ def params_digest(params) -> np.ndarray:
     Two runs in directories of the same name, at the same step, share a ``flow_model_id``; the
     digest tells their flows apart."""
     h = hashlib.sha1()
-    for leaf in jax.tree_util.tree_leaves(params):
-        h.update(np.ascontiguousarray(jax.device_get(leaf)).tobytes())
+    for leaf in jax.tree_util.tree_leaves(jax.device_get(params)):
+        h.update(np.ascontiguousarray(leaf).tobytes())
     return np.frombuffer(h.digest()[:8], np.uint8).copy()
 
 
@@ -128,6 +128,9 @@ def predict_flows(flow_run: str | Path, dataset: str | Path, batch_size: int = 2
     rng = np.random.default_rng(cfg.data.seed)
     # fresh ones were written by an earlier, interrupted call: resume after them
     todo = episodes if overwrite else stale_episodes(reader, episodes, key, digest)
+    if not todo:
+        print(f"predict-flows: {key} already stored by this SFCr, skipping", file=sys.stderr)
+        return key
     stale = sum(key in reader.derived_keys(e) for e in todo) if not overwrite else 0
     for info in tqdm(todo, desc=f"predict-flows {key}", disable=not progress):
         have = key in reader.derived_keys(info)

@@ -121,8 +121,7 @@ def test_flows_of_another_run_under_the_same_id_are_recomputed_not_reused(predic
     them (an interrupted call resumes)."""
     import shutil
 
-    from dataclasses import replace as dc_replace
-
+    from sfcrp_jax.config import replace as config_replace
     from sfcrp_jax.predict_flows import DIGEST, params_digest, predict_flows
 
     cfg, run, store = predicted
@@ -140,7 +139,7 @@ def test_flows_of_another_run_under_the_same_id_are_recomputed_not_reused(predic
     assert "recomputed" not in capsys.readouterr().err
 
     other = tmp_path / "elsewhere" / "sfcr_run"  # same name, same step, other seed
-    cfg2 = dc_replace(cfg, flow_train=dc_replace(cfg.flow_train, seed=cfg.flow_train.seed + 1))
+    cfg2 = config_replace(cfg, **{"flow_train.seed": cfg.flow_train.seed + 1})
     state, _ = build_flow_training(cfg2, sharding.make_mesh(jax.local_devices()))
     save_config(cfg2, other)
     ckpt = Checkpointer(other / "checkpoints", 1, async_save=False)
