@@ -11,6 +11,10 @@ may break the config invariants on purpose (they are measured, not refused). Pri
 
     python benchmarks/gt_flow_policy.py --settings 0,1 --train 2 --eval 3 --steps 1500 \\
         pad:: mask:fcrp.mask_past_end=true: cad16::fcrp.flow_every=16
+
+``--policy-run RUN`` evaluates an already trained policy (e.g. ``RUN_DIR/policy`` of a main job)
+instead: no training demos, the demos and the closed loop use that run's config, and each
+variant's TRAIN_OVERRIDES must be empty (``base::`` or ``cad16::fcrp.flow_every=16``).
 """
 from __future__ import annotations
 
@@ -68,14 +72,18 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--workdir", default=None)
+    p.add_argument("--policy-run", default=None, help="evaluate this trained policy run")
     a = p.parse_args(argv)
+    if a.policy_run:
+        a.train = 0
     root = Path(a.workdir or tempfile.mkdtemp(prefix="gt_flow_policy_"))
     settings = [int(s) for s in a.settings.split(",")]
     base = SMALL + ["data.heldout_robot_episodes=0", "data.batch_size=32",
                     f"policy_train.steps={a.steps}", f"policy_train.eval_every={a.steps}",
                     f"policy_train.ckpt_every={a.steps}", "policy_train.log_every=500",
                     "policy_train.eval_samples=0", "diffusion.num_inference_steps=4"]
-    cfg0 = load_config(a.preset, base)
+    cfg0 = (load_config(str(Path(a.policy_run) / "config.yaml")) if a.policy_run
+            else load_config(a.preset, base))
     gen = DemoGenerator(cfg0, "pick_bowl", "robot")
     per = a.train + a.eval
     s = np.repeat(np.asarray(settings, np.int32), per)
@@ -100,7 +108,11 @@ def main(argv=None) -> int:
         same = [r for r in runs if (r / "train.json").exists()
                 and json.loads((r / "train.json").read_text()) == train_ov]
         run = same[0] if same else root / f"run_{name}"
-        if not (run / "checkpoints").exists():
+        if a.policy_run:
+            if train_ov:
+                raise SystemExit(f"variant {name}: --policy-run takes no training overrides")
+            run = Path(a.policy_run)
+        elif not (run / "checkpoints").exists():
             assert cli_main(["train-policy", a.preset, *base, *train_ov,
                              f"data.path={stores['train']}",
                              f"policy_train.workdir={run}"]) == 0

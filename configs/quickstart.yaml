@@ -44,6 +44,10 @@ fcrp:
   n_action: 4
   max_offset: 16
   flow_every: 8
+  # departure (README "Departures"): actions measured from the flow's effector trajectory, so
+  # the policy follows a flow towards the new bowl positions #4 and #5 instead of heading for
+  # the seen ones: unseen 25/72 -> 33/72 over three seeds, #4 + #5 7/48 -> 18/48
+  action_anchor: flow
   down_dims: [64, 128]
   n_groups: 4
   point_dims: [16, 32]

@@ -172,6 +172,10 @@ class FCrPConfig:
     normalizer_range_eps: float = 1e-4  # limits normaliser: narrower ranges are not scaled
     normalizer_samples: int = 4096  # training samples the limits are fitted on (-1 = one epoch)
     flow_id: str = ""  # PF: id of the stored predicted flows (the SFCr checkpoint id)
+    # what the action xyz is measured from: "none" = the s_f gripper (the paper); "flow" = the
+    # s_f gripper moved along the flow's effector trajectory (``policy_obs.flow_anchor``), so the
+    # network learns a correction to following the flow (docs/design.md, "Flow-anchored actions")
+    action_anchor: str = "none"
     bf16: bool = False
 
 
@@ -593,7 +597,7 @@ _RANGES: dict[str, dict[str, str]] = {
         "proprio_dim": ">=1", "flow_dim": ">=1", "mask_point_cloud_p": "[0,1]",
         "fixed_offset": ">=-1", "flow_every": ">=1", "skip_window": ">=0", "flow_chunk": ">=0",
         "normalizer_range_eps": ">0", "normalizer_samples": ">=-1",
-        "crop_method": "random|fps|first"},
+        "crop_method": "random|fps|first", "action_anchor": "none|flow"},
     "DiffusionConfig": {
         "num_train_timesteps": ">=1", "beta_start": ">0", "beta_end": ">0",
         "prediction_type": "sample|epsilon", "clip_sample_range": ">0",

@@ -3,7 +3,8 @@ and one SFCr (``main.methods``), as config overrides on top of the job's config.
 
 - ``ours``:     FCrP with predicted flows (PF) and point-cloud masking (MP): the job's config.
 - ``dp3``:      the DP3 baseline: world-frame full-scene cloud, no flow, DP3's horizon 16, two
-                observation steps, actions from t-1, 8 executed, no execution mask, UNet dims
+                observation steps, actions from t-1, 8 executed, no execution mask, actions
+                not anchored on a flow (``fcrp.action_anchor``), UNet dims
                 ``main.dp3_down_dims`` (DP3's 512-1024-2048; empty = the job's).
 - ``wo_pc``:    Ours without the point-cloud input (flow + proprio only).
 - ``wo_pf_mp``: Ours trained on ground-truth flow without masking (deployed with SFCr's flow).
@@ -29,7 +30,7 @@ METHODS = {
     "dp3": Method("DP3", {"local_frame": False, "use_flow": False, "use_predicted_flow": False,
                           "mask_point_cloud_p": 0.0, "n_obs_states": 2, "use_exec_mask": False,
                           "fixed_offset": 1, "horizon": 16, "n_action": 8,
-                          "crop_method": "fps"}),
+                          "crop_method": "fps", "action_anchor": "none"}),
     "wo_pc": Method("Ours (w/o PC)", {"use_point_cloud": False, "mask_point_cloud_p": 0.0}),
     "wo_pf_mp": Method("Ours (w/o PF&MP)", {"use_predicted_flow": False,
                                             "mask_point_cloud_p": 0.0}),

@@ -32,8 +32,21 @@ def observe(batch: dict, key: jax.Array, cfg: FCrPConfig, norm, train: bool) -> 
 
 def normalized_actions(batch: dict, cfg: FCrPConfig, norm) -> jax.Array:
     """(B, H, A) demonstration actions, s_f-relative and normalised to [-1, 1]."""
-    rel = jax.vmap(lambda a, p: relative_actions(a, p, cfg))(batch["action"], batch["proprio"])
-    return nz.normalize(norm, "action", rel)
+    return nz.normalize(norm, "action", batch_relative_actions(batch, cfg))
+
+
+def batch_relative_actions(batch: dict, cfg: FCrPConfig) -> jax.Array:
+    """(B, H, A) demonstration actions of a raw batch, s_f-relative (``relative_actions``)."""
+    return jax.vmap(lambda a, p, fl, m: relative_actions(a, p, cfg, fl, m))(
+        batch["action"], batch["proprio"], *_anchor_flow(batch, cfg))
+
+
+def _anchor_flow(batch: dict, cfg: FCrPConfig) -> tuple:
+    """(flow, flow_mask) of a raw batch where actions are anchored on the flow, else Nones."""
+    if cfg.action_anchor == "none":
+        n = batch["proprio"].shape[0]
+        return jnp.zeros((n,)), jnp.zeros((n,))  # placeholders vmap can map over; unused
+    return batch["flow"], batch["flow_mask"]
 
 
 def init_params(model: FCrPNet, batch: dict, key: jax.Array, norm=None):
@@ -116,7 +129,8 @@ def make_act_fn(model: FCrPNet, dcfg: DiffusionConfig,
         obs = observe(batch, k_obs, cfg, norm, train=False)
         rel = nz.unnormalize(norm, "action", sample_actions(params, model, obs, k_sample,
                                                             schedule, dcfg, infer))
-        return jax.vmap(lambda a, p: absolute_actions(a, p, cfg))(rel, batch["proprio"])
+        return jax.vmap(lambda a, p, fl, m: absolute_actions(a, p, cfg, fl, m))(
+            rel, batch["proprio"], *_anchor_flow(batch, cfg))
 
     return act
 

@@ -114,13 +114,43 @@ def build_batch(batch: dict, key: jax.Array, cfg: FCrPConfig,
         tuple(batch[k] for k in OBS_KEYS), keys)
 
 
-def relative_actions(actions: jax.Array, proprio: jax.Array, cfg: FCrPConfig) -> jax.Array:
-    """(H, A) absolute [gripper target xyz, command...] -> xyz relative to the s_f gripper."""
+def flow_anchor(flow: jax.Array, flow_mask: jax.Array, horizon: int) -> jax.Array:
+    """(H, 3) m: where the flow says the effector will be, relative to s_f, for each of the H
+    actions from s_f. flow (Q, T, 3) raw displacements F_i - F_0 (i = 1..T), flow_mask (Q,).
+
+    The effector trajectory is the mean of the valid queries' trajectories weighted by how far
+    each one moves (its largest displacement), so still points (table, an object not yet
+    lifted) drop out and the gripper's own points, the only ones that always move, dominate.
+    Action i (the target for frame f + i + 1) takes displacement i; past the flow's horizon
+    the last one is held. Zero where no query moves."""
+    w = jnp.max(jnp.linalg.norm(flow, axis=-1), axis=-1) * flow_mask.astype(flow.dtype)
+    traj = jnp.einsum("q,qtc->tc", w, flow) / jnp.maximum(jnp.sum(w), 1e-6)
+    return traj[jnp.minimum(jnp.arange(horizon), flow.shape[1] - 1)]
+
+
+def _action_origin(proprio, flow, flow_mask, horizon: int, cfg: FCrPConfig) -> jax.Array:
+    """(H, 3) or (3,): what action xyz is measured from (``cfg.action_anchor``)."""
     ref = reference_point(proprio, cfg)
-    return actions.at[..., :3].add(-ref)
+    if cfg.action_anchor == "none":
+        return ref
+    if flow is None or flow_mask is None:
+        raise ValueError("fcrp.action_anchor='flow' needs the sample's flow and flow_mask")
+    return ref + flow_anchor(flow, flow_mask, horizon)
 
 
-def absolute_actions(actions: jax.Array, proprio: jax.Array, cfg: FCrPConfig) -> jax.Array:
+def relative_actions(actions: jax.Array, proprio: jax.Array, cfg: FCrPConfig,
+                     flow: Optional[jax.Array] = None,
+                     flow_mask: Optional[jax.Array] = None) -> jax.Array:
+    """(H, A) absolute [gripper target xyz, command...] -> xyz relative to the s_f gripper
+    (``fcrp.action_anchor="flow"``: to the flow's effector trajectory from it; flow (Q, T, 3)
+    raw displacements and flow_mask (Q,) of the sample then)."""
+    origin = _action_origin(proprio, flow, flow_mask, actions.shape[-2], cfg)
+    return actions.at[..., :3].add(-origin)
+
+
+def absolute_actions(actions: jax.Array, proprio: jax.Array, cfg: FCrPConfig,
+                     flow: Optional[jax.Array] = None,
+                     flow_mask: Optional[jax.Array] = None) -> jax.Array:
     """Inverse of ``relative_actions``: (H, A) with world gripper targets."""
-    ref = reference_point(proprio, cfg)
-    return actions.at[..., :3].add(ref)
+    origin = _action_origin(proprio, flow, flow_mask, actions.shape[-2], cfg)
+    return actions.at[..., :3].add(origin)

@@ -18,8 +18,9 @@ import numpy as np
 from sfcrp_jax import normalizer as nz
 from sfcrp_jax.config import Config, ConfigError
 from sfcrp_jax.nn.fcrp import FCrPNet
-from sfcrp_jax.policy import init_params, jitted_act_fn, make_loss_fn, observe
-from sfcrp_jax.policy_obs import relative_actions
+from sfcrp_jax.policy import (batch_relative_actions, init_params, jitted_act_fn,
+                              make_loss_fn, observe)
+from sfcrp_jax.policy_obs import flow_anchor
 from sfcrp_jax.run_checks import check_cadence
 from sfcrp_jax.runs import NORMALIZER_FILE
 from sfcrp_jax.train import sharding
@@ -44,6 +45,9 @@ def check_policy_config(cfg: Config) -> None:
                           f"{f.max_offset + f.n_action} actions from s_f")
     if f.crop_method not in ("random", "fps", "first"):
         raise ConfigError(f"fcrp.crop_method must be random|fps|first, got {f.crop_method!r}")
+    if f.action_anchor != "none" and not f.use_flow:
+        raise ConfigError(f"fcrp.action_anchor={f.action_anchor!r} needs fcrp.use_flow=true "
+                          "(actions anchored on a flow the policy does not get)")
     check_cadence(f)  # the deploy cadence re-plans only at offsets it trains on
 
 
@@ -62,8 +66,13 @@ def flow_key(cfg: Config) -> str:
 
 # ----------------------------------------------------------------------------- normaliser
 def action_proprio_limits(reader, episodes, cfg: Config, acc: nz.LimitsAccumulator) -> None:
-    """Exact limits of the s_f-relative actions and proprio over every (episode, f) window."""
+    """Exact limits of the s_f-relative actions and proprio over every (episode, f) window.
+    Actions anchored on the flow (``fcrp.action_anchor="flow"``) use the stored predicted flows
+    of every f (PF); on ground-truth flow, drawn per sample, only the batches fit them."""
     f = cfg.fcrp
+    key = flow_key(cfg)
+    anchored = f.action_anchor != "none"
+    anchor = jax.jit(jax.vmap(lambda fl, m: flow_anchor(fl, m, f.horizon)))
     for info in episodes:
         if info.action_dim == 0 or not info.has_proprio:
             continue
@@ -75,7 +84,11 @@ def action_proprio_limits(reader, episodes, cfg: Config, acc: nz.LimitsAccumulat
         win = np.minimum(frames[:, None] + np.arange(f.horizon)[None], n - 1)
         rel = action[win].copy()
         rel[..., :3] -= ref[:, None]
-        acc.update("action", rel)
+        if anchored and key:
+            flows = reader.load_derived(info, key)
+            rel[..., :3] -= np.asarray(anchor(flows["flow"], flows["flow_mask"]))
+        if key or not anchored:
+            acc.update("action", rel)
         off = np.minimum(frames[:, None] + np.arange(f.max_offset)[None], n - 1)
         acc.update("proprio", proprio[off] - ref[:, None, None])
 
@@ -91,7 +104,7 @@ def fit_normalizer(batches: Iterator, n_samples: int, cfg: Config, reader=None,
     build = jax.jit(lambda b, k: observe(b, k, cfg.fcrp, None, train=False))
     seen = 0
     key = jax.random.PRNGKey(cfg.policy_train.seed)
-    rel = jax.jit(jax.vmap(lambda a, p: relative_actions(a, p, cfg.fcrp)))
+    rel = jax.jit(lambda b: batch_relative_actions(b, cfg.fcrp))
     while seen < n_samples:
         try:
             batch = next(batches)
@@ -101,8 +114,7 @@ def fit_normalizer(batches: Iterator, n_samples: int, cfg: Config, reader=None,
         acc.update("points", obs.points, obs.points_mask)
         acc.update("proprio", obs.proprio.reshape(obs.proprio.shape[:-1] + (3, 3)))
         acc.update("flow", obs.flow, obs.flow_mask)
-        acc.update("action", np.asarray(rel(batch["action"], batch["proprio"])),
-                   batch["action_mask"])
+        acc.update("action", np.asarray(rel(batch)), batch["action_mask"])
         seen += len(batch["offset"])
     if seen == 0:
         raise ValueError("fit_normalizer: no training samples to fit the limits on")

@@ -92,6 +92,31 @@ def test_pf_loader_reads_the_predicted_flows(predicted):
         np.testing.assert_allclose(batch["flow_start"][i], d["flow_start"][f])
 
 
+def test_flow_anchored_action_limits_from_the_stored_flows_cover_every_sample(predicted):
+    from sfcrp_jax import normalizer as nz
+    from sfcrp_jax.config import replace
+    from sfcrp_jax.policy import batch_relative_actions
+    from sfcrp_jax.policy_train import action_proprio_limits
+
+    cfg, _, store = predicted
+    cfg = replace(cfg, fcrp=replace(cfg.fcrp, action_anchor="flow", use_predicted_flow=True,
+                                    flow_id="sfcr_run.step3"))
+    reader = DatasetReader(store)
+    acc = nz.LimitsAccumulator()
+    action_proprio_limits(reader, reader.episodes, cfg, acc)
+    plain = nz.LimitsAccumulator()
+    action_proprio_limits(reader, reader.episodes,
+                          replace(cfg, fcrp=replace(cfg.fcrp, action_anchor="none")), plain)
+    assert not np.allclose(acc.lo["action"][:3], plain.lo["action"][:3])  # the anchor counts
+    seen = 0
+    for batch in policy_loader(store, cfg.data, cfg.fcrp, cfg.query, flow_key="sfcr_run.step3",
+                               batch_size=4, shard=(0, 1), num_epochs=1, num_workers=0):
+        rel = np.asarray(batch_relative_actions(batch, cfg.fcrp))[batch["action_mask"]]
+        assert (rel >= acc.lo["action"] - 1e-5).all() and (rel <= acc.hi["action"] + 1e-5).all()
+        seen += len(rel)
+    assert seen > 0
+
+
 def test_load_params_restores_the_saved_params_without_an_optimizer(predicted, monkeypatch):
     """Params-only loading: the EMA params of the checkpoint (flow_train keeps EMA), read into
     the model init's shapes with no optimiser and no train step built."""

@@ -7,7 +7,7 @@ import pytest
 from sfcrp_jax import normalizer as nz
 from sfcrp_jax.config import FCrPConfig
 from sfcrp_jax.policy_obs import (absolute_actions, build_batch, build_observation,
-                                  execution_mask, relative_actions)
+                                  execution_mask, flow_anchor, relative_actions)
 
 N, Q, T, P = 400, 10, 8, 64
 
@@ -145,6 +145,41 @@ def test_actions_relative_to_the_sf_gripper_roundtrip():
     np.testing.assert_allclose(rel[:, :3], a[:, :3] - s["proprio"][0, 0], atol=1e-6)
     np.testing.assert_array_equal(rel[:, 3], a[:, 3])
     np.testing.assert_allclose(absolute_actions(rel, s["proprio"], CFG), a, atol=1e-6)
+
+
+def test_flow_anchor_is_the_motion_weighted_effector_trajectory():
+    r = np.random.default_rng(3)
+    flow = np.zeros((6, 4, 3), np.float32)
+    grip = np.cumsum(r.normal(0, 0.02, (4, 3)), 0)
+    flow[0], flow[1] = grip, 0.5 * grip  # the gripper, a point half as fast
+    flow[4] = 10 * grip  # masked out: must not count
+    mask = np.array([1, 1, 1, 1, 0, 1], bool)  # 2, 3, 5 still
+    w = np.abs(np.linalg.norm(flow, axis=-1)).max(1) * mask
+    ref = np.einsum("q,qtc->tc", w, flow) / w.sum()
+    got = np.asarray(flow_anchor(jnp.asarray(flow), jnp.asarray(mask), 7))
+    np.testing.assert_allclose(got[:4], ref, atol=1e-6)
+    np.testing.assert_allclose(got[4:], np.repeat(ref[-1:], 3, 0), atol=1e-6)  # held
+    # nothing moves: no anchor (not NaN)
+    still = flow_anchor(jnp.zeros((6, 4, 3)), jnp.asarray(mask), 7)
+    np.testing.assert_array_equal(np.asarray(still), 0.0)
+
+
+def test_flow_anchored_actions_roundtrip_and_follow_the_flow():
+    s = _sample(8)
+    cfg = FCrPConfig(n_crop_points=P, horizon=16, action_anchor="flow")
+    flow, mask = np.zeros((Q, T, 3), np.float32), np.ones(Q, bool)
+    path = np.cumsum(np.full((T, 3), 0.01, np.float32), 0)
+    flow[:3] = path  # three gripper queries moving along path, the rest still
+    a = np.zeros((16, 4), np.float32)
+    a[:, :3] = np.asarray(s["proprio"][0, 0]) + path[np.minimum(np.arange(16), T - 1)]
+    a[:, 3] = 1.0
+    rel = relative_actions(jnp.asarray(a), s["proprio"], cfg, jnp.asarray(flow), jnp.asarray(mask))
+    np.testing.assert_allclose(np.asarray(rel[:, :3]), 0.0, atol=1e-6)  # following = no residual
+    np.testing.assert_array_equal(np.asarray(rel[:, 3]), 1.0)
+    back = absolute_actions(rel + 0.01, s["proprio"], cfg, jnp.asarray(flow), jnp.asarray(mask))
+    np.testing.assert_allclose(np.asarray(back[:, :3]), a[:, :3] + 0.01, atol=1e-6)
+    with pytest.raises(ValueError, match="action_anchor"):
+        relative_actions(jnp.asarray(a), s["proprio"], cfg)
 
 
 def test_wrong_number_of_states_is_an_error():

@@ -130,6 +130,11 @@ def test_policy_config_errors_name_the_key():
         check_policy_config(load_config("policy_tiny", ["fcrp.horizon=15"]))
     with pytest.raises(ConfigError, match="max_offset"):
         check_policy_config(load_config("policy_tiny", ["fcrp.max_offset=16"]))
+    with pytest.raises(ConfigError, match="fcrp.action_anchor='flow' needs fcrp.use_flow=true"):
+        check_policy_config(load_config("policy_tiny", ["fcrp.action_anchor=flow",
+                                                        "fcrp.use_flow=false"]))
+    with pytest.raises(ConfigError, match="fcrp.action_anchor"):
+        load_config("policy_tiny", ["fcrp.action_anchor=gripper"])
 
 
 def test_agent_runs_the_trained_policy_with_sfcr_in_the_loop(trained):

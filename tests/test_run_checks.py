@@ -84,7 +84,8 @@ def test_eval_overrides_may_change_deployment_only(tmp_path, capsys):
                       ("query.max_queries=64", "query.max_queries=32"),
                       ("sfcr.n_layers=3", "the flow run's sfcr section"),
                       ("fcrp.flow_every=32", "fcrp.max_offset=16"),
-                      ("fcrp.flow_every=16", "fcrp.skip_near_grasp=true")]:
+                      ("fcrp.flow_every=16", "fcrp.skip_near_grasp=true"),
+                      ("fcrp.action_anchor=none", "fcrp.action_anchor=flow")]:
         with pytest.raises(ConfigError) as e:
             check_overrides(trained, load_config("quickstart", [ov]))
         assert ov.split("=")[0] in str(e.value) and named in str(e.value), str(e.value)
