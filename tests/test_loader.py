@@ -182,6 +182,42 @@ def test_worker_process_gives_the_same_batches(store):
     assert _same(got, ref[:2] + ref[2:4])
 
 
+_INTERRUPTED = """
+import os, signal, sys
+from sfcrp_jax.config import DataConfig
+from sfcrp_jax.data.loader import flow_loader
+
+def main():
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # even if started ignoring it
+    cfg = DataConfig(n_points=64, horizon=6, frame_stride=2, n_queries=16, batch_size=8,
+                     heldout_robot_episodes=0, num_workers=2)
+    it = iter(flow_loader(sys.argv[1], cfg, shard=(0, 1)))
+    try:
+        for n in range(10 ** 6):
+            next(it)
+            if n == 30:
+                os.killpg(0, signal.SIGINT)  # Ctrl-C / timeout -s INT: the whole group
+    except KeyboardInterrupt:
+        it.close()
+        print("interrupted")
+
+if __name__ == "__main__":
+    main()
+"""
+
+
+def test_ctrl_c_stops_training_data_cleanly(store, tmp_path):
+    """SIGINT reaches the loader's worker processes too; they leave it to the training process,
+    so none dies mid-batch with its traceback and its shared-memory buffers leaked."""
+    script = tmp_path / "interrupted.py"
+    script.write_text(_INTERRUPTED)
+    proc = subprocess.run([sys.executable, str(script), str(store.root)], capture_output=True,
+                          text=True, timeout=300, start_new_session=True)
+    assert proc.returncode == 0 and "interrupted" in proc.stdout, proc.stderr[-2000:]
+    assert "leaked shared_memory" not in proc.stderr, proc.stderr[-2000:]
+    assert "Process grain" not in proc.stderr, proc.stderr[-2000:]
+
+
 def test_sharding_splits_the_data(store):
     cfg = replace(CFG, drop_remainder=False)
     keys = []

@@ -24,6 +24,7 @@ returns ``frame_rows`` instead of the clouds (same shuffle, randomness and itera
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from typing import Optional, Sequence
 
@@ -164,8 +165,17 @@ def _pipeline(rows: np.ndarray, transform, cfg: DataConfig, *, what: str, frame_
     it = it.batch(local, drop_remainder=cfg.drop_remainder)
     if workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(
-            num_workers=workers, per_worker_buffer_size=cfg.prefetch_batches))
+            num_workers=workers, per_worker_buffer_size=cfg.prefetch_batches),
+            worker_init_fn=_worker_ignores_interrupts)
     return it
+
+
+def _worker_ignores_interrupts(worker_index: int, worker_count: int) -> None:
+    """Loader worker processes leave Ctrl-C (SIGINT, sent to the whole process group, e.g. by
+    ``timeout -s INT`` in benchmarks/main_job_gpu.sh) to the training process, which stops them
+    when it stops; killed by it mid-batch, a worker prints its traceback and leaks its
+    shared-memory buffers (the resource tracker's "leaked shared_memory objects")."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def flow_loader(store: str | os.PathLike | DatasetReader, cfg: DataConfig, *,
