@@ -8,7 +8,7 @@ settings (E,))``: a vmapped reset, then ONE ``lax.scan`` over control steps of
    proprio;
 2. act: a batched ``LoopPolicy`` over all E environments at once (the SFCrP agent of
    ``agent.make_batched_agent_step`` runs its models only on their cadence, over the whole batch);
-3. ``jax.vmap(env.step)``.
+3. ``sim.env.vmap_envs(env.step)`` (a vmap; chunked on CPU).
 
 It returns an ``Outcome`` per environment (success, first stage, the steps they were first
 reached, the policy's per-step info, optionally actions and proprio). ``run_trials`` feeds any
@@ -39,7 +39,7 @@ from sfcrp_jax.agent import AgentObs, init_state, make_batched_agent_step, make_
 from sfcrp_jax.config import Config, ConfigError, FCrPConfig
 from sfcrp_jax.sim import experts
 from sfcrp_jax.sim.tasks import get_task
-from sfcrp_jax.sim.env import ACTION_DIM
+from sfcrp_jax.sim.env import ACTION_DIM, vmap_envs
 
 
 class LoopPolicy(NamedTuple):
@@ -335,7 +335,7 @@ class ClosedLoop:
         env, policy = self.env, self.policy
         split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
         k_reset, k_init, k_loop = split[:, 0], split[:, 1], split[:, 2]
-        states = jax.vmap(env.reset)(k_reset, settings)
+        states = vmap_envs(env.reset)(k_reset, settings)
         step_keys = jax.vmap(lambda k, t: jax.random.split(jax.random.fold_in(k, t)),
                              in_axes=(0, None))  # (E, 2): observation, policy keys of step t
         # the policy's init sees the observation of step 0 (same state, same key)
@@ -354,7 +354,7 @@ class ClosedLoop:
             k = step_keys(k_loop, t)
             obs = self.observe(states, k[:, 0])
             carry, actions, info = policy.step(params, carry, obs, k[:, 1])
-            states = jax.vmap(env.step)(states, actions)
+            states = vmap_envs(env.step)(states, actions)
             s_step = jnp.where((s_step < 0) & states.success, states.t, s_step)
             f_step = jnp.where((f_step < 0) & states.lifted, states.t, f_step)
             now = jax.vmap(lambda s: task.phases(s.data, s.setting, env.ids, env.cfg, radius))(

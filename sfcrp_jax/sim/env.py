@@ -26,6 +26,25 @@ from sfcrp_jax.sim.scene import Scene, build_scene
 from sfcrp_jax.sim.tasks import get_task
 
 ACTION_DIM = 4
+# Environments stepped at once on a CPU backend. jaxlib's batched LAPACK Cholesky (MJX's Newton
+# solver factorises every environment's constraint Hessian) splits a large batch into tasks on
+# the CPU thread pool and waits for them from a thread of that pool; two such factorisations at
+# once inside a loop can occupy every thread of a small pool and wait forever (2 cores: batch
+# 128 deadlocks, 64 runs; docs/design.md, "Simulation suite"). Accelerators vmap every environment.
+CPU_ENV_CHUNK = 32
+
+
+def vmap_envs(fn: Callable) -> Callable:
+    """``jax.vmap(fn)`` over the leading (environment) axis of every argument; on a CPU backend
+    with more than ``CPU_ENV_CHUNK`` environments, ``lax.map`` over vmapped chunks of that many
+    instead (the same per-environment results, see ``CPU_ENV_CHUNK`` for why)."""
+    def batched(*args):
+        n = jax.tree.leaves(args)[0].shape[0]
+        if jax.default_backend() != "cpu" or n <= CPU_ENV_CHUNK:
+            return jax.vmap(fn)(*args)
+        return jax.lax.map(lambda a: fn(*a), args, batch_size=CPU_ENV_CHUNK)
+
+    return batched
 
 
 @struct.dataclass
@@ -188,7 +207,7 @@ class Env:
     @functools.lru_cache(maxsize=None)
     def batched_expert_start(self):
         """jit(vmap(expert_start)): (keys (B,), settings (B,)) -> (States, Plans)."""
-        return jax.jit(jax.vmap(self.expert_start))
+        return jax.jit(vmap_envs(self.expert_start))
 
     @functools.lru_cache(maxsize=None)
     def batched_plan_rollout(self, n_steps: int):
@@ -196,4 +215,4 @@ class Env:
         expert policy following the given plans. Compiled once per (n_steps, B), shared by every
         caller of this Env (gen-demos, tests, benchmarks)."""
         policy = self.expert_policy()
-        return jax.jit(jax.vmap(lambda s, p: self.rollout(policy, p, s, n_steps)))
+        return jax.jit(vmap_envs(lambda s, p: self.rollout(policy, p, s, n_steps)))
