@@ -11,21 +11,24 @@ import numpy as np
 from sfcrp_jax.sim.env import CPU_ENV_CHUNK, vmap_envs
 
 
-def _step(x, k):
+def _step(x, k, empty):
     m = x @ x.T + 3.0 * jnp.eye(x.shape[0])
-    return jnp.linalg.cholesky(m) * k, jnp.sum(x) + k
+    return jnp.linalg.cholesky(m) * k, jnp.sum(x) + k, empty  # a zero-size leaf, as in MJX data
 
 
 def test_chunks_give_the_vmapped_results():
     n = 2 * CPU_ENV_CHUNK + 7  # not a multiple of the chunk
     x = jax.random.normal(jax.random.PRNGKey(0), (n, 5, 5))
     k = jnp.arange(n, dtype=jnp.float32)
-    got = jax.jit(vmap_envs(_step))(x, k)
-    ref = jax.jit(jax.vmap(_step))(x, k)
+    e = jnp.zeros((n, 0))
+    got = jax.jit(vmap_envs(_step))(x, k, e)
+    ref = jax.jit(jax.vmap(_step))(x, k, e)
     for g, r in zip(got, ref):
+        assert g.shape == r.shape
         np.testing.assert_allclose(np.asarray(g), np.asarray(r), rtol=1e-6, atol=1e-6)
-    assert "scan" in str(jax.make_jaxpr(vmap_envs(_step))(x, k))  # chunked on this CPU
-    small = jax.make_jaxpr(vmap_envs(_step))(x[:CPU_ENV_CHUNK], k[:CPU_ENV_CHUNK])
+    assert "scan" in str(jax.make_jaxpr(vmap_envs(_step))(x, k, e))  # chunked on this CPU
+    c = CPU_ENV_CHUNK
+    small = jax.make_jaxpr(vmap_envs(_step))(x[:c], k[:c], e[:c])
     assert "scan" not in str(small)  # one vmap up to a chunk
 
 

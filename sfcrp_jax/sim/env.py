@@ -40,9 +40,15 @@ def vmap_envs(fn: Callable) -> Callable:
     instead (the same per-environment results, see ``CPU_ENV_CHUNK`` for why)."""
     def batched(*args):
         n = jax.tree.leaves(args)[0].shape[0]
-        if jax.default_backend() != "cpu" or n <= CPU_ENV_CHUNK:
+        c = CPU_ENV_CHUNK
+        if jax.default_backend() != "cpu" or n <= c:
             return jax.vmap(fn)(*args)
-        return jax.lax.map(lambda a: fn(*a), args, batch_size=CPU_ENV_CHUNK)
+        k = -(-n // c)  # chunks; the last one padded by repeating environment 0
+        pad = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], k * c - n, axis=0)])  # noqa
+        # explicit shapes: some state leaves have a zero-size axis, which a -1 cannot infer
+        chunks = jax.tree.map(lambda x: pad(x).reshape((k, c) + x.shape[1:]), args)
+        out = jax.lax.map(lambda a: jax.vmap(fn)(*a), chunks)
+        return jax.tree.map(lambda y: y.reshape((k * c,) + y.shape[2:])[:n], out)
 
     return batched
 
