@@ -27,6 +27,7 @@ from typing import Callable, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
+from sfcrp_jax.batching import chunked_vmap
 from sfcrp_jax.config import Config, FCrPConfig, InferConfig
 from sfcrp_jax.run_checks import check_cadence, replan_offset_max
 
@@ -109,10 +110,8 @@ def _only_where_needed(pred: jax.Array, fn: Callable, states):
 
 def _batched(fn: Callable, chunk: int, *xs):
     """``jax.vmap(fn)(*xs)``, or with ``chunk`` > 0 ``lax.map`` over chunks of that many
-    environments (the last chunk may be smaller)."""
-    if chunk <= 0:
-        return jax.vmap(fn)(*xs)
-    return jax.lax.map(lambda a: fn(*a), xs, batch_size=chunk)
+    environments (the last chunk may be smaller; ``batching.chunked_vmap``)."""
+    return chunked_vmap(fn, chunk)(*xs)
 
 
 def make_batched_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -> Callable:

@@ -20,6 +20,7 @@ import numpy as np
 from flax import struct
 from sfcrp_jax.sim.mjx_quiet import mjx
 
+from sfcrp_jax.batching import chunked_vmap
 from sfcrp_jax.config import SimConfig
 from sfcrp_jax.sim import embodiments, experts
 from sfcrp_jax.sim.scene import Scene, build_scene
@@ -36,21 +37,9 @@ CPU_ENV_CHUNK = 32
 
 def vmap_envs(fn: Callable) -> Callable:
     """``jax.vmap(fn)`` over the leading (environment) axis of every argument; on a CPU backend
-    with more than ``CPU_ENV_CHUNK`` environments, ``lax.map`` over vmapped chunks of that many
-    instead (the same per-environment results, see ``CPU_ENV_CHUNK`` for why)."""
-    def batched(*args):
-        n = jax.tree.leaves(args)[0].shape[0]
-        c = CPU_ENV_CHUNK
-        if jax.default_backend() != "cpu" or n <= c:
-            return jax.vmap(fn)(*args)
-        k = -(-n // c)  # chunks; the last one padded by repeating environment 0
-        pad = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], k * c - n, axis=0)])  # noqa
-        # explicit shapes: some state leaves have a zero-size axis, which a -1 cannot infer
-        chunks = jax.tree.map(lambda x: pad(x).reshape((k, c) + x.shape[1:]), args)
-        out = jax.lax.map(lambda a: jax.vmap(fn)(*a), chunks)
-        return jax.tree.map(lambda y: y.reshape((k * c,) + y.shape[2:])[:n], out)
-
-    return batched
+    with more than ``CPU_ENV_CHUNK`` environments, in chunks of that many
+    (``batching.chunked_vmap``: the same per-environment results; ``CPU_ENV_CHUNK`` says why)."""
+    return chunked_vmap(fn, CPU_ENV_CHUNK if jax.default_backend() == "cpu" else 0)
 
 
 @struct.dataclass
