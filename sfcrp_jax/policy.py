@@ -37,16 +37,16 @@ def normalized_actions(batch: dict, cfg: FCrPConfig, norm) -> jax.Array:
 
 def batch_relative_actions(batch: dict, cfg: FCrPConfig) -> jax.Array:
     """(B, H, A) demonstration actions of a raw batch, s_f-relative (``relative_actions``)."""
-    return jax.vmap(lambda a, p, fl, m: relative_actions(a, p, cfg, fl, m))(
-        batch["action"], batch["proprio"], *_anchor_flow(batch, cfg))
+    return _per_sample(relative_actions, batch["action"], batch, cfg)
 
 
-def _anchor_flow(batch: dict, cfg: FCrPConfig) -> tuple:
-    """(flow, flow_mask) of a raw batch where actions are anchored on the flow, else Nones."""
+def _per_sample(convert: Callable, actions: jax.Array, batch: dict, cfg: FCrPConfig):
+    """``convert`` (``relative_actions`` / ``absolute_actions``) vmapped over the batch, with
+    each sample's flow where actions are anchored on it."""
     if cfg.action_anchor == "none":
-        n = batch["proprio"].shape[0]
-        return jnp.zeros((n,)), jnp.zeros((n,))  # placeholders vmap can map over; unused
-    return batch["flow"], batch["flow_mask"]
+        return jax.vmap(lambda a, p: convert(a, p, cfg))(actions, batch["proprio"])
+    return jax.vmap(lambda a, p, fl, m: convert(a, p, cfg, fl, m))(
+        actions, batch["proprio"], batch["flow"], batch["flow_mask"])
 
 
 def init_params(model: FCrPNet, batch: dict, key: jax.Array, norm=None):
@@ -129,8 +129,7 @@ def make_act_fn(model: FCrPNet, dcfg: DiffusionConfig,
         obs = observe(batch, k_obs, cfg, norm, train=False)
         rel = nz.unnormalize(norm, "action", sample_actions(params, model, obs, k_sample,
                                                             schedule, dcfg, infer))
-        return jax.vmap(lambda a, p, fl, m: absolute_actions(a, p, cfg, fl, m))(
-            rel, batch["proprio"], *_anchor_flow(batch, cfg))
+        return _per_sample(absolute_actions, rel, batch, cfg)
 
     return act
 
