@@ -30,3 +30,8 @@ main:
 sfcr:
   loss: l2
   offset_scale: 0.1
+# Departure (README "Departures"): actions measured from the flow's effector trajectory, so the
+# policy follows a flow towards the new bowl positions #4 and #5 instead of heading for the seen
+# ones. Pick Bowl at paper scale (H100, eval seed 0): #4 0/20 -> 8/20, #5 4/20 -> 16/20.
+fcrp:
+  action_anchor: flow
