@@ -3,8 +3,10 @@
 #   bash benchmarks/main_job_gpu.sh PRESET [key=value ...]
 # Installs the carried wheels (fill .whl/ here first: bash benchmarks/gpu_wheels.sh), then
 # runs the main job in RUN_DIR (default /tmp/sfcrp_main: outside the carried folders, which every
-# call replaces) for at most LIMIT seconds (default 560: a call may run 600). Stopped there, it
-# continues where it stopped when the same command is sent again while the machine is warm. The
+# call replaces) for at most LIMIT seconds (default 540; a call may run 600: the wheels take ~15 s
+# and a job that outlives the SIGINT by 25 s is killed). Stopped there, it continues where it
+# stopped (a training stage at its last step: sfcrp_jax/train/stop.py) when the same command is
+# sent again while the machine is warm. The
 # log (each line stamped with the wall clock), summary.json, stage_seconds.json, report.md (with
 # its figure and table2_<card>.json) and every stage's metrics.jsonl come back under $OUT.
 # EXTRA="cmd ..." runs after the job, in the same call.
@@ -15,8 +17,8 @@ RUN_DIR=${RUN_DIR:-/tmp/sfcrp_main}
 OUT=${OUT:-/tmp/sfcrp_out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee -a "$OUT/main.log"
 stamp() { while IFS= read -r l; do printf '%(%H:%M:%S)T %s\n' -1 "$l"; done; }
-# SIGINT, not SIGTERM: the stage timer and the training loop's checkpointing see the interrupt
-timeout -s INT "${LIMIT:-560}" python3 -m sfcrp_jax.cli main "$@" main.progress=false \
+# SIGINT, not SIGTERM: the stage timer sees it and a training stage checkpoints its last step
+timeout -s INT -k 25 "${LIMIT:-540}" python3 -m sfcrp_jax.cli main "$@" main.progress=false \
   flow_train.progress=false policy_train.progress=false --workdir "$RUN_DIR" \
   > "$OUT/summary_stdout.json" 2> >(stamp >> "$OUT/main.log")
 rc=$?

@@ -1,5 +1,8 @@
 """Generic training machinery (the FCrP policy reuses it): exact resume, NaN guard, checkpoints,
 metrics. A small noisy regression stands in for the model so that only the machinery is timed."""
+import os
+import signal
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,6 +17,7 @@ from sfcrp_jax.train.metrics import read_metrics
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
 from sfcrp_jax.train.sharding import jit_step, make_mesh, replicate, shard_batch
 from sfcrp_jax.train.state import create_train_state, make_train_step
+from sfcrp_jax.train.stop import deferred_sigint
 
 TRAIN = TrainConfig(steps=6, log_every=1, ckpt_every=3, eval_every=1000, keep_checkpoints=5,
                     progress=False, ema=True, optim=OptimConfig(lr=1e-2, warmup_steps=2))
@@ -44,6 +48,16 @@ class StopAfter:
 
     def set_state(self, s):
         self.it.set_state(s)
+
+
+class SignalAt(StopAfter):
+    """Sends this process a SIGINT (Ctrl-C) while drawing batch ``n`` (1-based)."""
+
+    def __next__(self):
+        self.n -= 1
+        if self.n == 0:
+            os.kill(os.getpid(), signal.SIGINT)
+        return next(self.it)
 
 
 class PoisonAt(StopAfter):
@@ -100,6 +114,57 @@ def test_interrupted_and_resumed_run_matches_straight_run(setup, tmp_path):
     assert all(np.isfinite(r["loss"]) and r["steps_per_s"] > 0 for r in recs)
     with pytest.raises(FileExistsError, match="--resume"):
         run(setup, tmp_path / "b", grain_batches(samples, 4, seed=3))
+
+
+@pytest.mark.parametrize("where", ["next", "step", "eval"])
+def test_ctrl_c_checkpoints_the_step_it_lands_in_and_resumes_exactly(setup, tmp_path, where):
+    """A SIGINT while drawing batch 4, inside step 4's jitted call (whose input state is donated,
+    so a KeyboardInterrupt there would leave nothing to save) or in step 4's evaluation: the run
+    stops after a whole step with its checkpoint (5 for the evaluation: the step after it) and
+    the resumed run equals the straight one."""
+    samples, mesh, state, step = setup
+    cfg = TrainConfig(**{**TRAIN.__dict__, "eval_every": 2})
+    straight = run_training(cfg=cfg, workdir=tmp_path / "a", state=state, step_fn=step,
+                            batches=grain_batches(samples, 4, seed=3), mesh=mesh,
+                            eval_fn=lambda st, s: {"m": float(s)})
+    calls = [0]
+
+    def step_fn(st, b):
+        calls[0] += 1
+        if where == "step" and calls[0] == 4:
+            os.kill(os.getpid(), signal.SIGINT)
+        return step(st, b)
+
+    def eval_fn(st, s):
+        if where == "eval" and s == 4:
+            os.kill(os.getpid(), signal.SIGINT)
+        return {"m": float(s)}
+
+    batches = grain_batches(samples, 4, seed=3)
+    kw = dict(cfg=cfg, workdir=tmp_path / "b", state=state, mesh=mesh, eval_fn=eval_fn)
+    with pytest.raises(KeyboardInterrupt):
+        run_training(step_fn=step_fn, batches=SignalAt(batches, 4) if where == "next"
+                     else batches, **kw)
+    stopped = 5 if where == "eval" else 4
+    assert Checkpointer(tmp_path / "b" / "checkpoints", 5).all_steps() == [3, stopped]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    resumed = run_training(step_fn=step, batches=grain_batches(samples, 4, seed=3), resume=True,
+                           **kw)
+    for a, b in zip(leaves(straight), leaves(resumed)):  # params, EMA, Adam state, PRNG
+        np.testing.assert_array_equal(a, b)
+    recs = read_metrics(tmp_path / "b")
+    assert [r["step"] for r in recs if r["split"] == "train"] == [1, 2, 3, 4, 5, 6]
+    assert [r["step"] for r in recs if r["split"] == "eval"] == [2, 4, 6]
+
+
+def test_second_ctrl_c_interrupts_at_once():
+    with deferred_sigint() as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.requested
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            signal.sigtimedwait([], 0.1)  # a bytecode boundary for the handler to run at
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(setup, tmp_path):

@@ -6,6 +6,7 @@ resume, periodic metrics, evaluation, checkpoints, the non-finite guard and a pr
 """
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
@@ -21,6 +22,7 @@ from sfcrp_jax.train.metrics import MetricsWriter, mean_metrics, to_scalars
 from sfcrp_jax.train.run_dir import check_run_dir
 from sfcrp_jax.train.sharding import replicate, shard_batch
 from sfcrp_jax.train.state import TrainState
+from sfcrp_jax.train.stop import deferred_sigint
 
 EvalFn = Callable[[TrainState, int], dict]
 
@@ -104,25 +106,29 @@ def run_training(*, cfg: TrainConfig, workdir: str | Path, state: TrainState, st
         bar.set_postfix(loss=f"{means['loss']:.4g}", steps_s=f"{means['steps_per_s']:.2f}")
         pending, pending_from, t_log = [], step, now
 
-    try:
-        for step in range(start + 1, cfg.steps + 1):
-            state, metrics = step_fn(state, shard_batch(next(batches), mesh))
-            pending.append(metrics)
-            bar.update(1)
-            last = step == cfg.steps
-            if step % cfg.log_every == 0 or last:
-                flush(step)
-            save = step % cfg.ckpt_every == 0 or last
-            if save:
-                flush(step)  # never checkpoint past an unchecked step
-            # evaluate before checkpointing: a kill after the checkpoint then cannot lose the
-            # evaluation of its step (a resume redoes everything after the checkpoint)
-            if eval_fn is not None and (step % cfg.eval_every == 0 or last):
-                writer.write(step, to_scalars(eval_fn(state, step)), "eval")
-            if save:
-                ckpt.save(step, state, batches.get_state())
-        return state
-    finally:
-        bar.close()
-        writer.close()
-        ckpt.close()
+    with deferred_sigint() as stop:
+        try:
+            for step in range(start + 1, cfg.steps + 1):
+                state, metrics = step_fn(state, shard_batch(next(batches), mesh))
+                pending.append(metrics)
+                bar.update(1)
+                stopping = stop.requested  # read once: a later signal waits for the next step
+                last = step == cfg.steps
+                save = step % cfg.ckpt_every == 0 or last or stopping
+                if step % cfg.log_every == 0 or save:
+                    flush(step)  # never checkpoint past an unchecked step
+                # evaluate before checkpointing: a kill after the checkpoint then cannot lose
+                # the evaluation of its step (a resume redoes everything after the checkpoint)
+                if eval_fn is not None and (step % cfg.eval_every == 0 or last):
+                    writer.write(step, to_scalars(eval_fn(state, step)), "eval")
+                if save:
+                    ckpt.save(step, state, batches.get_state())
+                if stopping:  # Ctrl-C: the next run resumes at this step
+                    print(f"{desc}: stopped at step {step}, checkpoint saved in "
+                          f"{ckpt.directory}", file=sys.stderr, flush=True)
+                    raise KeyboardInterrupt
+            return state
+        finally:
+            bar.close()
+            writer.close()
+            ckpt.close()
