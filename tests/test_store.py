@@ -246,3 +246,28 @@ def test_kill_mid_episode_leaves_complete_episodes(tmp_path, point):
         assert not (path / "episodes" / "ep_000002").exists()
         assert w.append(synthetic_episode(np.random.default_rng(3), 5, 16, 8)) == "ep_000002"
     assert json.loads((path / "index.json").read_text())["episodes"][2]["n_frames"] == 5
+
+
+@pytest.mark.parametrize("shape, frame_axis, per, dtype", [
+    ((7, 50, 7), 0, 1, np.float32),     # clouds: one frame per chunk
+    ((30, 13, 3), 1, 4, np.float32),    # tracks: frame blocks, the last one partial
+    ((30, 13), 1, 4, bool),             # track visibility (no shuffle)
+    ((5,), 0, 5, np.int32), ((3, 3), 0, 3, np.float64), ((0, 3), 0, 1, np.float32)])
+def test_chunks_written_directly_read_back_through_zarr(tmp_path, shape, frame_axis, per, dtype):
+    """The store writes chunk files itself (chunks.write_array): zarr must read them as its own,
+    the last partial block included, and a store zarr writes itself gives the same arrays."""
+    from sfcrp_jax.data.chunks import ChunkedArray, write_array
+
+    rng = np.random.default_rng(0)
+    data = (rng.normal(size=shape) > 0 if dtype is bool else
+            (rng.normal(size=shape) * 100).astype(dtype))
+    group = zarr.open_group(str(tmp_path / "g"), mode="w")
+    write_array(group, "a", data, frame_axis, per, cname="zstd", clevel=3)
+    np.testing.assert_array_equal(zarr.open_array(str(tmp_path / "g" / "a"), mode="r")[...], data)
+    if data.size:
+        arr = ChunkedArray(tmp_path / "g" / "a", frame_axis)
+        assert arr._layout is not None  # the direct read path, not zarr's
+        np.testing.assert_array_equal(arr.window(), data)
+    mem = zarr.open_group(zarr.storage.MemoryStore(), mode="w")  # not local: zarr writes
+    write_array(mem, "a", data, frame_axis, per, cname="zstd", clevel=3)
+    np.testing.assert_array_equal(mem["a"][...], data)

@@ -10,6 +10,9 @@ magnitude more than decoding the chunk itself, and the loaders read several fram
 sample. ``ChunkedArray`` therefore reads chunks of arrays whose metadata match exactly the layout
 written here straight from the chunk files laid out by the zarr v3 spec (default chunk key
 encoding ``c/i/j/k``, ``bytes`` + ``blosc`` codecs); any other layout falls back to zarr.
+``write_array`` mirrors it: zarr writes an array's metadata and the store its chunk files
+(a paper-size demonstration through zarr's generic write takes 1.3-1.5x as long;
+``benchmarks/store_write.py``).
 """
 from __future__ import annotations
 
@@ -35,7 +38,12 @@ class ChunkError(RuntimeError):
 def write_array(group: zarr.Group, name: str, data: np.ndarray, frame_axis: int,
                 frames_per_chunk: int, cname: str, clevel: int) -> None:
     """Write ``data`` (>= 1-d) as ``group[name]``, ``frames_per_chunk`` along ``frame_axis``,
-    whole along the other axes, Blosc(``cname``, ``clevel``) with bit-shuffle."""
+    whole along the other axes, Blosc(``cname``, ``clevel``) with bit-shuffle.
+
+    zarr writes the array's metadata; the chunks of a local array whose dtype ``ChunkedArray``
+    reads directly are encoded and written here, the mirror of that read path (zarr's generic
+    write adds ~0.12-0.15 s per paper-size episode to the ~0.3 s its chunks take); zarr reads
+    them back like its own (tests/test_store.py)."""
     data = np.ascontiguousarray(data)
     chunks = list(data.shape)
     chunks[frame_axis] = min(frames_per_chunk, data.shape[frame_axis])
@@ -45,8 +53,36 @@ def write_array(group: zarr.Group, name: str, data: np.ndarray, frame_axis: int,
         name, shape=data.shape, chunks=chunks, dtype=data.dtype, compressors=BloscCodec(cname=cname, clevel=clevel, shuffle=shuffle),
         fill_value=0, config={"write_empty_chunks": True},
     )
-    if data.size:
+    if not data.size:
+        return
+    root = _local_path(arr)
+    if root is None or data.dtype.name not in _DTYPES:
         arr[...] = data
+        return
+    codec = numcodecs.Blosc(cname=cname, clevel=clevel, shuffle=numcodecs.Blosc.BITSHUFFLE
+                            if data.dtype.itemsize > 1 else numcodecs.Blosc.NOSHUFFLE)
+    per = chunks[frame_axis]
+    n = data.shape[frame_axis]
+    key = ["0"] * data.ndim
+    for c in range(-(-n // per)):
+        block = np.take(data, np.arange(c * per, min(n, (c + 1) * per)), axis=frame_axis)
+        if block.shape[frame_axis] < per:  # the last chunk is full size, padded with the fill
+            pad = [(0, 0)] * data.ndim
+            pad[frame_axis] = (0, per - block.shape[frame_axis])
+            block = np.pad(block, pad)
+        key[frame_axis] = str(c)
+        file = root.joinpath("c", *key)
+        file.parent.mkdir(parents=True, exist_ok=True)
+        file.write_bytes(codec.encode(np.ascontiguousarray(block)))
+
+
+def _local_path(arr: zarr.Array) -> Optional[Path]:
+    """The directory of ``arr`` when it lives in a local (file system) store, else None."""
+    store = arr.store
+    root = getattr(store, "root", None)
+    if not isinstance(store, zarr.storage.LocalStore) or root is None:
+        return None
+    return Path(root) / arr.path if arr.path else Path(root)
 
 
 @dataclass(frozen=True)
