@@ -2,10 +2,13 @@
 kept demonstration after observing it), with the store's own chunk writer and with zarr's
 generic write (``--paths direct zarr``). A CPU benchmark: run it on the host that writes.
 
-Episodes are random data of the paper's sizes by default (T frames, N points of 7 channels, M
-tracks); the timing excludes the first append (imports, the store's creation).
+Episodes are ``data.synthetic.synthetic_episode`` of the paper's sizes by default (T frames, N
+points of 7 channels, M tracks); the timing excludes the first append (imports, the store's
+creation). ``--store`` appends the first ``--episodes`` episodes of a real store instead (e.g. a
+main job's ``RUN_DIR/demos``).
 
     python benchmarks/store_write.py                     # T=100, N=4096, M=1024, 6 episodes
+    python benchmarks/store_write.py --store RUN_DIR/demos
     python benchmarks/store_write.py --paths direct zarr --episodes 10
 """
 from __future__ import annotations
@@ -20,20 +23,8 @@ from unittest import mock
 import numpy as np
 
 from sfcrp_jax.data import chunks
-from sfcrp_jax.data.store import DatasetWriter, Episode
-
-
-def episode(rng: np.random.Generator, t: int, n: int, m: int) -> Episode:
-    points = np.concatenate([rng.normal(0, 0.1, (t, n, 3)),
-                             rng.integers(0, 2, (t, n, 4))], -1).astype(np.float32)
-    return Episode(points=points, points_mask=np.ones((t, n), bool),
-                   tracks=rng.normal(0, 0.1, (m, t, 3)).astype(np.float32),
-                   track_visible=rng.random((m, t)) > 0.1,
-                   track_query_frame=np.zeros(m, np.int32), embodiment="robot", task_id=0,
-                   task_name="pick_bowl", setting=0, intrinsics=np.eye(3), extrinsics=np.eye(4),
-                   fps=10.0, proprio=rng.normal(0, 0.1, (t, 3, 3)).astype(np.float32),
-                   action=rng.normal(0, 0.1, (t, 4)).astype(np.float32), success=True,
-                   extras={"first_stage": np.zeros(t, bool)})
+from sfcrp_jax.data.store import DatasetReader, DatasetWriter, Episode
+from sfcrp_jax.data.synthetic import synthetic_episode
 
 
 def time_appends(path: str, episodes: list[Episode]) -> float:
@@ -51,10 +42,16 @@ def main() -> None:
     p.add_argument("--points", type=int, default=4096)
     p.add_argument("--tracks", type=int, default=1024)
     p.add_argument("--episodes", type=int, default=6)
+    p.add_argument("--store", default=None, help="append this store's episodes")
     p.add_argument("--paths", nargs="+", default=["direct", "zarr"], choices=["direct", "zarr"])
     a = p.parse_args()
-    rng = np.random.default_rng(0)
-    eps = [episode(rng, a.frames, a.points, a.tracks) for _ in range(a.episodes)]
+    if a.store:
+        reader = DatasetReader(a.store)
+        eps = [reader.load(e) for e in reader.episodes[:a.episodes]]
+    else:
+        rng = np.random.default_rng(0)
+        eps = [synthetic_episode(rng, n_frames=a.frames, n_points=a.points, n_tracks=a.tracks)
+               for _ in range(a.episodes)]
     for path in a.paths:
         tmp = tempfile.mkdtemp()
         try:
@@ -65,8 +62,10 @@ def main() -> None:
                 s = time_appends(f"{tmp}/store", eps)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
-        print(json.dumps({"bench": "store_write", "path": path, "frames": a.frames,
-                          "points": a.points, "tracks": a.tracks,
+        ep = eps[0]
+        print(json.dumps({"bench": "store_write", "path": path, "store": a.store or "synthetic",
+                          "frames": ep.points.shape[0], "points": ep.points.shape[1],
+                          "tracks": ep.tracks.shape[0],
                           "s_per_episode": round(s, 4)}), flush=True)
 
 

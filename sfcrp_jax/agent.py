@@ -108,12 +108,6 @@ def _only_where_needed(pred: jax.Array, fn: Callable, states):
     return jax.lax.cond(jnp.any(pred), lambda s: _where_env(pred, fn(s), s), lambda s: s, states)
 
 
-def _batched(fn: Callable, chunk: int, *xs):
-    """``jax.vmap(fn)(*xs)``, or with ``chunk`` > 0 ``lax.map`` over chunks of that many
-    environments (the last chunk may be smaller; ``batching.chunked_vmap``)."""
-    return chunked_vmap(fn, chunk)(*xs)
-
-
 def make_batched_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -> Callable:
     """Pure ``step(states, obs, keys) -> (states, actions (E, A), info)`` for E environments
     (every leaf with a leading axis E; keys (E,)). The flow model and the policy run, batched
@@ -152,8 +146,8 @@ def make_batched_agent_step(flow_fn: FlowFn, plan_fn: PlanFn, cfg: FCrPConfig) -
         prev = _where_env(states.t == 0, obs, states.prev)
         if use_flow:
             predict, skipped = jax.vmap(lambda s: flow_due(s, cfg))(states)
-            states = _only_where_needed(predict, lambda s: _batched(
-                new_flow, cfg.flow_chunk, s, obs, k_flow), states)
+            states = _only_where_needed(predict, lambda s: chunked_vmap(
+                new_flow, cfg.flow_chunk)(s, obs, k_flow), states)
         else:
             predict = skipped = jnp.zeros(states.t.shape, bool)
             states = jax.vmap(no_flow_state)(states, prev, obs)

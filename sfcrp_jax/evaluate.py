@@ -203,11 +203,11 @@ def demo_tables(reader, config: Config) -> dict:
     eps = [e for e in reader.episodes if e.embodiment == "robot"]
     n = max(e.n_frames for e in eps)
     flows, actions = [], []
+    # any t training draws for f carries f's flow; the DP3 baseline draws only f + fixed_offset
+    fixed = config.fcrp.fixed_offset >= 0
     for info in eps:
-        # any t training draws for f carries f's flow; the DP3 baseline's is f + fixed_offset
-        t = (lambda f: None) if config.fcrp.fixed_offset >= 0 else (lambda f: max(f, 1))
         rows = [policy_sample(reader, info, f, np.random.default_rng(f), config.data,
-                              config.fcrp, config.query, t=t(f))
+                              config.fcrp, config.query, t=None if fixed else max(f, 1))
                 for f in range(info.n_frames)]
         rows += rows[-1:] * (n - len(rows))
         flows.append({k: np.stack([r[k] for r in rows]) for k in ("flow_start", "flow",

@@ -11,8 +11,7 @@ sample. ``ChunkedArray`` therefore reads chunks of arrays whose metadata match e
 written here straight from the chunk files laid out by the zarr v3 spec (default chunk key
 encoding ``c/i/j/k``, ``bytes`` + ``blosc`` codecs); any other layout falls back to zarr.
 ``write_array`` mirrors it: zarr writes an array's metadata and the store its chunk files
-(a paper-size demonstration through zarr's generic write takes 1.3-1.5x as long;
-``benchmarks/store_write.py``).
+(a demonstration through zarr's generic write takes ~2x as long; ``benchmarks/store_write.py``).
 """
 from __future__ import annotations
 
@@ -42,8 +41,8 @@ def write_array(group: zarr.Group, name: str, data: np.ndarray, frame_axis: int,
 
     zarr writes the array's metadata; the chunks of a local array whose dtype ``ChunkedArray``
     reads directly are encoded and written here, the mirror of that read path (zarr's generic
-    write adds ~0.12-0.15 s per paper-size episode to the ~0.3 s its chunks take); zarr reads
-    them back like its own (tests/test_store.py)."""
+    write takes ~2x as long per episode; ``benchmarks/store_write.py``); zarr reads them back
+    like its own (tests/test_store.py)."""
     data = np.ascontiguousarray(data)
     chunks = list(data.shape)
     chunks[frame_axis] = min(frames_per_chunk, data.shape[frame_axis])
@@ -60,7 +59,7 @@ def write_array(group: zarr.Group, name: str, data: np.ndarray, frame_axis: int,
         arr[...] = data
         return
     codec = numcodecs.Blosc(cname=cname, clevel=clevel, shuffle=numcodecs.Blosc.BITSHUFFLE
-                            if data.dtype.itemsize > 1 else numcodecs.Blosc.NOSHUFFLE)
+                            if shuffle == "bitshuffle" else numcodecs.Blosc.NOSHUFFLE)
     per = chunks[frame_axis]
     n = data.shape[frame_axis]
     key = ["0"] * data.ndim
