@@ -5,6 +5,7 @@ _base_: reproduce
 name: reproduce_pick_bowl
 main:
   workdir: runs/reproduce_pick_bowl
+  per_task: false  # one task: the run is not nested in RUN_DIR/pick_bowl/
 sim:
   demo_jobs:
     - pick_bowl:robot:robot:10

@@ -22,19 +22,24 @@ def job_task(entry: str) -> str:
 
 def task_configs(cfg: Config) -> list[tuple[str, Config]]:
     """(task, config of that task's own main job) per task of ``sim.demo_jobs``, in their
-    order: the task's demo jobs only, ``data.tasks`` and ``eval.tasks`` = (task,).
+    order (only those of ``data.tasks`` when it names some): the task's demo jobs only,
+    ``data.tasks`` and ``eval.tasks`` = (task,).
 
-    ConfigError naming the key when the split is not defined: no ``sim.demo_jobs``, or
-    ``data.tasks`` / ``eval.tasks`` already restricting the tasks (a per-task run trains and
-    evaluates each task of its demo jobs)."""
+    ConfigError naming the key when the split is not defined: no ``sim.demo_jobs``, a
+    ``data.tasks`` entry with no demo job, or ``eval.tasks`` other than the run's tasks (each
+    task's job evaluates that task)."""
     if not cfg.sim.demo_jobs:
         raise ConfigError("main.per_task=true needs sim.demo_jobs (the tasks to split)")
-    for key, value in (("data.tasks", cfg.data.tasks), ("eval.tasks", cfg.eval.tasks)):
-        if value:
-            raise ConfigError(f"main.per_task=true with {key}={list(value)}: a per-task run "
-                              "trains and evaluates every task of sim.demo_jobs; leave "
-                              f"{key} empty")
     tasks = list(dict.fromkeys(job_task(j) for j in cfg.sim.demo_jobs))
+    if cfg.data.tasks:
+        missing = [t for t in cfg.data.tasks if t not in tasks]
+        if missing:
+            raise ConfigError(f"main.per_task=true with data.tasks={list(cfg.data.tasks)}: "
+                              f"{missing} has no job in sim.demo_jobs")
+        tasks = [t for t in tasks if t in cfg.data.tasks]
+    if cfg.eval.tasks and set(cfg.eval.tasks) != set(tasks):
+        raise ConfigError(f"main.per_task=true with eval.tasks={list(cfg.eval.tasks)}: each "
+                          f"task's job evaluates its own task ({tasks}); leave eval.tasks empty")
     out = []
     for task in tasks:
         jobs = tuple(j for j in cfg.sim.demo_jobs if job_task(j) == task)

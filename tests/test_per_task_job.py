@@ -8,7 +8,8 @@ from sfcrp_jax.per_task_job import merge_flow_records, merge_tables, task_config
 
 
 def test_reproduce_splits_into_one_job_per_task():
-    cfg = load_config("reproduce", ["main.per_task=true"])
+    cfg = load_config("reproduce")
+    assert cfg.main.per_task  # the preset's layout
     subs = task_configs(cfg)
     assert [t for t, _ in subs] == ["pick_bowl", "open_drawer", "fold_cloth"]
     jobs = []
@@ -21,8 +22,17 @@ def test_reproduce_splits_into_one_job_per_task():
     assert sorted(jobs) == sorted(cfg.sim.demo_jobs)  # every job once, none lost
 
 
+def test_data_tasks_selects_the_tasks_to_run():
+    subs = task_configs(load_config("reproduce", ["data.tasks=[fold_cloth,pick_bowl]"]))
+    assert [t for t, _ in subs] == ["pick_bowl", "fold_cloth"]  # the demo jobs' order
+    assert all(j.startswith("fold_cloth:") for j in subs[1][1].sim.demo_jobs)
+    same = task_configs(load_config("reproduce", ["data.tasks=[open_drawer]",
+                                                  "eval.tasks=[open_drawer]"]))
+    assert [t for t, _ in same] == ["open_drawer"]
+
+
 @pytest.mark.parametrize("override,key", [
-    ("data.tasks=[pick_bowl]", "data.tasks"), ("eval.tasks=[open_drawer]", "eval.tasks"),
+    ("data.tasks=[pour_tea]", "data.tasks"), ("eval.tasks=[open_drawer]", "eval.tasks"),
     ("sim.demo_jobs=[]", "sim.demo_jobs")])
 def test_undefined_splits_are_refused(override, key):
     cfg = load_config("reproduce", ["main.per_task=true", override])
