@@ -19,6 +19,16 @@ from sfcrp_jax.train.sharding import jit_step, make_mesh, replicate, shard_batch
 from sfcrp_jax.train.state import create_train_state, make_train_step
 from sfcrp_jax.train.stop import deferred_sigint
 
+@pytest.fixture(autouse=True)
+def default_sigint():
+    """Ctrl-C as an interactive shell delivers it, also where the suite was started with SIGINT
+    ignored (a background job of a non-interactive shell, nohup): deferred_sigint leaves an
+    ignored SIGINT alone by design."""
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)
+
+
 TRAIN = TrainConfig(steps=6, log_every=1, ckpt_every=3, eval_every=1000, keep_checkpoints=5,
                     progress=False, ema=True, optim=OptimConfig(lr=1e-2, warmup_steps=2))
 
