@@ -10,6 +10,7 @@ from sfcrp_jax.per_task_job import merge_flow_records, merge_tables, task_config
 def test_reproduce_splits_into_one_job_per_task():
     cfg = load_config("reproduce")
     assert cfg.main.per_task  # the preset's layout
+    assert not load_config("reproduce_pick_bowl").main.per_task  # one task: not nested
     subs = task_configs(cfg)
     assert [t for t, _ in subs] == ["pick_bowl", "open_drawer", "fold_cloth"]
     jobs = []
