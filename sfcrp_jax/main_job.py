@@ -166,6 +166,17 @@ def _report(run_dir: Path, flow_run: Path, tables: dict) -> dict:
                         jax.devices()[0].device_kind)
 
 
+def check_job_config(cfg: Config) -> None:
+    """ConfigError for a job that would fail after its demonstrations: its methods and each
+    method's policy config (run before the demonstrations, not after the flow model)."""
+    from sfcrp_jax.methods import check_methods, method_config
+    from sfcrp_jax.policy_train import check_policy_config
+
+    check_methods(cfg)
+    for method in cfg.main.methods:
+        check_policy_config(method_config(cfg, method))
+
+
 def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
     """Run every stage for ``cfg`` under ``run_dir``; returns (and writes) the summary.
     ``main.per_task``: once per task instead (``sfcrp_jax.per_task_job``)."""
@@ -173,14 +184,10 @@ def run_main(cfg: Config, run_dir: Optional[str] = None) -> dict:
         from sfcrp_jax.per_task_job import run_per_task
 
         return run_per_task(cfg, run_dir)
-    from sfcrp_jax.methods import (check_methods, method_config, method_overrides, run_names,
-                                   uses_flow, uses_predicted_flow)
-    from sfcrp_jax.policy_train import check_policy_config
+    from sfcrp_jax.methods import method_overrides, run_names, uses_flow, uses_predicted_flow
     from sfcrp_jax.train.metrics import read_metrics
 
-    check_methods(cfg)
-    for method in cfg.main.methods:  # before the demonstrations, not after the flow model
-        check_policy_config(method_config(cfg, method))
+    check_job_config(cfg)
     run_dir = Path(run_dir or cfg.main.workdir)
     run_dir.mkdir(parents=True, exist_ok=True)
     config_path = save_config(cfg, run_dir)

@@ -15,11 +15,6 @@ from typing import Optional
 from sfcrp_jax.config import Config, ConfigError, replace
 
 
-def job_task(entry: str) -> str:
-    """The task of a ``sim.demo_jobs`` entry ("TASK:EMBODIMENT:SETTINGS:EPISODES[:SPLIT]")."""
-    return entry.split(":", 1)[0]
-
-
 def task_configs(cfg: Config) -> list[tuple[str, Config]]:
     """(task, config of that task's own main job) per task of ``sim.demo_jobs``, in their
     order (only those of ``data.tasks`` when it names some): the task's demo jobs only,
@@ -28,9 +23,12 @@ def task_configs(cfg: Config) -> list[tuple[str, Config]]:
     ConfigError naming the key when the split is not defined: no ``sim.demo_jobs``, a
     ``data.tasks`` entry with no demo job, or ``eval.tasks`` other than the run's tasks (each
     task's job evaluates that task)."""
+    from sfcrp_jax.sim.demos import parse_job
+
     if not cfg.sim.demo_jobs:
         raise ConfigError("main.per_task=true needs sim.demo_jobs (the tasks to split)")
-    tasks = list(dict.fromkeys(job_task(j) for j in cfg.sim.demo_jobs))
+    job_tasks = [parse_job(j).task for j in cfg.sim.demo_jobs]
+    tasks = list(dict.fromkeys(job_tasks))
     if cfg.data.tasks:
         missing = [t for t in cfg.data.tasks if t not in tasks]
         if missing:
@@ -42,7 +40,7 @@ def task_configs(cfg: Config) -> list[tuple[str, Config]]:
                           f"task's job evaluates its own task ({tasks}); leave eval.tasks empty")
     out = []
     for task in tasks:
-        jobs = tuple(j for j in cfg.sim.demo_jobs if job_task(j) == task)
+        jobs = tuple(j for j, t in zip(cfg.sim.demo_jobs, job_tasks) if t == task)
         out.append((task, replace(cfg, **{"sim.demo_jobs": jobs, "data.tasks": (task,),
                                           "eval.tasks": (task,), "main.per_task": False})))
     return out
@@ -76,16 +74,12 @@ def run_per_task(cfg: Config, run_dir: Optional[str] = None) -> dict:
     and ``summary.json`` in RUN_DIR; returns the summary."""
     import jax
 
-    from sfcrp_jax.main_job import _log, _write_json, run_main
-    from sfcrp_jax.methods import check_methods, method_config
-    from sfcrp_jax.policy_train import check_policy_config
+    from sfcrp_jax.main_job import _log, _write_json, check_job_config, run_main
     from sfcrp_jax.report import write_report
 
     subs = task_configs(cfg)
     for _, sub in subs:  # every task's config before the first task's demonstrations
-        check_methods(sub)
-        for method in sub.main.methods:
-            check_policy_config(method_config(sub, method))
+        check_job_config(sub)
     run_dir = Path(run_dir or cfg.main.workdir)
     run_dir.mkdir(parents=True, exist_ok=True)
     summaries, tables, flows, demos, seconds = {}, {}, {}, [], {}

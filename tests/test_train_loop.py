@@ -19,6 +19,7 @@ from sfcrp_jax.train.sharding import jit_step, make_mesh, replicate, shard_batch
 from sfcrp_jax.train.state import create_train_state, make_train_step
 from sfcrp_jax.train.stop import deferred_sigint
 
+
 @pytest.fixture(autouse=True)
 def default_sigint():
     """Ctrl-C as an interactive shell delivers it, also where the suite was started with SIGINT
