@@ -101,11 +101,6 @@ class SFCrConfig:
     seg_recolour: bool = True  # recolour robot/hand points (1,0,1); off for "w/o SG"
     group_drop_p: float = 0.5  # drop mostly-robot/hand group tokens in training; 0 for "w/o SG"
     robot_group_fraction: float = 0.5  # a group is "mostly robot/hand" above this fraction
-    # training only: every sample's scene moved rigidly (flow_augment.py): an xy shift of up to
-    # aug_shift m and a turn about the vertical axis through the robot's base of up to
-    # aug_yaw degrees; 0 = off (the paper)
-    aug_shift: float = 0.0
-    aug_yaw: float = 0.0
     # Spatial encoder of group centres and query starts: 0 = the paper's MLP of xyz; F > 0 =
     # MLP of xyz and its sin/cos at F octave wavelengths pos_max_wavelength / 2**k (m)
     pos_freqs: int = 0
@@ -609,8 +604,7 @@ _RANGES: dict[str, dict[str, str]] = {
         "n_groups": ">=1", "group_size": ">=1", "pointnet_dims": ">=1", "in_channels": ">=1",
         "d_model": ">=1", "n_heads": ">=1", "n_layers": ">=1", "mlp_ratio": ">=1",
         "horizon": ">=1", "n_tasks": ">=1", "group_drop_p": "[0,1]",
-        "robot_group_fraction": "[0,1]", "aug_shift": ">=0", "aug_yaw": "[0,180]",
-        "attention_impl": "flax|xla|cudnn",
+        "robot_group_fraction": "[0,1]", "attention_impl": "flax|xla|cudnn",
         "pos_freqs": ">=0", "pos_max_wavelength": ">0", "offset_scale": ">0", "loss": "l1|l2"},
     "QueryConfig": {"box_half_extent": ">0", "grid_voxel": ">0", "max_queries": ">=1"},
     "FCrPConfig": {

@@ -17,7 +17,6 @@ import jax.numpy as jnp
 
 from sfcrp_jax import flow
 from sfcrp_jax.config import Config, ConfigError, SFCrConfig
-from sfcrp_jax.flow_augment import augments, rigid_augment
 from sfcrp_jax.nn.sfcr import GroupIndices, group_indices, init_sfcr, sfcr_offsets
 from sfcrp_jax.train.device_frames import DeviceFrames, jit_train_step
 from sfcrp_jax.train.optim import lr_schedule, make_optimizer
@@ -58,9 +57,6 @@ LOSSES = ("l1", "l2")
 def flow_loss(params, batch, key, *, config: SFCrConfig):
     """Mean error over xyz of offsets ``F_i - F_0`` at valid (query, step): L1 (the paper's)
     or squared error in units of ``sfcr.offset_scale`` (``sfcr.loss``); metrics in cm."""
-    if augments(config):
-        key, k_aug = jax.random.split(key)
-        batch = rigid_augment(k_aug, batch, config)
     pred = batched_offsets(params, batch, config, train=True, key=key)
     target = batch["targets"]
     valid = batch["target_mask"] & batch["query_mask"][:, :, None]
