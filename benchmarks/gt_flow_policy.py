@@ -7,7 +7,7 @@ ground-truth flow at deployment, ``evaluate.demo_flow_policy``). Each variant
 ``NAME:TRAIN_OVERRIDES:DEPLOY_OVERRIDES`` (overrides comma-separated) trains a policy with
 ``sfcrp train-policy`` and runs it closed loop on the training demos' and the held-out demos'
 initial states for the task's whole episode (``sim.tasks.episode_steps``); deploy overrides
-may break the config invariants on purpose (they are measured, not refused). Prints one JSON row per variant: successes and furthest phases.
+may break the config invariants on purpose (they are measured, not refused). Prints one JSON row per variant: successes (in all and per setting) and furthest phases.
 
     python benchmarks/gt_flow_policy.py --settings 0,1 --train 2 --eval 3 --steps 1500 \\
         pad:: mask:fcrp.mask_past_end=true: cad16::fcrp.flow_every=16
@@ -150,7 +150,9 @@ def main(argv=None) -> int:
                 continue
             row[part] = {"successes": int(out["success"][m].sum()), "trials": int(m.sum()),
                          "final_successes": int(out["final_success"][m].sum()),
-                         "furthest": {nm: int((far[m] == i).sum()) for i, nm in enumerate(names)}}
+                         "furthest": {nm: int((far[m] == i).sum()) for i, nm in enumerate(names)},
+                         "by_setting": {int(k): int(out["success"][m & (s[order] == k)].sum())
+                                        for k in np.unique(s[order][m])}}
         print(json.dumps(row), flush=True)
     return 0
 
