@@ -100,6 +100,7 @@ def main(argv=None) -> int:
     print(f"demos: {time.time() - t0:.0f} s", file=sys.stderr)
     readers = {k: DatasetReader(v) for k, v in stores.items()}
     order = np.concatenate([np.flatnonzero(train), np.flatnonzero(~train)])
+    trial_settings = s[order]  # the closed loop's environments' settings, in its order
     seen = np.concatenate([np.ones(train.sum(), bool), np.zeros((~train).sum(), bool)])
     loops = {}
     for name, train_ov, deploy_ov in map(parse_variant, a.variants):
@@ -137,7 +138,7 @@ def main(argv=None) -> int:
             if key not in loops:
                 loops[key] = ev.ClosedLoop(DemoGenerator(cfg, "pick_bowl", "robot", env=gen.env),
                                            ev.demo_flow_policy(cfg))
-            out = loops[key].compiled(n)(params, keys[order], jnp.asarray(s[order]))
+            out = loops[key].compiled(n)(params, keys[order], jnp.asarray(trial_settings))
             out = jax.tree.map(np.asarray, out._asdict())
         finally:
             run_checks.check_cadence = agent_mod.check_cadence = check
@@ -151,8 +152,8 @@ def main(argv=None) -> int:
             row[part] = {"successes": int(out["success"][m].sum()), "trials": int(m.sum()),
                          "final_successes": int(out["final_success"][m].sum()),
                          "furthest": {nm: int((far[m] == i).sum()) for i, nm in enumerate(names)},
-                         "by_setting": {int(k): int(out["success"][m & (s[order] == k)].sum())
-                                        for k in np.unique(s[order][m])}}
+                         "by_setting": {int(k): int(out["success"][m & (trial_settings == k)].sum())
+                                        for k in np.unique(trial_settings[m])}}
         print(json.dumps(row), flush=True)
     return 0
 
